@@ -1,0 +1,339 @@
+//! The CPU reference backend: every op of `Backend`, generic over f32 and f64.
+//!
+//! f32 is the training path (matrixmultiply GEMM with threads, rayon over rows); f64 serves
+//! the finite-difference gradient checks. The loss and Adam live in their own files.
+
+mod loss;
+mod ops;
+
+pub use loss::{loss_from_terms, pred_loss_cpu};
+pub use ops::*;
+
+use super::{AdamParams, Backend, LossInputs, LossParams};
+use std::sync::Arc;
+
+/// Floating-point element of the CPU backend.
+pub trait Real:
+    num_traits::Float + Default + Send + Sync + std::fmt::Debug + std::iter::Sum + 'static
+{
+    /// C = alpha·A·B + beta·C with arbitrary row/column strides (matrixmultiply's convention).
+    #[allow(clippy::too_many_arguments)]
+    fn gemm(
+        m: usize,
+        k: usize,
+        n: usize,
+        alpha: Self,
+        a: &[Self],
+        rsa: isize,
+        csa: isize,
+        b: &[Self],
+        rsb: isize,
+        csb: isize,
+        beta: Self,
+        c: &mut [Self],
+        rsc: isize,
+        csc: isize,
+    );
+    /// Convert from f64 (a constant).
+    fn c(x: f64) -> Self;
+    /// Convert to f64.
+    fn f64(self) -> f64;
+}
+
+macro_rules! impl_real {
+    ($t:ty, $f:ident) => {
+        impl Real for $t {
+            #[allow(clippy::too_many_arguments)]
+            fn gemm(
+                m: usize,
+                k: usize,
+                n: usize,
+                alpha: Self,
+                a: &[Self],
+                rsa: isize,
+                csa: isize,
+                b: &[Self],
+                rsb: isize,
+                csb: isize,
+                beta: Self,
+                c: &mut [Self],
+                rsc: isize,
+                csc: isize,
+            ) {
+                if m == 0 || n == 0 {
+                    return;
+                }
+                // Bounds are checked here once so the unsafe call below only reads inside the slices.
+                let last = |r: usize, c: usize, rs: isize, cs: isize| {
+                    (r.saturating_sub(1)) as isize * rs + (c.saturating_sub(1)) as isize * cs
+                };
+                assert!(k == 0 || (last(m, k, rsa, csa) as usize) < a.len());
+                assert!(k == 0 || (last(k, n, rsb, csb) as usize) < b.len());
+                assert!((last(m, n, rsc, csc) as usize) < c.len());
+                // SAFETY: all strides are non-negative and the largest offsets were checked above.
+                unsafe {
+                    matrixmultiply::$f(
+                        m,
+                        k,
+                        n,
+                        alpha,
+                        a.as_ptr(),
+                        rsa,
+                        csa,
+                        b.as_ptr(),
+                        rsb,
+                        csb,
+                        beta,
+                        c.as_mut_ptr(),
+                        rsc,
+                        csc,
+                    )
+                }
+            }
+            fn c(x: f64) -> Self {
+                x as $t
+            }
+            fn f64(self) -> f64 {
+                self as f64
+            }
+        }
+    };
+}
+impl_real!(f32, sgemm);
+impl_real!(f64, dgemm);
+
+/// A CPU tensor: shape plus shared row-major data (cheap clones, copy on write).
+#[derive(Clone, Debug)]
+pub struct Tensor<R> {
+    pub shape: Vec<usize>,
+    pub data: Arc<Vec<R>>,
+}
+
+impl<R: Real> Tensor<R> {
+    pub fn new(data: Vec<R>, shape: &[usize]) -> Self {
+        assert_eq!(
+            data.len(),
+            shape.iter().product::<usize>(),
+            "tensor data does not match shape {shape:?}"
+        );
+        Tensor {
+            shape: shape.to_vec(),
+            data: Arc::new(data),
+        }
+    }
+    pub fn zeros(shape: &[usize]) -> Self {
+        Self::new(vec![R::zero(); shape.iter().product()], shape)
+    }
+    pub fn len(&self) -> usize {
+        self.data.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.data.is_empty()
+    }
+    /// Row count for a 2-D or higher tensor (first dimension).
+    pub fn rows(&self) -> usize {
+        self.shape[0]
+    }
+    /// Elements per row.
+    pub fn cols(&self) -> usize {
+        self.shape[1..].iter().product()
+    }
+    pub fn data_mut(&mut self) -> &mut Vec<R> {
+        Arc::make_mut(&mut self.data)
+    }
+    pub fn to_f32(&self) -> Vec<f32> {
+        self.data.iter().map(|x| x.f64() as f32).collect()
+    }
+}
+
+/// The CPU backend. Stateless: tensors own their data.
+#[derive(Default, Clone, Copy, Debug)]
+pub struct CpuBackend<R = f32> {
+    _r: std::marker::PhantomData<R>,
+}
+
+impl<R: Real> CpuBackend<R> {
+    pub fn new() -> Self {
+        CpuBackend {
+            _r: std::marker::PhantomData,
+        }
+    }
+}
+
+impl<R: Real> Backend for CpuBackend<R> {
+    type T = Tensor<R>;
+    type I = Arc<Vec<u32>>;
+
+    fn name(&self) -> String {
+        format!(
+            "cpu ({}, {} threads)",
+            std::any::type_name::<R>(),
+            rayon::current_num_threads()
+        )
+    }
+    fn shape<'a>(&self, t: &'a Tensor<R>) -> &'a [usize] {
+        &t.shape
+    }
+    fn upload(&mut self, data: &[f32], shape: &[usize]) -> Tensor<R> {
+        Tensor::new(data.iter().map(|&x| R::c(x as f64)).collect(), shape)
+    }
+    fn upload_idx(&mut self, data: &[u32]) -> Self::I {
+        Arc::new(data.to_vec())
+    }
+    fn download(&mut self, t: &Tensor<R>) -> Vec<f32> {
+        t.to_f32()
+    }
+    fn zeros(&mut self, shape: &[usize]) -> Tensor<R> {
+        Tensor::zeros(shape)
+    }
+    fn reshape(&mut self, t: &Tensor<R>, shape: &[usize]) -> Tensor<R> {
+        assert_eq!(t.len(), shape.iter().product::<usize>(), "reshape size");
+        Tensor {
+            shape: shape.to_vec(),
+            data: t.data.clone(),
+        }
+    }
+
+    fn linear_forward(&mut self, x: &Tensor<R>, w: &Tensor<R>, b: Option<&Tensor<R>>) -> Tensor<R> {
+        linear_forward(x, w, b)
+    }
+    fn linear_backward(
+        &mut self,
+        x: &Tensor<R>,
+        w: &Tensor<R>,
+        dy: &Tensor<R>,
+        need_dx: bool,
+        bias: bool,
+    ) -> (Option<Tensor<R>>, Tensor<R>, Option<Tensor<R>>) {
+        linear_backward(x, w, dy, need_dx, bias)
+    }
+    fn conv1d_forward(&mut self, x: &Tensor<R>, w: &Tensor<R>, stride: usize) -> Tensor<R> {
+        conv1d_forward(x, w, stride)
+    }
+    fn conv1d_backward(
+        &mut self,
+        x: &Tensor<R>,
+        w: &Tensor<R>,
+        dy: &Tensor<R>,
+        stride: usize,
+        need_dx: bool,
+    ) -> (Option<Tensor<R>>, Tensor<R>) {
+        conv1d_backward(x, w, dy, stride, need_dx)
+    }
+    fn group_norm_forward(
+        &mut self,
+        x: &Tensor<R>,
+        gamma: &Tensor<R>,
+        beta: &Tensor<R>,
+        relu: bool,
+    ) -> (Tensor<R>, Tensor<R>) {
+        group_norm_forward(x, gamma, beta, relu)
+    }
+    fn group_norm_backward(
+        &mut self,
+        x: &Tensor<R>,
+        gamma: &Tensor<R>,
+        stats: &Tensor<R>,
+        y: &Tensor<R>,
+        dy: &Tensor<R>,
+        relu: bool,
+    ) -> (Tensor<R>, Tensor<R>, Tensor<R>) {
+        group_norm_backward(x, gamma, stats, y, dy, relu)
+    }
+    fn relu_forward(&mut self, x: &Tensor<R>) -> Tensor<R> {
+        relu_forward(x)
+    }
+    fn relu_backward(&mut self, y: &Tensor<R>, dy: &Tensor<R>) -> Tensor<R> {
+        relu_backward(y, dy)
+    }
+    fn add_forward(&mut self, a: &Tensor<R>, b: &Tensor<R>, relu: bool) -> Tensor<R> {
+        add_forward(a, b, relu)
+    }
+    fn upsample2_forward(&mut self, x: &Tensor<R>) -> Tensor<R> {
+        upsample2_forward(x)
+    }
+    fn upsample2_backward(&mut self, dy: &Tensor<R>) -> Tensor<R> {
+        upsample2_backward(dy)
+    }
+    fn last_step_forward(&mut self, x: &Tensor<R>) -> Tensor<R> {
+        last_step_forward(x)
+    }
+    fn last_step_backward(&mut self, dy: &Tensor<R>, t: usize) -> Tensor<R> {
+        last_step_backward(dy, t)
+    }
+    fn csr_gather_sum(
+        &mut self,
+        offsets: &Self::I,
+        idx: &Self::I,
+        rows: usize,
+        x: &Tensor<R>,
+    ) -> Tensor<R> {
+        csr_gather_sum(offsets, idx, rows, x)
+    }
+    fn pair_add(
+        &mut self,
+        a: &Tensor<R>,
+        b: &Tensor<R>,
+        ib: &Self::I,
+        c: &Tensor<R>,
+        ic: &Self::I,
+    ) -> Tensor<R> {
+        pair_add(a, b, ib, c, ic)
+    }
+    fn concat_cols(&mut self, xs: &[&Tensor<R>]) -> Tensor<R> {
+        concat_cols(xs)
+    }
+    fn split_cols(&mut self, x: &Tensor<R>, widths: &[usize]) -> Vec<Tensor<R>> {
+        split_cols(x, widths)
+    }
+    fn repeat_rows(&mut self, x: &Tensor<R>, k: usize) -> Tensor<R> {
+        repeat_rows(x, k)
+    }
+    fn sum_row_groups(&mut self, dy: &Tensor<R>, k: usize) -> Tensor<R> {
+        sum_row_groups(dy, k)
+    }
+    fn add_n(&mut self, xs: &[&Tensor<R>]) -> Tensor<R> {
+        add_n(xs)
+    }
+    fn dest_offsets(&mut self, off: &Tensor<R>, ctrs: &Tensor<R>, k: usize) -> Tensor<R> {
+        dest_offsets(off, ctrs, k)
+    }
+    fn lane_conv_forward(
+        &mut self,
+        x: &Tensor<R>,
+        ws: &[&Tensor<R>],
+        rels: &[(Self::I, Self::I)],
+    ) -> Tensor<R> {
+        lane_conv_forward(x, ws, rels)
+    }
+    fn lane_conv_backward(
+        &mut self,
+        x: &Tensor<R>,
+        ws: &[&Tensor<R>],
+        rels: &[(Self::I, Self::I)],
+        rels_t: &[(Self::I, Self::I)],
+        dy: &Tensor<R>,
+        need_dx: bool,
+    ) -> (Option<Tensor<R>>, Vec<Tensor<R>>) {
+        lane_conv_backward(x, ws, rels, rels_t, dy, need_dx)
+    }
+    fn pred_loss(
+        &mut self,
+        off: &Tensor<R>,
+        cls: &Tensor<R>,
+        inp: &LossInputs<Tensor<R>, Self::I>,
+        p: &LossParams,
+    ) -> (Tensor<R>, Tensor<R>, Tensor<R>) {
+        pred_loss_cpu(off, cls, inp, p)
+    }
+    fn adam_step(
+        &mut self,
+        param: &mut Tensor<R>,
+        grad: &Tensor<R>,
+        m: &mut Tensor<R>,
+        v: &mut Tensor<R>,
+        p: &AdamParams,
+    ) {
+        adam_step(param, grad, m, v, p)
+    }
+}

@@ -1,0 +1,253 @@
+//! The Backend trait: every operation LaneGCN needs, as `*_forward` / `*_backward` pairs.
+//!
+//! One model definition (`crate::model`) runs on every backend. The CPU backend
+//! (`cpu::CpuBackend<R>`, generic over f32/f64) executes each op at once and is the oracle;
+//! the GPU backend records the same ops as compute dispatches.
+//!
+//! Layout conventions (row-major everywhere):
+//! - matrices `[N, C]`: N rows (actors, nodes, pairs), C channels;
+//! - 1-D conv feature maps are channel-last `[N, T, C]` (time-major), so the ActorNet input
+//!   `[n, 20, 3]` is used as it is stored and a conv is an im2col GEMM;
+//! - weights keep the reference layout: linear `[O, I]`, conv `[Co, Ci, K]`.
+
+pub mod cpu;
+pub mod gpu;
+
+/// CSR adjacency: row `r` gathers source rows `idx[offsets[r]..offsets[r+1]]`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Csr {
+    pub rows: usize,
+    pub offsets: Vec<u32>,
+    pub idx: Vec<u32>,
+}
+
+impl Csr {
+    /// Build from (receiver, sender) lists, keeping the list order inside each row
+    /// (the reference's index_add_ sums in list order).
+    pub fn from_edges(rows: usize, u: &[u32], v: &[u32]) -> Csr {
+        let mut counts = vec![0u32; rows + 1];
+        for &r in u {
+            counts[r as usize + 1] += 1;
+        }
+        for i in 0..rows {
+            counts[i + 1] += counts[i];
+        }
+        let mut fill = counts.clone();
+        let mut idx = vec![0u32; u.len()];
+        for (&r, &s) in u.iter().zip(v) {
+            idx[fill[r as usize] as usize] = s;
+            fill[r as usize] += 1;
+        }
+        Csr {
+            rows,
+            offsets: counts,
+            idx,
+        }
+    }
+
+    /// The transpose: row `s` gathers every receiver `r` with an edge (r, s).
+    pub fn transpose(&self, cols: usize) -> Csr {
+        let mut u = Vec::with_capacity(self.idx.len());
+        let mut v = Vec::with_capacity(self.idx.len());
+        for r in 0..self.rows {
+            for j in self.offsets[r]..self.offsets[r + 1] {
+                u.push(self.idx[j as usize]);
+                v.push(r as u32);
+            }
+        }
+        Csr::from_edges(cols, &u, &v)
+    }
+
+    pub fn nnz(&self) -> usize {
+        self.idx.len()
+    }
+}
+
+/// Per-actor ground truth and frame used by the loss, all `[N, ...]` over the batch's actors.
+pub struct LossInputs<T, I> {
+    /// [N, 2] actor centres (agent frame of its scenario): added to the regressed offsets.
+    pub ctrs: T,
+    /// [N, 6] per actor: rot (row-major 2×2) then orig of its scenario.
+    pub frames: T,
+    /// [N, T_pred, 2] world-frame ground truth.
+    pub gt: T,
+    /// [N, T_pred] 1.0 where valid.
+    pub has: T,
+    #[allow(dead_code)]
+    pub _idx: std::marker::PhantomData<I>,
+}
+
+/// Hyper-parameters of the LaneGCN loss.
+#[derive(Clone, Copy, Debug)]
+pub struct LossParams {
+    pub num_modes: usize,
+    pub pred_steps: usize,
+    pub cls_coef: f32,
+    pub reg_coef: f32,
+    pub mgn: f32,
+    pub cls_th: f32,
+    pub cls_ignore: f32,
+}
+
+/// Adam hyper-parameters for one step.
+#[derive(Clone, Copy, Debug)]
+pub struct AdamParams {
+    pub lr: f32,
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
+    /// 1-based step count (for bias correction).
+    pub step: u32,
+}
+
+/// A compute backend. Tensors carry their shape; index tensors are u32.
+pub trait Backend {
+    type T: Clone;
+    type I: Clone;
+
+    fn name(&self) -> String;
+    fn shape<'a>(&self, t: &'a Self::T) -> &'a [usize];
+    fn upload(&mut self, data: &[f32], shape: &[usize]) -> Self::T;
+    fn upload_idx(&mut self, data: &[u32]) -> Self::I;
+    fn download(&mut self, t: &Self::T) -> Vec<f32>;
+    fn zeros(&mut self, shape: &[usize]) -> Self::T;
+    /// Same data, new shape (element count must match).
+    fn reshape(&mut self, t: &Self::T, shape: &[usize]) -> Self::T;
+
+    /// y[N, O] = x[N, I] · w[O, I]ᵀ (+ b[O]).
+    fn linear_forward(&mut self, x: &Self::T, w: &Self::T, b: Option<&Self::T>) -> Self::T;
+    /// Returns (dx[N, I] if `need_dx`, dw[O, I], db[O] if `bias`).
+    fn linear_backward(
+        &mut self,
+        x: &Self::T,
+        w: &Self::T,
+        dy: &Self::T,
+        need_dx: bool,
+        bias: bool,
+    ) -> (Option<Self::T>, Self::T, Option<Self::T>);
+
+    /// y[N, T', Co] = conv1d(x[N, T, Ci], w[Co, Ci, K]), zero padding (K−1)/2, stride s, no bias.
+    fn conv1d_forward(&mut self, x: &Self::T, w: &Self::T, stride: usize) -> Self::T;
+    /// Returns (dx[N, T, Ci] if `need_dx`, dw[Co, Ci, K]).
+    fn conv1d_backward(
+        &mut self,
+        x: &Self::T,
+        w: &Self::T,
+        dy: &Self::T,
+        stride: usize,
+        need_dx: bool,
+    ) -> (Option<Self::T>, Self::T);
+
+    /// GroupNorm with one group: each row of x[N, F] (F = L·C, channel = f mod C) is
+    /// normalised over all F values, then y = x̂·γ[c] + β[c], then ReLU if `relu`.
+    /// Returns (y, stats[N, 2] = (mean, rstd)).
+    fn group_norm_forward(
+        &mut self,
+        x: &Self::T,
+        gamma: &Self::T,
+        beta: &Self::T,
+        relu: bool,
+    ) -> (Self::T, Self::T);
+    /// Returns (dx, dγ, dβ). `y` is the forward output (for the ReLU mask when `relu`).
+    #[allow(clippy::too_many_arguments)]
+    fn group_norm_backward(
+        &mut self,
+        x: &Self::T,
+        gamma: &Self::T,
+        stats: &Self::T,
+        y: &Self::T,
+        dy: &Self::T,
+        relu: bool,
+    ) -> (Self::T, Self::T, Self::T);
+
+    /// y = max(x, 0).
+    fn relu_forward(&mut self, x: &Self::T) -> Self::T;
+    /// dx = dy where y > 0.
+    fn relu_backward(&mut self, y: &Self::T, dy: &Self::T) -> Self::T;
+    /// y = a + b (same shape), then ReLU if `relu`. Backward: `relu_backward(y, dy)` or dy itself.
+    fn add_forward(&mut self, a: &Self::T, b: &Self::T, relu: bool) -> Self::T;
+
+    /// ×2 linear upsampling along T of x[N, T, C] (align_corners = false) → [N, 2T, C].
+    fn upsample2_forward(&mut self, x: &Self::T) -> Self::T;
+    fn upsample2_backward(&mut self, dy: &Self::T) -> Self::T;
+
+    /// y[N, C] = x[N, T, C] at t = T−1.
+    fn last_step_forward(&mut self, x: &Self::T) -> Self::T;
+    /// dx[N, T, C]: dy at t = T−1, zero elsewhere.
+    fn last_step_backward(&mut self, dy: &Self::T, t: usize) -> Self::T;
+
+    /// y[R, C] with y[r] = Σ_{j ∈ row r} x[idx[j]] (CSR gather-sum; `csr_*` describe a `Csr`).
+    /// The backward of a gather-sum is the same op over the transposed CSR.
+    fn csr_gather_sum(
+        &mut self,
+        offsets: &Self::I,
+        idx: &Self::I,
+        rows: usize,
+        x: &Self::T,
+    ) -> Self::T;
+    /// y[P, C] = a[P, C] + b[ib[p]] + c[ic[p]]: the per-pair sum of the Att's 384-wide linear.
+    fn pair_add(
+        &mut self,
+        a: &Self::T,
+        b: &Self::T,
+        ib: &Self::I,
+        c: &Self::T,
+        ic: &Self::I,
+    ) -> Self::T;
+
+    /// Concatenate along columns: [N, C1] ++ [N, C2] ++ … → [N, ΣC].
+    fn concat_cols(&mut self, xs: &[&Self::T]) -> Self::T;
+    /// Split columns (inverse of concat_cols).
+    fn split_cols(&mut self, x: &Self::T, widths: &[usize]) -> Vec<Self::T>;
+    /// y[N·K, C] repeating each row K times (row n·K + k = x[n]).
+    fn repeat_rows(&mut self, x: &Self::T, k: usize) -> Self::T;
+    /// dx[N, C] = Σ_k dy[n·K + k] (backward of repeat_rows).
+    fn sum_row_groups(&mut self, dy: &Self::T, k: usize) -> Self::T;
+    /// Element-wise sum of tensors of the same shape (gradient accumulation).
+    fn add_n(&mut self, xs: &[&Self::T]) -> Self::T;
+
+    /// AttDest input: e[N·K, 2] = ctr − (ctr + off[n, k, T−1]) for off[N, K·T·2] and
+    /// ctrs[N, 2], evaluated in that order as the reference does. Detached: no backward.
+    fn dest_offsets(&mut self, off: &Self::T, ctrs: &Self::T, k: usize) -> Self::T;
+
+    /// LaneConv: y[M, C] = x·W₀ᵀ + Σ_r (A_r x)·W_rᵀ, with W₀ = ws[0] the centre weight and
+    /// ws[r+1] the weight of relation r (CSR `rels[r]` = (offsets, idx)). Plain sums.
+    fn lane_conv_forward(
+        &mut self,
+        x: &Self::T,
+        ws: &[&Self::T],
+        rels: &[(Self::I, Self::I)],
+    ) -> Self::T;
+    /// Returns (dx if `need_dx`, dW for each of ws). `rels_t` are the transposed relations.
+    /// The relation aggregates A_r x are recomputed here rather than stored.
+    fn lane_conv_backward(
+        &mut self,
+        x: &Self::T,
+        ws: &[&Self::T],
+        rels: &[(Self::I, Self::I)],
+        rels_t: &[(Self::I, Self::I)],
+        dy: &Self::T,
+        need_dx: bool,
+    ) -> (Option<Self::T>, Vec<Self::T>);
+
+    /// The LaneGCN loss on off[N, K·T·2] (offsets, agent frame) and cls[N, K] (raw scores).
+    /// Returns (terms[4] = (cls_sum, num_cls, reg_sum, num_reg), d_off, d_cls) where the
+    /// gradients are of loss = cls_coef·cls_sum/(num_cls+1e-10) + reg_coef·reg_sum/(num_reg+1e-10).
+    fn pred_loss(
+        &mut self,
+        off: &Self::T,
+        cls: &Self::T,
+        inp: &LossInputs<Self::T, Self::I>,
+        p: &LossParams,
+    ) -> (Self::T, Self::T, Self::T);
+
+    /// One Adam step in place on (param, m, v) with gradient g.
+    fn adam_step(
+        &mut self,
+        param: &mut Self::T,
+        grad: &Self::T,
+        m: &mut Self::T,
+        v: &mut Self::T,
+        p: &AdamParams,
+    );
+}

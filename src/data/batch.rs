@@ -1,0 +1,190 @@
+//! Batching: scenarios concatenated with index offsets, every graph relation as CSR (and its
+//! transpose, so every backward is a gather too), Att pairs found by radius per scenario.
+
+use super::Scenario;
+use crate::backend::Csr;
+use crate::config::ModelConfig;
+
+/// (target, context) pairs of one Att stage, sorted by target, with the CSRs the kernels need.
+#[derive(Clone, Debug, Default)]
+pub struct Pairs {
+    pub tgt: Vec<u32>,
+    pub ctx: Vec<u32>,
+    /// [P, 2] target centre − context centre (m).
+    pub dist: Vec<f32>,
+    /// Row t lists the pair ids of target t (for the per-target sum).
+    pub by_tgt: Csr,
+    /// Row c lists the pair ids of context c (for the context gradient).
+    pub by_ctx: Csr,
+}
+
+impl Pairs {
+    pub fn len(&self) -> usize {
+        self.tgt.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.tgt.is_empty()
+    }
+}
+
+/// Find the Att pairs of a batch: per scenario, every (t, c) with ‖p_t − p_c‖ ≤ r.
+/// `tgt_ctrs[i]`/`ctx_ctrs[i]` are the [n, 2] centres of scenario i.
+/// With `quirk`, the index offsets advance only past scenarios that have a pair, as in the
+/// reference implementation (see `ModelConfig::att_offset_quirk`).
+pub fn find_pairs(
+    tgt_ctrs: &[&[f32]],
+    ctx_ctrs: &[&[f32]],
+    radius: f32,
+    quirk: bool,
+) -> Pairs {
+    let mut tgt = Vec::new();
+    let mut ctx = Vec::new();
+    let mut dist = Vec::new();
+    let (mut ht, mut hc) = (0u32, 0u32);
+    let (mut total_t, mut total_c) = (0usize, 0usize);
+    for (tc, cc) in tgt_ctrs.iter().zip(ctx_ctrs) {
+        let (nt, nc) = (tc.len() / 2, cc.len() / 2);
+        let before = tgt.len();
+        for t in 0..nt {
+            for c in 0..nc {
+                let dx = tc[2 * t] - cc[2 * c];
+                let dy = tc[2 * t + 1] - cc[2 * c + 1];
+                // The reference compares sqrt(dx² + dy²) <= r in f32.
+                if (dx * dx + dy * dy).sqrt() <= radius {
+                    tgt.push(ht + t as u32);
+                    ctx.push(hc + c as u32);
+                }
+            }
+        }
+        let _ = before;
+        if !quirk || tgt.len() > before {
+            ht += nt as u32;
+            hc += nc as u32;
+        }
+        total_t += nt;
+        total_c += nc;
+    }
+    // Offsets are computed from the global centres so the quirk's shifted indices get the
+    // offsets the reference computes for them.
+    let all_t: Vec<f32> = tgt_ctrs.iter().flat_map(|s| s.iter().copied()).collect();
+    let all_c: Vec<f32> = ctx_ctrs.iter().flat_map(|s| s.iter().copied()).collect();
+    // Stable sort by target (only needed when the quirk reorders indices).
+    let mut order: Vec<usize> = (0..tgt.len()).collect();
+    order.sort_by_key(|&i| tgt[i]);
+    let tgt: Vec<u32> = order.iter().map(|&i| tgt[i]).collect();
+    let ctx: Vec<u32> = order.iter().map(|&i| ctx[i]).collect();
+    for (&t, &c) in tgt.iter().zip(&ctx) {
+        dist.push(all_t[2 * t as usize] - all_c[2 * c as usize]);
+        dist.push(all_t[2 * t as usize + 1] - all_c[2 * c as usize + 1]);
+    }
+    let ids: Vec<u32> = (0..tgt.len() as u32).collect();
+    let by_tgt = Csr::from_edges(total_t, &tgt, &ids);
+    let by_ctx = Csr::from_edges(total_c, &ctx, &ids);
+    Pairs {
+        tgt,
+        ctx,
+        dist,
+        by_tgt,
+        by_ctx,
+    }
+}
+
+/// A batch of scenarios, host side.
+#[derive(Clone, Debug, Default)]
+pub struct Batch {
+    pub num_scenarios: usize,
+    pub actor_counts: Vec<usize>,
+    pub node_counts: Vec<usize>,
+    /// [N, T_obs, 3]
+    pub actor_feats: Vec<f32>,
+    /// [N, 2]
+    pub actor_ctrs: Vec<f32>,
+    /// [M, 2]
+    pub node_ctrs: Vec<f32>,
+    /// [M, 2]
+    pub node_feats: Vec<f32>,
+    /// [M, 4] = (turn left, turn right, control, intersection): the A2M meta features.
+    pub node_meta: Vec<f32>,
+    /// LaneConv relations in parameter order: pre0..pre{S−1}, suc0..suc{S−1}, left, right.
+    pub relations: Vec<Csr>,
+    /// Their transposes (for the backward).
+    pub relations_t: Vec<Csr>,
+    pub a2m: Pairs,
+    pub m2a: Pairs,
+    pub a2a: Pairs,
+    /// [N, T_pred, 2] world frame.
+    pub gt: Vec<f32>,
+    /// [N, T_pred]
+    pub has: Vec<f32>,
+    /// [N, 6] = rot (row-major) ++ orig of each actor's scenario.
+    pub frames: Vec<f32>,
+}
+
+impl Batch {
+    pub fn num_actors(&self) -> usize {
+        self.actor_counts.iter().sum()
+    }
+    pub fn num_nodes(&self) -> usize {
+        self.node_counts.iter().sum()
+    }
+
+    /// Concatenate scenarios (actors, nodes, edges with offsets) and find the Att pairs.
+    pub fn new(scenarios: &[&Scenario], cfg: &ModelConfig) -> Batch {
+        let mut b = Batch {
+            num_scenarios: scenarios.len(),
+            ..Default::default()
+        };
+        let s_count = cfg.num_scales;
+        let mut rel_u: Vec<Vec<u32>> = vec![Vec::new(); 2 * s_count + 2];
+        let mut rel_v: Vec<Vec<u32>> = vec![Vec::new(); 2 * s_count + 2];
+        let mut node_off = 0u32;
+        for s in scenarios {
+            let n = s.num_actors;
+            let g = &s.graph;
+            b.actor_counts.push(n);
+            b.node_counts.push(g.num_nodes);
+            b.actor_feats.extend_from_slice(&s.feats);
+            b.actor_ctrs.extend_from_slice(&s.ctrs);
+            b.node_ctrs.extend_from_slice(&g.ctrs);
+            b.node_feats.extend_from_slice(&g.feats);
+            for i in 0..g.num_nodes {
+                b.node_meta.extend_from_slice(&[
+                    g.turn[2 * i],
+                    g.turn[2 * i + 1],
+                    g.control[i],
+                    g.intersect[i],
+                ]);
+            }
+            let lists = (0..s_count)
+                .map(|k| g.pre.get(k))
+                .chain((0..s_count).map(|k| g.suc.get(k)))
+                .chain([Some(&g.left), Some(&g.right)]);
+            for (r, e) in lists.enumerate() {
+                if let Some(e) = e {
+                    rel_u[r].extend(e.u.iter().map(|&u| u + node_off));
+                    rel_v[r].extend(e.v.iter().map(|&v| v + node_off));
+                }
+            }
+            node_off += g.num_nodes as u32;
+            b.gt.extend_from_slice(&s.gt_preds);
+            b.has.extend(s.has_preds.iter().map(|&h| h as f32));
+            for _ in 0..n {
+                b.frames.extend_from_slice(&s.rot);
+                b.frames.extend_from_slice(&s.orig);
+            }
+        }
+        let m = node_off as usize;
+        for (u, v) in rel_u.iter().zip(&rel_v) {
+            let csr = Csr::from_edges(m, u, v);
+            b.relations_t.push(csr.transpose(m));
+            b.relations.push(csr);
+        }
+        let actor_ctrs: Vec<&[f32]> = scenarios.iter().map(|s| s.ctrs.as_slice()).collect();
+        let node_ctrs: Vec<&[f32]> = scenarios.iter().map(|s| s.graph.ctrs.as_slice()).collect();
+        let q = cfg.att_offset_quirk;
+        b.a2m = find_pairs(&node_ctrs, &actor_ctrs, cfg.a2m_radius, q);
+        b.m2a = find_pairs(&actor_ctrs, &node_ctrs, cfg.m2a_radius, q);
+        b.a2a = find_pairs(&actor_ctrs, &actor_ctrs, cfg.a2a_radius, q);
+        b
+    }
+}

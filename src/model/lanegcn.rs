@@ -1,0 +1,385 @@
+//! LaneGCN forward pass, written once against `Backend` and read as the spec reads:
+//! ActorNet → MapNet → A2M → M2M → M2A → A2A → PredNet. The backward is the tape's.
+
+use super::params::{relation_keys, ParamSet};
+use super::tape::{DevCsr, Tape, Var};
+use crate::backend::{Backend, Csr, LossInputs, LossParams};
+use crate::config::{LossConfig, ModelConfig};
+use crate::data::batch::{Batch, Pairs};
+
+/// Att pairs on the device.
+pub struct DevPairs<B: Backend> {
+    pub num: usize,
+    /// [P, 2] target − context centres.
+    pub dist: B::T,
+    pub tgt: B::I,
+    pub ctx: B::I,
+    /// Per-target sum of pair rows (rows = targets).
+    pub sum_by_tgt: DevCsr<B>,
+    /// Per-context sum of pair rows (rows = contexts).
+    pub sum_by_ctx: DevCsr<B>,
+    /// Pair p gathers target row tgt[p] (the transpose of `sum_by_tgt`).
+    pub gather_tgt: DevCsr<B>,
+}
+
+/// A batch uploaded to a backend.
+pub struct DevBatch<B: Backend> {
+    pub num_actors: usize,
+    pub num_nodes: usize,
+    pub actor_feats: B::T,
+    pub actor_ctrs: B::T,
+    pub node_ctrs: B::T,
+    pub node_feats: B::T,
+    pub node_meta: B::T,
+    pub rels: Vec<(B::I, B::I)>,
+    pub rels_t: Vec<(B::I, B::I)>,
+    pub a2m: DevPairs<B>,
+    pub m2a: DevPairs<B>,
+    pub a2a: DevPairs<B>,
+    pub loss: LossInputs<B::T, B::I>,
+}
+
+fn dev_csr<B: Backend>(be: &mut B, c: &Csr) -> DevCsr<B> {
+    (be.upload_idx(&c.offsets), be.upload_idx(&c.idx), c.rows)
+}
+
+fn dev_pairs<B: Backend>(be: &mut B, p: &Pairs) -> DevPairs<B> {
+    let n = p.len();
+    let gather = Csr {
+        rows: n,
+        offsets: (0..=n as u32).collect(),
+        idx: p.tgt.clone(),
+    };
+    DevPairs {
+        num: n,
+        dist: be.upload(&p.dist, &[n, 2]),
+        tgt: be.upload_idx(&p.tgt),
+        ctx: be.upload_idx(&p.ctx),
+        sum_by_tgt: dev_csr(be, &p.by_tgt),
+        sum_by_ctx: dev_csr(be, &p.by_ctx),
+        gather_tgt: dev_csr(be, &gather),
+    }
+}
+
+impl<B: Backend> DevBatch<B> {
+    pub fn upload(be: &mut B, b: &Batch, cfg: &ModelConfig) -> Self {
+        let (n, m) = (b.num_actors(), b.num_nodes());
+        let t = cfg.obs_steps;
+        let tp = cfg.pred_steps;
+        let rels = b
+            .relations
+            .iter()
+            .map(|c| (be.upload_idx(&c.offsets), be.upload_idx(&c.idx)))
+            .collect();
+        let rels_t = b
+            .relations_t
+            .iter()
+            .map(|c| (be.upload_idx(&c.offsets), be.upload_idx(&c.idx)))
+            .collect();
+        DevBatch {
+            num_actors: n,
+            num_nodes: m,
+            actor_feats: be.upload(&b.actor_feats, &[n, t, 3]),
+            actor_ctrs: be.upload(&b.actor_ctrs, &[n, 2]),
+            node_ctrs: be.upload(&b.node_ctrs, &[m, 2]),
+            node_feats: be.upload(&b.node_feats, &[m, 2]),
+            node_meta: be.upload(&b.node_meta, &[m, 4]),
+            rels,
+            rels_t,
+            a2m: dev_pairs(be, &b.a2m),
+            m2a: dev_pairs(be, &b.m2a),
+            a2a: dev_pairs(be, &b.a2a),
+            loss: LossInputs {
+                ctrs: be.upload(&b.actor_ctrs, &[n, 2]),
+                frames: be.upload(&b.frames, &[n, 6]),
+                gt: be.upload(&b.gt, &[n, tp, 2]),
+                has: be.upload(&b.has, &[n, tp]),
+                _idx: std::marker::PhantomData,
+            },
+        }
+    }
+}
+
+/// Parameters resident on a backend, by index of the `ParamSet`.
+pub struct LaneGcn<B: Backend> {
+    pub cfg: ModelConfig,
+    pub names: Vec<String>,
+    pub params: Vec<B::T>,
+    index: std::collections::HashMap<String, usize>,
+}
+
+/// The tape of one forward pass and the handles of its outputs.
+pub struct Forward<B: Backend> {
+    pub tape: Tape<B>,
+    /// [N, K·T·2] regressed offsets (agent frame, before the actor centre is added), modes unsorted.
+    pub off: Var,
+    /// [N, K] raw scores, modes unsorted.
+    pub cls: Var,
+    /// Intermediates: actor_net.out, map_net.out, a2m.out, m2m.out, m2a.out, a2a.out.
+    pub stages: Vec<(&'static str, Var)>,
+}
+
+impl<B: Backend> LaneGcn<B> {
+    pub fn new(be: &mut B, cfg: &ModelConfig, ps: &ParamSet) -> Self {
+        let params = ps
+            .values
+            .iter()
+            .zip(&ps.shapes)
+            .map(|(v, s)| be.upload(v, s))
+            .collect();
+        LaneGcn {
+            cfg: cfg.clone(),
+            names: ps.names.clone(),
+            params,
+            index: ps
+                .names
+                .iter()
+                .enumerate()
+                .map(|(i, n)| (n.clone(), i))
+                .collect(),
+        }
+    }
+
+    /// Download the parameters into a host `ParamSet`.
+    pub fn to_param_set(&self, be: &mut B, like: &ParamSet) -> ParamSet {
+        let mut out = like.clone();
+        for (i, t) in self.params.iter().enumerate() {
+            out.values[i] = be.download(t);
+        }
+        out
+    }
+
+    fn p(&self, t: &mut Tape<B>, name: &str) -> Var {
+        let i = *self
+            .index
+            .get(name)
+            .unwrap_or_else(|| panic!("model parameter `{name}` is not defined"));
+        t.param(i, self.params[i].clone())
+    }
+
+    /// Plain linear: `{p}.weight` (+ `{p}.bias`).
+    fn linear(&self, be: &mut B, t: &mut Tape<B>, p: &str, x: Var, bias: bool) -> Var {
+        let w = self.p(t, &format!("{p}.weight"));
+        let b = bias.then(|| self.p(t, &format!("{p}.bias")));
+        t.linear(be, x, w, b)
+    }
+    /// GroupNorm(1) with affine `{p}.weight`/`{p}.bias`, optional ReLU.
+    fn gn(&self, be: &mut B, t: &mut Tape<B>, p: &str, x: Var, relu: bool) -> Var {
+        let g = self.p(t, &format!("{p}.weight"));
+        let b = self.p(t, &format!("{p}.bias"));
+        t.group_norm(be, x, g, b, relu)
+    }
+    /// `Lin`: linear without bias → GN → (ReLU).
+    fn lin(&self, be: &mut B, t: &mut Tape<B>, p: &str, x: Var, relu: bool) -> Var {
+        let h = self.linear(be, t, &format!("{p}.linear"), x, false);
+        self.gn(be, t, &format!("{p}.norm"), h, relu)
+    }
+    /// LinearRes(C): linear → GN → ReLU → linear → GN, + x, ReLU.
+    fn linear_res(&self, be: &mut B, t: &mut Tape<B>, p: &str, x: Var) -> Var {
+        let h = self.linear(be, t, &format!("{p}.linear1"), x, false);
+        let h = self.gn(be, t, &format!("{p}.norm1"), h, true);
+        let h = self.linear(be, t, &format!("{p}.linear2"), h, false);
+        let h = self.gn(be, t, &format!("{p}.norm2"), h, false);
+        t.add(be, h, x, true)
+    }
+    /// Res1d on [N, T, C]: conv → GN → ReLU → conv → GN, + shortcut, ReLU.
+    fn res1d(&self, be: &mut B, t: &mut Tape<B>, p: &str, x: Var, stride: usize) -> Var {
+        let w1 = self.p(t, &format!("{p}.conv1.weight"));
+        let h = t.conv1d(be, x, w1, stride);
+        let h = self.gn(be, t, &format!("{p}.bn1"), h, true);
+        let w2 = self.p(t, &format!("{p}.conv2.weight"));
+        let h = t.conv1d(be, h, w2, 1);
+        let h = self.gn(be, t, &format!("{p}.bn2"), h, false);
+        let sc = if self.index.contains_key(&format!("{p}.downsample.0.weight")) {
+            let wd = self.p(t, &format!("{p}.downsample.0.weight"));
+            let s = t.conv1d(be, x, wd, stride);
+            self.gn(be, t, &format!("{p}.downsample.1"), s, false)
+        } else {
+            x
+        };
+        t.add(be, h, sc, true)
+    }
+
+    fn actor_net(&self, be: &mut B, t: &mut Tape<B>, x: Var) -> Var {
+        let mut outs = Vec::new();
+        let mut h = x;
+        for g in 0..self.cfg.actor_widths.len() {
+            let stride = if g > 0 { 2 } else { 1 };
+            h = self.res1d(be, t, &format!("actor_net.groups.{g}.0"), h, stride);
+            h = self.res1d(be, t, &format!("actor_net.groups.{g}.1"), h, 1);
+            outs.push(h);
+        }
+        let lateral = |s: &Self, be: &mut B, t: &mut Tape<B>, g: usize, x: Var| {
+            let w = s.p(t, &format!("actor_net.lateral.{g}.conv.weight"));
+            let y = t.conv1d(be, x, w, 1);
+            s.gn(be, t, &format!("actor_net.lateral.{g}.norm"), y, false)
+        };
+        let last = outs.len() - 1;
+        let mut o = lateral(self, be, t, last, outs[last]);
+        for g in (0..last).rev() {
+            let up = t.upsample2(be, o);
+            let l = lateral(self, be, t, g, outs[g]);
+            o = t.add(be, up, l, false);
+        }
+        let o = self.res1d(be, t, "actor_net.output", o, 1);
+        t.last_step(be, o)
+    }
+
+    /// Four LaneConv residual blocks (`{p}` = map_net.fuse or m2m.fuse).
+    fn lane_blocks(&self, be: &mut B, t: &mut Tape<B>, p: &str, x: Var, bt: &DevBatch<B>) -> Var {
+        let keys = relation_keys(self.cfg.num_scales);
+        let mut feat = x;
+        for i in 0..self.cfg.num_lane_blocks {
+            let mut ws = vec![self.p(t, &format!("{p}.ctr.{i}.weight"))];
+            for k in &keys {
+                ws.push(self.p(t, &format!("{p}.{k}.{i}.weight")));
+            }
+            let y = t.lane_conv(be, feat, &ws, &bt.rels, &bt.rels_t);
+            let y = self.gn(be, t, &format!("{p}.norm.{i}"), y, true);
+            let y = self.lin(be, t, &format!("{p}.ctr2.{i}"), y, false);
+            feat = t.add(be, y, feat, true);
+        }
+        feat
+    }
+
+    /// The Att block: targets x[T, C], context z[Cn, C], pairs within the radius.
+    fn att(&self, be: &mut B, t: &mut Tape<B>, p: &str, x: Var, z: Var, pr: &DevPairs<B>) -> Var {
+        let c = self.cfg.channels;
+        let dist = t.input(pr.dist.clone());
+        let d = self.linear(be, t, &format!("{p}.dist.0"), dist, true);
+        let d = t.relu(be, d);
+        let d = self.lin(be, t, &format!("{p}.dist.2"), d, true);
+        let q = self.lin(be, t, &format!("{p}.query"), x, true);
+        // The 384-wide linear on [d; q; z], with its q and z parts applied per node.
+        let w = self.p(t, &format!("{p}.ctx.0.linear.weight"));
+        let ws = t.split(be, w, &[c, c, c]);
+        let dd = t.linear(be, d, ws[0], None);
+        let qq = t.linear(be, q, ws[1], None);
+        let zz = t.linear(be, z, ws[2], None);
+        let h = t.pair_add(be, dd, qq, &pr.tgt, zz, &pr.ctx, &pr.gather_tgt_sum(), &pr.sum_by_ctx);
+        let h = self.gn(be, t, &format!("{p}.ctx.0.norm"), h, true);
+        // W₂ is linear, so it is applied once per target after the per-target sum.
+        let s = t.gather(be, h, &pr.sum_by_tgt, &pr.gather_tgt);
+        let msg = self.linear(be, t, &format!("{p}.ctx.1"), s, false);
+        let a = self.linear(be, t, &format!("{p}.agt"), x, false);
+        let a = t.add(be, a, msg, false);
+        let y = self.gn(be, t, &format!("{p}.norm"), a, true);
+        let y = self.lin(be, t, &format!("{p}.linear"), y, false);
+        t.add(be, y, x, true)
+    }
+
+    /// Forward pass over a batch; records everything the backward needs.
+    pub fn forward(&self, be: &mut B, bt: &DevBatch<B>) -> Forward<B> {
+        let mut t = Tape::new();
+        let tt = &mut t;
+        let cfg = &self.cfg;
+        let mut stages = Vec::new();
+
+        // ActorNet.
+        let feats = tt.input(bt.actor_feats.clone());
+        let actors = self.actor_net(be, tt, feats);
+        stages.push(("actor_net.out", actors));
+
+        // MapNet.
+        let ctrs = tt.input(bt.node_ctrs.clone());
+        let segs = tt.input(bt.node_feats.clone());
+        let a = self.linear(be, tt, "map_net.input.0", ctrs, true);
+        let a = tt.relu(be, a);
+        let a = self.lin(be, tt, "map_net.input.2", a, false);
+        let s = self.linear(be, tt, "map_net.seg.0", segs, true);
+        let s = tt.relu(be, s);
+        let s = self.lin(be, tt, "map_net.seg.2", s, false);
+        let x = tt.add(be, a, s, true);
+        let nodes = self.lane_blocks(be, tt, "map_net.fuse", x, bt);
+        stages.push(("map_net.out", nodes));
+
+        // A2M.
+        let meta = tt.input(bt.node_meta.clone());
+        let nm = tt.concat(be, &[nodes, meta]);
+        let mut nodes = self.lin(be, tt, "a2m.meta", nm, true);
+        for j in 0..cfg.num_att_blocks {
+            nodes = self.att(be, tt, &format!("a2m.att.{j}"), nodes, actors, &bt.a2m);
+        }
+        stages.push(("a2m.out", nodes));
+        // M2M.
+        let nodes = self.lane_blocks(be, tt, "m2m.fuse", nodes, bt);
+        stages.push(("m2m.out", nodes));
+        // M2A.
+        let mut actors = actors;
+        for j in 0..cfg.num_att_blocks {
+            actors = self.att(be, tt, &format!("m2a.att.{j}"), actors, nodes, &bt.m2a);
+        }
+        stages.push(("m2a.out", actors));
+        // A2A.
+        for j in 0..cfg.num_att_blocks {
+            actors = self.att(be, tt, &format!("a2a.att.{j}"), actors, actors, &bt.a2a);
+        }
+        stages.push(("a2a.out", actors));
+
+        // PredNet: K regression heads, then AttDest scores on the detached endpoints.
+        let k = cfg.num_modes;
+        let mut heads = Vec::new();
+        for m in 0..k {
+            let h = self.linear_res(be, tt, &format!("pred_net.pred.{m}.0"), actors);
+            heads.push(self.linear(be, tt, &format!("pred_net.pred.{m}.1"), h, true));
+        }
+        let off = tt.concat(be, &heads);
+        let e = be.dest_offsets(tt.val(off), &bt.actor_ctrs, k);
+        let e = tt.input(e);
+        let d = self.linear(be, tt, "pred_net.att_dest.dist.0", e, true);
+        let d = tt.relu(be, d);
+        let d = self.lin(be, tt, "pred_net.att_dest.dist.2", d, true);
+        let rep = tt.repeat_rows(be, actors, k);
+        let f = tt.concat(be, &[d, rep]);
+        let f = self.lin(be, tt, "pred_net.att_dest.agt", f, true);
+        let c = self.linear_res(be, tt, "pred_net.cls.0", f);
+        let c = self.linear(be, tt, "pred_net.cls.1", c, true);
+        let cls = tt.reshape(be, c, &[bt.num_actors, k]);
+        Forward {
+            tape: t,
+            off,
+            cls,
+            stages,
+        }
+    }
+
+    /// Loss terms and parameter gradients of one batch: (terms[4], grads by parameter index).
+    pub fn loss_and_grads(
+        &self,
+        be: &mut B,
+        bt: &DevBatch<B>,
+        lc: &LossConfig,
+    ) -> (B::T, Vec<B::T>, Forward<B>) {
+        let fw = self.forward(be, bt);
+        let lp = loss_params(&self.cfg, lc);
+        let (terms, d_off, d_cls) = be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
+        let g = fw
+            .tape
+            .backward(be, vec![(fw.off, d_off), (fw.cls, d_cls)], self.params.len());
+        let grads = g
+            .into_iter()
+            .zip(&self.params)
+            .map(|(g, p)| g.unwrap_or_else(|| be.zeros(&be.shape(p).to_vec())))
+            .collect();
+        (terms, grads, fw)
+    }
+}
+
+impl<B: Backend> DevPairs<B> {
+    /// Per-target sum of pair rows, used for the q-part gradient of `pair_add`.
+    fn gather_tgt_sum(&self) -> DevCsr<B> {
+        self.sum_by_tgt.clone()
+    }
+}
+
+pub fn loss_params(cfg: &ModelConfig, lc: &LossConfig) -> LossParams {
+    LossParams {
+        num_modes: cfg.num_modes,
+        pred_steps: cfg.pred_steps,
+        cls_coef: lc.cls_coef,
+        reg_coef: lc.reg_coef,
+        mgn: lc.mgn,
+        cls_th: lc.cls_th,
+        cls_ignore: lc.cls_ignore,
+    }
+}

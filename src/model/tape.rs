@@ -1,0 +1,338 @@
+//! A tape of backend ops: the model's forward pass records each op with the values its
+//! backward needs; `backward` walks the tape in reverse and applies each op's hand-derived
+//! `*_backward` from the backend. Gradients of a value used several times are summed.
+
+use crate::backend::Backend;
+
+/// Handle of a value on the tape.
+pub type Var = usize;
+
+/// A CSR as backend index tensors: (offsets, idx, rows).
+pub type DevCsr<B> = (<B as Backend>::I, <B as Backend>::I, usize);
+
+pub enum Op<B: Backend> {
+    /// An input without gradient.
+    Input,
+    /// Parameter number `usize` of the parameter set.
+    Param(usize),
+    Linear { x: Var, w: Var, b: Option<Var> },
+    Conv1d { x: Var, w: Var, stride: usize },
+    GroupNorm { x: Var, g: Var, b: Var, relu: bool, stats: B::T },
+    Relu { x: Var },
+    Add { a: Var, b: Var, relu: bool },
+    Upsample2 { x: Var },
+    LastStep { x: Var, t: usize },
+    /// y = gather-sum over `fwd`; the backward gathers over `bwd` (the transpose).
+    Gather { x: Var, bwd: DevCsr<B> },
+    /// y[p] = a[p] + b[ib[p]] + c[ic[p]]; `bsum`/`csum` sum pair rows back per b/c row.
+    PairAdd { a: Var, b: Var, c: Var, bsum: DevCsr<B>, csum: DevCsr<B> },
+    Concat { xs: Vec<Var> },
+    /// Column block `part` of `x` split by `widths`.
+    SplitPart { x: Var, part: usize, widths: Vec<usize> },
+    RepeatRows { x: Var, k: usize },
+    Reshape { x: Var },
+    LaneConv { x: Var, ws: Vec<Var>, rels: Vec<(B::I, B::I)>, rels_t: Vec<(B::I, B::I)> },
+}
+
+pub struct Tape<B: Backend> {
+    pub ops: Vec<Op<B>>,
+    pub vals: Vec<B::T>,
+    pub needs_grad: Vec<bool>,
+}
+
+impl<B: Backend> Default for Tape<B> {
+    fn default() -> Self {
+        Tape {
+            ops: Vec::new(),
+            vals: Vec::new(),
+            needs_grad: Vec::new(),
+        }
+    }
+}
+
+impl<B: Backend> Tape<B> {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    fn push(&mut self, op: Op<B>, val: B::T, needs_grad: bool) -> Var {
+        self.ops.push(op);
+        self.vals.push(val);
+        self.needs_grad.push(needs_grad);
+        self.vals.len() - 1
+    }
+    fn ng(&self, vs: &[Var]) -> bool {
+        vs.iter().any(|&v| self.needs_grad[v])
+    }
+    pub fn val(&self, v: Var) -> &B::T {
+        &self.vals[v]
+    }
+
+    pub fn input(&mut self, t: B::T) -> Var {
+        self.push(Op::Input, t, false)
+    }
+    pub fn param(&mut self, idx: usize, t: B::T) -> Var {
+        self.push(Op::Param(idx), t, true)
+    }
+    pub fn linear(&mut self, be: &mut B, x: Var, w: Var, b: Option<Var>) -> Var {
+        let y = be.linear_forward(&self.vals[x], &self.vals[w], b.map(|b| &self.vals[b]));
+        let ng = self.ng(&[x, w]) || b.is_some_and(|b| self.needs_grad[b]);
+        self.push(Op::Linear { x, w, b }, y, ng)
+    }
+    pub fn conv1d(&mut self, be: &mut B, x: Var, w: Var, stride: usize) -> Var {
+        let y = be.conv1d_forward(&self.vals[x], &self.vals[w], stride);
+        let ng = self.ng(&[x, w]);
+        self.push(Op::Conv1d { x, w, stride }, y, ng)
+    }
+    pub fn group_norm(&mut self, be: &mut B, x: Var, g: Var, b: Var, relu: bool) -> Var {
+        let (y, stats) = be.group_norm_forward(&self.vals[x], &self.vals[g], &self.vals[b], relu);
+        let ng = self.ng(&[x, g, b]);
+        self.push(Op::GroupNorm { x, g, b, relu, stats }, y, ng)
+    }
+    pub fn relu(&mut self, be: &mut B, x: Var) -> Var {
+        let y = be.relu_forward(&self.vals[x]);
+        let ng = self.ng(&[x]);
+        self.push(Op::Relu { x }, y, ng)
+    }
+    pub fn add(&mut self, be: &mut B, a: Var, b: Var, relu: bool) -> Var {
+        let y = be.add_forward(&self.vals[a], &self.vals[b], relu);
+        let ng = self.ng(&[a, b]);
+        self.push(Op::Add { a, b, relu }, y, ng)
+    }
+    pub fn upsample2(&mut self, be: &mut B, x: Var) -> Var {
+        let y = be.upsample2_forward(&self.vals[x]);
+        let ng = self.ng(&[x]);
+        self.push(Op::Upsample2 { x }, y, ng)
+    }
+    pub fn last_step(&mut self, be: &mut B, x: Var) -> Var {
+        let t = be.shape(&self.vals[x])[1];
+        let y = be.last_step_forward(&self.vals[x]);
+        let ng = self.ng(&[x]);
+        self.push(Op::LastStep { x, t }, y, ng)
+    }
+    pub fn gather(&mut self, be: &mut B, x: Var, fwd: &DevCsr<B>, bwd: &DevCsr<B>) -> Var {
+        let y = be.csr_gather_sum(&fwd.0, &fwd.1, fwd.2, &self.vals[x]);
+        let ng = self.ng(&[x]);
+        self.push(Op::Gather { x, bwd: bwd.clone() }, y, ng)
+    }
+    #[allow(clippy::too_many_arguments)]
+    pub fn pair_add(
+        &mut self,
+        be: &mut B,
+        a: Var,
+        b: Var,
+        ib: &B::I,
+        c: Var,
+        ic: &B::I,
+        bsum: &DevCsr<B>,
+        csum: &DevCsr<B>,
+    ) -> Var {
+        let y = be.pair_add(&self.vals[a], &self.vals[b], ib, &self.vals[c], ic);
+        let ng = self.ng(&[a, b, c]);
+        let op = Op::PairAdd {
+            a,
+            b,
+            c,
+            bsum: bsum.clone(),
+            csum: csum.clone(),
+        };
+        self.push(op, y, ng)
+    }
+    pub fn concat(&mut self, be: &mut B, xs: &[Var]) -> Var {
+        let ts: Vec<&B::T> = xs.iter().map(|&v| &self.vals[v]).collect();
+        let y = be.concat_cols(&ts);
+        let ng = self.ng(xs);
+        self.push(Op::Concat { xs: xs.to_vec() }, y, ng)
+    }
+    pub fn split(&mut self, be: &mut B, x: Var, widths: &[usize]) -> Vec<Var> {
+        let parts = be.split_cols(&self.vals[x], widths);
+        let ng = self.ng(&[x]);
+        parts
+            .into_iter()
+            .enumerate()
+            .map(|(part, t)| {
+                let op = Op::SplitPart {
+                    x,
+                    part,
+                    widths: widths.to_vec(),
+                };
+                self.push(op, t, ng)
+            })
+            .collect()
+    }
+    pub fn repeat_rows(&mut self, be: &mut B, x: Var, k: usize) -> Var {
+        let y = be.repeat_rows(&self.vals[x], k);
+        let ng = self.ng(&[x]);
+        self.push(Op::RepeatRows { x, k }, y, ng)
+    }
+    pub fn reshape(&mut self, be: &mut B, x: Var, shape: &[usize]) -> Var {
+        let y = be.reshape(&self.vals[x], shape);
+        let ng = self.ng(&[x]);
+        self.push(Op::Reshape { x }, y, ng)
+    }
+    pub fn lane_conv(
+        &mut self,
+        be: &mut B,
+        x: Var,
+        ws: &[Var],
+        rels: &[(B::I, B::I)],
+        rels_t: &[(B::I, B::I)],
+    ) -> Var {
+        let wt: Vec<&B::T> = ws.iter().map(|&w| &self.vals[w]).collect();
+        let y = be.lane_conv_forward(&self.vals[x], &wt, rels);
+        let ng = self.ng(&[x]) || self.ng(ws);
+        let op = Op::LaneConv {
+            x,
+            ws: ws.to_vec(),
+            rels: rels.to_vec(),
+            rels_t: rels_t.to_vec(),
+        };
+        self.push(op, y, ng)
+    }
+
+    /// Reverse pass from seed gradients. Returns the gradient of every `Param` by parameter
+    /// index (None for parameters that received none).
+    pub fn backward(&self, be: &mut B, seeds: Vec<(Var, B::T)>, num_params: usize) -> Vec<Option<B::T>> {
+        let n = self.vals.len();
+        let mut grads: Vec<Option<B::T>> = (0..n).map(|_| None).collect();
+        fn acc<B: Backend>(be: &mut B, g: &mut [Option<B::T>], v: Var, d: B::T) {
+            g[v] = Some(match g[v].take() {
+                None => d,
+                Some(old) => be.add_n(&[&old, &d]),
+            });
+        }
+        for (v, d) in seeds {
+            acc(be, &mut grads, v, d);
+        }
+        let mut pgrads: Vec<Option<B::T>> = (0..num_params).map(|_| None).collect();
+        for i in (0..n).rev() {
+            let Some(dy) = grads[i].take() else { continue };
+            if !self.needs_grad[i] {
+                continue;
+            }
+            let ng = |v: Var| self.needs_grad[v];
+            match &self.ops[i] {
+                Op::Input => {}
+                Op::Param(p) => {
+                    pgrads[*p] = Some(match pgrads[*p].take() {
+                        None => dy,
+                        Some(old) => be.add_n(&[&old, &dy]),
+                    })
+                }
+                Op::Linear { x, w, b } => {
+                    let (dx, dw, db) =
+                        be.linear_backward(&self.vals[*x], &self.vals[*w], &dy, ng(*x), b.is_some());
+                    if let Some(dx) = dx {
+                        acc(be, &mut grads, *x, dx);
+                    }
+                    acc(be, &mut grads, *w, dw);
+                    if let (Some(b), Some(db)) = (b, db) {
+                        acc(be, &mut grads, *b, db);
+                    }
+                }
+                Op::Conv1d { x, w, stride } => {
+                    let (dx, dw) =
+                        be.conv1d_backward(&self.vals[*x], &self.vals[*w], &dy, *stride, ng(*x));
+                    if let Some(dx) = dx {
+                        acc(be, &mut grads, *x, dx);
+                    }
+                    acc(be, &mut grads, *w, dw);
+                }
+                Op::GroupNorm { x, g, b, relu, stats } => {
+                    let (dx, dg, db) = be.group_norm_backward(
+                        &self.vals[*x],
+                        &self.vals[*g],
+                        stats,
+                        &self.vals[i],
+                        &dy,
+                        *relu,
+                    );
+                    acc(be, &mut grads, *x, dx);
+                    acc(be, &mut grads, *g, dg);
+                    acc(be, &mut grads, *b, db);
+                }
+                Op::Relu { x } => {
+                    let dx = be.relu_backward(&self.vals[i], &dy);
+                    acc(be, &mut grads, *x, dx);
+                }
+                Op::Add { a, b, relu } => {
+                    let d = if *relu { be.relu_backward(&self.vals[i], &dy) } else { dy };
+                    acc(be, &mut grads, *a, d.clone());
+                    acc(be, &mut grads, *b, d);
+                }
+                Op::Upsample2 { x } => {
+                    let dx = be.upsample2_backward(&dy);
+                    acc(be, &mut grads, *x, dx);
+                }
+                Op::LastStep { x, t } => {
+                    let dx = be.last_step_backward(&dy, *t);
+                    acc(be, &mut grads, *x, dx);
+                }
+                Op::Gather { x, bwd } => {
+                    let dx = be.csr_gather_sum(&bwd.0, &bwd.1, bwd.2, &dy);
+                    acc(be, &mut grads, *x, dx);
+                }
+                Op::PairAdd { a, b, c, bsum, csum } => {
+                    if ng(*b) {
+                        let db = be.csr_gather_sum(&bsum.0, &bsum.1, bsum.2, &dy);
+                        acc(be, &mut grads, *b, db);
+                    }
+                    if ng(*c) {
+                        let dc = be.csr_gather_sum(&csum.0, &csum.1, csum.2, &dy);
+                        acc(be, &mut grads, *c, dc);
+                    }
+                    acc(be, &mut grads, *a, dy);
+                }
+                Op::Concat { xs } => {
+                    let widths: Vec<usize> = xs
+                        .iter()
+                        .map(|&v| {
+                            let s = be.shape(&self.vals[v]);
+                            s[1..].iter().product()
+                        })
+                        .collect();
+                    let parts = be.split_cols(&dy, &widths);
+                    for (&v, d) in xs.iter().zip(parts) {
+                        if ng(v) {
+                            acc(be, &mut grads, v, d);
+                        }
+                    }
+                }
+                Op::SplitPart { x, part, widths } => {
+                    let rows = be.shape(&self.vals[*x])[0];
+                    let zs: Vec<B::T> = widths
+                        .iter()
+                        .enumerate()
+                        .filter(|(j, _)| j != part)
+                        .map(|(_, &w)| be.zeros(&[rows, w]))
+                        .collect();
+                    let mut refs: Vec<&B::T> = zs.iter().collect();
+                    refs.insert(*part, &dy);
+                    let dx = be.concat_cols(&refs);
+                    acc(be, &mut grads, *x, dx);
+                }
+                Op::RepeatRows { x, k } => {
+                    let dx = be.sum_row_groups(&dy, *k);
+                    acc(be, &mut grads, *x, dx);
+                }
+                Op::Reshape { x } => {
+                    let shape = be.shape(&self.vals[*x]).to_vec();
+                    let dx = be.reshape(&dy, &shape);
+                    acc(be, &mut grads, *x, dx);
+                }
+                Op::LaneConv { x, ws, rels, rels_t } => {
+                    let wt: Vec<&B::T> = ws.iter().map(|&w| &self.vals[w]).collect();
+                    let (dx, dws) =
+                        be.lane_conv_backward(&self.vals[*x], &wt, rels, rels_t, &dy, ng(*x));
+                    if let Some(dx) = dx {
+                        acc(be, &mut grads, *x, dx);
+                    }
+                    for (&w, dw) in ws.iter().zip(dws) {
+                        acc(be, &mut grads, w, dw);
+                    }
+                }
+            }
+        }
+        pgrads
+    }
+}
