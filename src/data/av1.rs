@@ -1,0 +1,161 @@
+//! Argoverse 1 forecasting CSV reader (`TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME`).
+//!
+//! Steps are indices into the file's sorted unique timestamps (real ticks are irregular, so
+//! time differences must not be used). Tracks are the (TRACK_ID, OBJECT_TYPE) groups in sorted
+//! order, rows in file order, as the reference's `groupby` gives them.
+
+use super::map_av1::MapStore;
+use super::preprocess::{preprocess, PreprocessConfig, Sequence, Track};
+use super::Scenario;
+use anyhow::{anyhow, bail, Context, Result};
+use std::collections::HashMap;
+use std::path::Path;
+
+const COLUMNS: [&str; 6] = [
+    "TIMESTAMP",
+    "TRACK_ID",
+    "OBJECT_TYPE",
+    "X",
+    "Y",
+    "CITY_NAME",
+];
+
+/// Parses the text of one forecasting CSV. `name` (usually the file path) is used in errors
+/// and becomes the sequence id. `min_steps` is the least number of timestamps accepted.
+pub fn parse_csv(name: &str, text: &str, min_steps: usize) -> Result<Sequence> {
+    let mut lines = text.lines().enumerate();
+    let Some((_, header)) = lines.next() else {
+        bail!(
+            "{name}: empty file, expected the header {}",
+            COLUMNS.join(",")
+        );
+    };
+    let cols: Vec<&str> = header.trim_end_matches('\r').split(',').collect();
+    let mut idx = [0usize; 6];
+    for (k, want) in COLUMNS.iter().enumerate() {
+        idx[k] = cols.iter().position(|c| c.trim() == *want).ok_or_else(|| {
+            anyhow!(
+                "{name}:1: header lacks column {want} (expected {})",
+                COLUMNS.join(",")
+            )
+        })?;
+    }
+    let ncols = cols.len();
+    struct Row {
+        ts: f64,
+        x: f64,
+        y: f64,
+    }
+    let mut groups: HashMap<(String, String), Vec<Row>> = HashMap::new();
+    let mut group_line: HashMap<(String, String), usize> = HashMap::new();
+    let mut city: Option<String> = None;
+    let mut nrows = 0usize;
+    for (ln, line) in lines {
+        let line_no = ln + 1;
+        let line = line.trim_end_matches('\r');
+        if line.is_empty() {
+            continue;
+        }
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() != ncols {
+            bail!(
+                "{name}:{line_no}: {} fields, expected {ncols} ({})",
+                f.len(),
+                COLUMNS.join(",")
+            );
+        }
+        let num = |k: usize| -> Result<f64> {
+            let s = f[idx[k]].trim();
+            let v: f64 = s
+                .parse()
+                .map_err(|_| anyhow!("{name}:{line_no}: {} = {s:?} is not a number", COLUMNS[k]))?;
+            if !v.is_finite() {
+                bail!("{name}:{line_no}: {} is {s} (not finite)", COLUMNS[k]);
+            }
+            Ok(v)
+        };
+        let ts = num(0)?;
+        let x = num(3)?;
+        let y = num(4)?;
+        let c = f[idx[5]].trim();
+        match &city {
+            None => city = Some(c.to_string()),
+            Some(prev) if prev != c => {
+                bail!("{name}:{line_no}: CITY_NAME {c:?} differs from {prev:?} of the first row")
+            }
+            _ => {}
+        }
+        let key = (f[idx[1]].trim().to_string(), f[idx[2]].trim().to_string());
+        group_line.entry(key.clone()).or_insert(line_no);
+        groups.entry(key).or_default().push(Row { ts, x, y });
+        nrows += 1;
+    }
+    let Some(city) = city else {
+        bail!("{name}: no data rows");
+    };
+    let mut stamps: Vec<f64> = groups.values().flatten().map(|r| r.ts).collect();
+    stamps.sort_by(|a, b| a.total_cmp(b));
+    stamps.dedup();
+    if stamps.len() < min_steps {
+        bail!(
+            "{name}: {} distinct timestamps, at least {min_steps} expected ({nrows} rows)",
+            stamps.len()
+        );
+    }
+    let mut keys: Vec<(String, String)> = groups.keys().cloned().collect();
+    keys.sort();
+    let mut tracks = Vec::with_capacity(keys.len());
+    let mut agent = None;
+    for key in keys {
+        let rows = &groups[&key];
+        let mut steps = Vec::with_capacity(rows.len());
+        let mut xy = Vec::with_capacity(rows.len());
+        for r in rows {
+            let s = stamps.partition_point(|&t| t < r.ts) as u32;
+            if steps.contains(&s) {
+                bail!(
+                    "{name}: track {} ({}) has two rows at TIMESTAMP {} (first row of the track on line {})",
+                    key.0,
+                    key.1,
+                    r.ts,
+                    group_line[&key]
+                );
+            }
+            steps.push(s);
+            xy.push([r.x, r.y]);
+        }
+        if agent.is_none() && key.1 == "AGENT" {
+            agent = Some(tracks.len());
+        }
+        tracks.push(Track {
+            track_id: key.0,
+            object_type: key.1,
+            steps,
+            xy,
+        });
+    }
+    let agent = agent.ok_or_else(|| anyhow!("{name}: no track with OBJECT_TYPE AGENT"))?;
+    Ok(Sequence {
+        id: name.to_string(),
+        city,
+        num_steps: stamps.len(),
+        agent,
+        tracks,
+    })
+}
+
+/// Reads one forecasting CSV file (at least 20 timestamps: a test-split file has exactly 20).
+pub fn read_csv(path: &Path) -> Result<Sequence> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading forecasting CSV {}", path.display()))?;
+    parse_csv(&path.display().to_string(), &text, 20)
+}
+
+/// Reads and preprocesses one CSV with the city maps of `maps`.
+pub fn load_scenario(path: &Path, maps: &MapStore, cfg: &PreprocessConfig) -> Result<Scenario> {
+    let seq = read_csv(path)?;
+    let map = maps
+        .get(&seq.city)
+        .with_context(|| format!("map of city {} for {}", seq.city, path.display()))?;
+    preprocess(&seq, &map, cfg)
+}
