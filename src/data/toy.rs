@@ -2,7 +2,7 @@
 //! with pre/suc edges, dilations, some left/right links) but not a realistic world; the
 //! synthetic road world lives in `synthetic`.
 
-use super::{EdgeList, LaneGraph, Scenario};
+use super::{EdgeList, Scenario};
 use crate::config::ModelConfig;
 use rand::{Rng, SeedableRng};
 
@@ -83,9 +83,11 @@ pub fn toy_scenario(
         let ctl = rng.gen_bool(0.3) as u8 as f32;
         let inter = rng.gen_bool(0.3) as u8 as f32;
         for k in 0..nodes_per_lane {
-            g.ctrs.extend_from_slice(&[x0 + dx * k as f32, y0 + dy * k as f32]);
+            g.ctrs
+                .extend_from_slice(&[x0 + dx * k as f32, y0 + dy * k as f32]);
             g.feats.extend_from_slice(&[dx, dy]);
-            g.turn.extend_from_slice(&[(turn == 1) as u8 as f32, (turn == 2) as u8 as f32]);
+            g.turn
+                .extend_from_slice(&[(turn == 1) as u8 as f32, (turn == 2) as u8 as f32]);
             g.control.push(ctl);
             g.intersect.push(inter);
             g.lane_idcs.push(l as u32);

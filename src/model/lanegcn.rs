@@ -256,7 +256,16 @@ impl<B: Backend> LaneGcn<B> {
         let dd = t.linear(be, d, ws[0], None);
         let qq = t.linear(be, q, ws[1], None);
         let zz = t.linear(be, z, ws[2], None);
-        let h = t.pair_add(be, dd, qq, &pr.tgt, zz, &pr.ctx, &pr.gather_tgt_sum(), &pr.sum_by_ctx);
+        let h = t.pair_add(
+            be,
+            dd,
+            qq,
+            &pr.tgt,
+            zz,
+            &pr.ctx,
+            &pr.gather_tgt_sum(),
+            &pr.sum_by_ctx,
+        );
         let h = self.gn(be, t, &format!("{p}.ctx.0.norm"), h, true);
         // W₂ is linear, so it is applied once per target after the per-target sum.
         let s = t.gather(be, h, &pr.sum_by_tgt, &pr.gather_tgt);
@@ -270,6 +279,13 @@ impl<B: Backend> LaneGcn<B> {
 
     /// Forward pass over a batch; records everything the backward needs.
     pub fn forward(&self, be: &mut B, bt: &DevBatch<B>) -> Forward<B> {
+        self.forward_with_dest(be, bt, None)
+    }
+
+    /// Forward pass with the AttDest input `e` [N·K, 2] given instead of computed from this
+    /// pass's endpoints. The endpoints are detached, so this is how a finite-difference check
+    /// holds them fixed.
+    pub fn forward_with_dest(&self, be: &mut B, bt: &DevBatch<B>, dest: Option<&B::T>) -> Forward<B> {
         let mut t = Tape::new();
         let tt = &mut t;
         let cfg = &self.cfg;
@@ -324,7 +340,10 @@ impl<B: Backend> LaneGcn<B> {
             heads.push(self.linear(be, tt, &format!("pred_net.pred.{m}.1"), h, true));
         }
         let off = tt.concat(be, &heads);
-        let e = be.dest_offsets(tt.val(off), &bt.actor_ctrs, k);
+        let e = match dest {
+            Some(e) => e.clone(),
+            None => be.dest_offsets(tt.val(off), &bt.actor_ctrs, k),
+        };
         let e = tt.input(e);
         let d = self.linear(be, tt, "pred_net.att_dest.dist.0", e, true);
         let d = tt.relu(be, d);
@@ -352,10 +371,13 @@ impl<B: Backend> LaneGcn<B> {
     ) -> (B::T, Vec<B::T>, Forward<B>) {
         let fw = self.forward(be, bt);
         let lp = loss_params(&self.cfg, lc);
-        let (terms, d_off, d_cls) = be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
-        let g = fw
-            .tape
-            .backward(be, vec![(fw.off, d_off), (fw.cls, d_cls)], self.params.len());
+        let (terms, d_off, d_cls) =
+            be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
+        let g = fw.tape.backward(
+            be,
+            vec![(fw.off, d_off), (fw.cls, d_cls)],
+            self.params.len(),
+        );
         let grads = g
             .into_iter()
             .zip(&self.params)
