@@ -9,7 +9,7 @@ use super::preprocess::{preprocess, PreprocessConfig, Sequence, Track};
 use super::Scenario;
 use anyhow::{anyhow, bail, Context, Result};
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 const COLUMNS: [&str; 6] = [
     "TIMESTAMP",
@@ -158,4 +158,36 @@ pub fn load_scenario(path: &Path, maps: &MapStore, cfg: &PreprocessConfig) -> Re
         .get(&seq.city)
         .with_context(|| format!("map of city {} for {}", seq.city, path.display()))?;
     preprocess(&seq, &map, cfg)
+}
+
+/// Sorted `*.{ext}` files of a folder.
+pub fn list_files(dir: &Path, ext: &str) -> Result<Vec<PathBuf>> {
+    let rd = std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))?;
+    let mut out = Vec::new();
+    for e in rd {
+        let p = e
+            .with_context(|| format!("listing {}", dir.display()))?
+            .path();
+        if p.is_file() && p.extension().is_some_and(|x| x == ext) {
+            out.push(p);
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// The AV1 CSVs of a folder: `DIR/*.csv`, else `DIR/data/*.csv` (lexicographic path order,
+/// as the reference dataset sorts them).
+pub fn av1_csvs(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut v = list_files(dir, "csv")?;
+    if v.is_empty() && dir.join("data").is_dir() {
+        v = list_files(&dir.join("data"), "csv")?;
+    }
+    if v.is_empty() {
+        bail!(
+            "no Argoverse 1 CSV in {} (expected *.csv there or in data/)",
+            dir.display()
+        );
+    }
+    Ok(v)
 }
