@@ -5,3 +5,4 @@ pub mod backend;
 pub mod config;
 pub mod data;
 pub mod model;
+pub mod reference_check;
