@@ -6,11 +6,16 @@
 //! truth in the world frame, actor 0 is the agent.
 
 pub mod av1;
+pub mod av2;
 pub mod batch;
-pub mod toy;
+pub mod synthetic;
+pub mod source;
+pub mod cache;
+pub mod fixture;
 pub mod lane_graph;
 pub mod map_av1;
 pub mod preprocess;
+pub mod toy;
 
 /// Directed edges of one relation: `u[i]` receives from `v[i]` (both local node indices).
 #[derive(Clone, Debug, Default, PartialEq)]

@@ -1,0 +1,385 @@
+//! Preprocessed-scenario cache (`lanegcn preprocess`): compact binary shards, read back through
+//! a memory map so that training starts without re-parsing CSVs and XML maps.
+//!
+//! Shard layout (little endian), version 1:
+//! ```text
+//! magic "LGCNSHRD" | version u32 | count u32 | index: count × (offset u64, len u64, fnv64 u64)
+//! | header fnv64 u64 (of everything before it) | payloads
+//! ```
+//! Each payload is one [`Scenario`] (see `encode`). Shards are written to a temporary file and
+//! renamed, so a crashed run never leaves a half-written shard under the final name; checksums
+//! catch later corruption.
+
+use super::source::{DataSource, LoadOptions, SkipReport};
+use super::{EdgeList, LaneGraph, Scenario};
+use anyhow::{anyhow, bail, Context, Result};
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+
+const MAGIC: &[u8; 8] = b"LGCNSHRD";
+const VERSION: u32 = 1;
+/// Shard file extension.
+pub const SHARD_EXT: &str = "lgshard";
+
+/// FNV-1a 64-bit: cheap, dependency-free corruption check (not cryptographic).
+pub fn fnv64(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+#[derive(Default)]
+struct Enc(Vec<u8>);
+
+impl Enc {
+    fn u64(&mut self, v: u64) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn f64(&mut self, v: f64) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn str(&mut self, s: &str) {
+        self.u64(s.len() as u64);
+        self.0.extend_from_slice(s.as_bytes());
+    }
+    fn f32s(&mut self, v: &[f32]) {
+        self.u64(v.len() as u64);
+        for x in v {
+            self.0.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    fn u32s(&mut self, v: &[u32]) {
+        self.u64(v.len() as u64);
+        for x in v {
+            self.0.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    fn i64s(&mut self, v: &[i64]) {
+        self.u64(v.len() as u64);
+        for x in v {
+            self.0.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    fn bytes(&mut self, v: &[u8]) {
+        self.u64(v.len() as u64);
+        self.0.extend_from_slice(v);
+    }
+    fn edges(&mut self, e: &EdgeList) {
+        self.u32s(&e.u);
+        self.u32s(&e.v);
+    }
+}
+
+struct Dec<'a> {
+    b: &'a [u8],
+    pos: usize,
+}
+
+impl<'a> Dec<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8]> {
+        let end = self
+            .pos
+            .checked_add(n)
+            .filter(|&e| e <= self.b.len())
+            .ok_or_else(|| anyhow!("truncated record at byte {}", self.pos))?;
+        let s = &self.b[self.pos..end];
+        self.pos = end;
+        Ok(s)
+    }
+    fn u64(&mut self) -> Result<u64> {
+        Ok(u64::from_le_bytes(self.take(8)?.try_into()?))
+    }
+    fn f64(&mut self) -> Result<f64> {
+        Ok(f64::from_le_bytes(self.take(8)?.try_into()?))
+    }
+    fn len(&mut self, elem: usize) -> Result<usize> {
+        let n = self.u64()? as usize;
+        if n.saturating_mul(elem) > self.b.len() - self.pos {
+            bail!("bad length {n} at byte {}", self.pos);
+        }
+        Ok(n)
+    }
+    fn str(&mut self) -> Result<String> {
+        let n = self.len(1)?;
+        Ok(std::str::from_utf8(self.take(n)?)?.to_string())
+    }
+    fn f32s(&mut self) -> Result<Vec<f32>> {
+        let n = self.len(4)?;
+        Ok(self
+            .take(n * 4)?
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4")))
+            .collect())
+    }
+    fn u32s(&mut self) -> Result<Vec<u32>> {
+        let n = self.len(4)?;
+        Ok(self
+            .take(n * 4)?
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes(c.try_into().expect("4")))
+            .collect())
+    }
+    fn i64s(&mut self) -> Result<Vec<i64>> {
+        let n = self.len(8)?;
+        Ok(self
+            .take(n * 8)?
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().expect("8")))
+            .collect())
+    }
+    fn bytes(&mut self) -> Result<Vec<u8>> {
+        let n = self.len(1)?;
+        Ok(self.take(n)?.to_vec())
+    }
+    fn edges(&mut self) -> Result<EdgeList> {
+        let u = self.u32s()?;
+        let v = self.u32s()?;
+        if u.len() != v.len() {
+            bail!("edge list with {} u and {} v", u.len(), v.len());
+        }
+        Ok(EdgeList { u, v })
+    }
+}
+
+/// Serialises one scenario (every field, edge lists in their order).
+pub fn encode(s: &Scenario) -> Vec<u8> {
+    let mut e = Enc::default();
+    e.str(&s.id);
+    e.str(&s.city);
+    e.u64(s.num_actors as u64);
+    e.u64(s.obs_steps as u64);
+    e.u64(s.pred_steps as u64);
+    e.f32s(&s.feats);
+    e.f32s(&s.ctrs);
+    e.f32s(&s.orig);
+    e.f64(s.theta);
+    e.f32s(&s.rot);
+    e.f32s(&s.gt_preds);
+    e.bytes(&s.has_preds);
+    e.u64(s.track_ids.len() as u64);
+    for t in &s.track_ids {
+        e.str(t);
+    }
+    let g = &s.graph;
+    e.u64(g.num_nodes as u64);
+    e.f32s(&g.ctrs);
+    e.f32s(&g.feats);
+    e.f32s(&g.turn);
+    e.f32s(&g.control);
+    e.f32s(&g.intersect);
+    e.u32s(&g.lane_idcs);
+    e.i64s(&g.lane_ids);
+    e.u64(g.pre.len() as u64);
+    for x in &g.pre {
+        e.edges(x);
+    }
+    e.u64(g.suc.len() as u64);
+    for x in &g.suc {
+        e.edges(x);
+    }
+    e.edges(&g.left);
+    e.edges(&g.right);
+    e.0
+}
+
+/// Inverse of [`encode`], with size checks.
+pub fn decode(b: &[u8]) -> Result<Scenario> {
+    let mut d = Dec { b, pos: 0 };
+    let id = d.str()?;
+    let city = d.str()?;
+    let num_actors = d.u64()? as usize;
+    let obs_steps = d.u64()? as usize;
+    let pred_steps = d.u64()? as usize;
+    let feats = d.f32s()?;
+    let ctrs = d.f32s()?;
+    let orig = d.f32s()?;
+    let theta = d.f64()?;
+    let rot = d.f32s()?;
+    let gt_preds = d.f32s()?;
+    let has_preds = d.bytes()?;
+    let nt = d.len(8)?;
+    let track_ids = (0..nt).map(|_| d.str()).collect::<Result<Vec<_>>>()?;
+    let num_nodes = d.u64()? as usize;
+    let mut g = LaneGraph {
+        num_nodes,
+        ctrs: d.f32s()?,
+        feats: d.f32s()?,
+        turn: d.f32s()?,
+        control: d.f32s()?,
+        intersect: d.f32s()?,
+        lane_idcs: d.u32s()?,
+        lane_ids: d.i64s()?,
+        ..Default::default()
+    };
+    let np = d.len(16)?;
+    g.pre = (0..np).map(|_| d.edges()).collect::<Result<_>>()?;
+    let ns = d.len(16)?;
+    g.suc = (0..ns).map(|_| d.edges()).collect::<Result<_>>()?;
+    g.left = d.edges()?;
+    g.right = d.edges()?;
+    if orig.len() != 2 || rot.len() != 4 {
+        bail!("bad orig/rot sizes");
+    }
+    if feats.len() != num_actors * obs_steps * 3
+        || ctrs.len() != num_actors * 2
+        || gt_preds.len() != num_actors * pred_steps * 2
+        || has_preds.len() != num_actors * pred_steps
+        || g.ctrs.len() != num_nodes * 2
+        || g.lane_idcs.len() != num_nodes
+    {
+        bail!("inconsistent array sizes in scenario {id}");
+    }
+    if d.pos != b.len() {
+        bail!("{} trailing bytes after scenario {id}", b.len() - d.pos);
+    }
+    Ok(Scenario {
+        id,
+        city,
+        num_actors,
+        obs_steps,
+        pred_steps,
+        feats,
+        ctrs,
+        orig: [orig[0], orig[1]],
+        theta,
+        rot: [rot[0], rot[1], rot[2], rot[3]],
+        gt_preds,
+        has_preds,
+        track_ids,
+        graph: g,
+    })
+}
+
+/// Writes one shard atomically (temporary file + rename).
+pub fn write_shard(path: &Path, scenarios: &[Scenario]) -> Result<()> {
+    let payloads: Vec<Vec<u8>> = scenarios.iter().map(encode).collect();
+    let header_len = 8 + 4 + 4 + payloads.len() * 24 + 8;
+    let mut out = Vec::with_capacity(header_len + payloads.iter().map(Vec::len).sum::<usize>());
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&VERSION.to_le_bytes());
+    out.extend_from_slice(&(payloads.len() as u32).to_le_bytes());
+    let mut off = header_len as u64;
+    for p in &payloads {
+        out.extend_from_slice(&off.to_le_bytes());
+        out.extend_from_slice(&(p.len() as u64).to_le_bytes());
+        out.extend_from_slice(&fnv64(p).to_le_bytes());
+        off += p.len() as u64;
+    }
+    let h = fnv64(&out);
+    out.extend_from_slice(&h.to_le_bytes());
+    for p in &payloads {
+        out.extend_from_slice(p);
+    }
+    let tmp = path.with_extension(format!("{SHARD_EXT}.tmp"));
+    std::fs::write(&tmp, &out).with_context(|| format!("writing shard {}", tmp.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+}
+
+/// Reads one shard through a memory map, verifying magic, version and checksums.
+pub fn read_shard(path: &Path) -> Result<Vec<Scenario>> {
+    let f =
+        std::fs::File::open(path).with_context(|| format!("opening shard {}", path.display()))?;
+    // SAFETY: shards are written once (temp + rename) and never modified in place; a
+    // concurrent truncation would be caught by the checksums below or fault the mapping.
+    let mm = unsafe { memmap2::Mmap::map(&f) }
+        .with_context(|| format!("mapping shard {}", path.display()))?;
+    let b: &[u8] = &mm;
+    let what = path.display();
+    if b.len() < 24 || &b[..8] != MAGIC {
+        bail!("{what}: not a lanegcn cache shard (bad magic)");
+    }
+    let version = u32::from_le_bytes(b[8..12].try_into()?);
+    if version != VERSION {
+        bail!("{what}: cache version {version}, this build reads version {VERSION}: re-run preprocess");
+    }
+    let count = u32::from_le_bytes(b[12..16].try_into()?) as usize;
+    let header_len = 16 + count * 24 + 8;
+    if b.len() < header_len {
+        bail!("{what}: truncated header");
+    }
+    let stored = u64::from_le_bytes(b[header_len - 8..header_len].try_into()?);
+    if fnv64(&b[..header_len - 8]) != stored {
+        bail!("{what}: header checksum mismatch (corrupt shard)");
+    }
+    (0..count)
+        .map(|i| {
+            let e = &b[16 + i * 24..16 + (i + 1) * 24];
+            let off = u64::from_le_bytes(e[..8].try_into()?) as usize;
+            let len = u64::from_le_bytes(e[8..16].try_into()?) as usize;
+            let sum = u64::from_le_bytes(e[16..24].try_into()?);
+            let p = off
+                .checked_add(len)
+                .and_then(|end| b.get(off..end))
+                .ok_or_else(|| anyhow!("{what}: record {i} out of bounds (truncated shard)"))?;
+            if fnv64(p) != sum {
+                bail!("{what}: record {i} checksum mismatch (corrupt shard)");
+            }
+            decode(p).with_context(|| format!("{what}: record {i}"))
+        })
+        .collect()
+}
+
+/// Shard files of a cache folder, sorted.
+pub fn shard_paths(dir: &Path) -> Result<Vec<PathBuf>> {
+    let v = super::av1::list_files(dir, SHARD_EXT)?;
+    if v.is_empty() {
+        bail!("no *.{SHARD_EXT} shard in {}", dir.display());
+    }
+    Ok(v)
+}
+
+/// Reads every shard of a folder in parallel; unreadable shards are skipped and reported
+/// (`total` and `skipped` count shards).
+pub fn read_cache_dir(dir: &Path) -> Result<(Vec<Scenario>, SkipReport)> {
+    let paths = shard_paths(dir)?;
+    let res: Vec<Result<Vec<Scenario>>> = paths.par_iter().map(|p| read_shard(p)).collect();
+    let mut rep = SkipReport {
+        total: paths.len(),
+        skipped: Vec::new(),
+    };
+    let mut out = Vec::new();
+    for (p, r) in paths.iter().zip(res) {
+        match r {
+            Ok(v) => out.extend(v),
+            Err(e) => rep
+                .skipped
+                .push((p.display().to_string(), format!("{e:#}"))),
+        }
+    }
+    Ok((out, rep))
+}
+
+/// Summary of a cache build.
+#[derive(Clone, Debug, Default)]
+pub struct CacheSummary {
+    pub shards: Vec<PathBuf>,
+    pub scenarios: usize,
+    pub skipped: SkipReport,
+}
+
+/// Preprocesses a source into shards of `shard_size` scenarios in `out_dir`, streaming: only
+/// one shard's worth of inputs is held at a time.
+pub fn build_cache(
+    source: &DataSource,
+    out_dir: &Path,
+    shard_size: usize,
+    opts: &LoadOptions,
+) -> Result<CacheSummary> {
+    let loader = source.loader(opts)?;
+    std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    let mut sum = CacheSummary::default();
+    for (k, chunk) in loader.items().chunks(shard_size.max(1)).enumerate() {
+        let (sc, rep) = loader.run(chunk);
+        sum.skipped.total += rep.total;
+        sum.skipped.skipped.extend(rep.skipped);
+        let path = out_dir.join(format!("shard_{k:05}.{SHARD_EXT}"));
+        write_shard(&path, &sc)?;
+        sum.scenarios += sc.len();
+        sum.shards.push(path);
+    }
+    Ok(sum)
+}

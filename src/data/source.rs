@@ -1,0 +1,292 @@
+//! Where scenarios come from: `synthetic`, `av1:DIR`, `av2:DIR` or `cache:DIR`, loaded in
+//! parallel. Files that fail are skipped and counted with their reasons, so one bad sequence
+//! does not stop a training run (and is still visible in the report).
+
+use super::av1::av1_csvs;
+use super::map_av1::MapStore;
+use super::preprocess::PreprocessConfig;
+use super::Scenario;
+use anyhow::{anyhow, bail, Result};
+use rayon::prelude::*;
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+/// A source of scenarios.
+#[derive(Clone, Debug, PartialEq)]
+pub enum DataSource {
+    /// The seeded synthetic road world (`synthetic`, `synthetic:N`, `synthetic:N:SEED`).
+    Synthetic { n: usize, seed: u64 },
+    /// Argoverse 1 forecasting CSVs (`DIR/*.csv` or `DIR/data/*.csv`); maps in `maps` or in a
+    /// `map_files/` folder next to DIR or next to DIR's parent.
+    Av1 { dir: PathBuf, maps: Option<PathBuf> },
+    /// Argoverse 2 scenario folders (`DIR/<id>/scenario_<id>.parquet` + map json).
+    Av2 { dir: PathBuf },
+    /// Shards written by `lanegcn preprocess` (see `cache`).
+    Cache { dir: PathBuf },
+}
+
+/// Default number of synthetic scenarios for a bare `synthetic`.
+pub const DEFAULT_SYNTHETIC_N: usize = 2000;
+
+impl FromStr for DataSource {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        let (kind, rest) = match s.split_once(':') {
+            Some((k, r)) => (k, Some(r)),
+            None => (s, None),
+        };
+        let dir = |r: Option<&str>| -> Result<PathBuf> {
+            match r {
+                Some(d) if !d.is_empty() => Ok(PathBuf::from(d)),
+                _ => bail!("data source {s:?}: expected {kind}:DIR"),
+            }
+        };
+        match kind {
+            "synthetic" => {
+                let mut n = DEFAULT_SYNTHETIC_N;
+                let mut seed = 0u64;
+                if let Some(r) = rest {
+                    let mut it = r.split(':');
+                    if let Some(v) = it.next().filter(|v| !v.is_empty()) {
+                        n = v
+                            .parse()
+                            .map_err(|_| anyhow!("data source {s:?}: N={v:?} is not a count"))?;
+                    }
+                    if let Some(v) = it.next() {
+                        seed = v
+                            .parse()
+                            .map_err(|_| anyhow!("data source {s:?}: SEED={v:?} is not a u64"))?;
+                    }
+                }
+                Ok(DataSource::Synthetic { n, seed })
+            }
+            "av1" => Ok(DataSource::Av1 {
+                dir: dir(rest)?,
+                maps: None,
+            }),
+            "av2" => Ok(DataSource::Av2 { dir: dir(rest)? }),
+            "cache" => Ok(DataSource::Cache { dir: dir(rest)? }),
+            _ => bail!(
+                "unknown data source {s:?}: expected synthetic[:N[:SEED]], av1:DIR, av2:DIR or cache:DIR"
+            ),
+        }
+    }
+}
+
+impl fmt::Display for DataSource {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            DataSource::Synthetic { n, seed } => write!(f, "synthetic:{n}:{seed}"),
+            DataSource::Av1 { dir, .. } => write!(f, "av1:{}", dir.display()),
+            DataSource::Av2 { dir } => write!(f, "av2:{}", dir.display()),
+            DataSource::Cache { dir } => write!(f, "cache:{}", dir.display()),
+        }
+    }
+}
+
+/// Options of [`DataSource::load_scenarios`].
+#[derive(Clone, Debug, Default)]
+pub struct LoadOptions {
+    /// Load at most this many items (files, scenarios) in source order.
+    pub limit: Option<usize>,
+    /// Number of dilation scales (default 6 when None).
+    pub num_scales: Option<usize>,
+}
+
+/// What was skipped while loading, and why.
+#[derive(Clone, Debug, Default)]
+pub struct SkipReport {
+    /// Items tried.
+    pub total: usize,
+    /// (item, reason) of every skipped item.
+    pub skipped: Vec<(String, String)>,
+}
+
+impl SkipReport {
+    pub fn loaded(&self) -> usize {
+        self.total - self.skipped.len()
+    }
+}
+
+impl fmt::Display for SkipReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{} of {} loaded, {} skipped",
+            self.loaded(),
+            self.total,
+            self.skipped.len()
+        )?;
+        for (item, why) in self.skipped.iter().take(20) {
+            write!(f, "\n  skipped {item}: {why}")?;
+        }
+        if self.skipped.len() > 20 {
+            write!(f, "\n  … and {} more", self.skipped.len() - 20)?;
+        }
+        Ok(())
+    }
+}
+
+/// One unit of work of a source.
+#[derive(Clone, Debug)]
+pub enum Item {
+    File(PathBuf),
+    Synthetic(u64),
+}
+
+impl fmt::Display for Item {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Item::File(p) => write!(f, "{}", p.display()),
+            Item::Synthetic(i) => write!(f, "synthetic #{i}"),
+        }
+    }
+}
+
+/// The maps folder of an AV1 data folder: `map_files/` next to DIR, next to DIR's parent or
+/// inside DIR.
+pub fn av1_maps_dir(dir: &Path) -> Result<PathBuf> {
+    let abs = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
+    let mut cands = vec![abs.join("map_files")];
+    if let Some(p) = abs.parent() {
+        cands.push(p.join("map_files"));
+        if let Some(pp) = p.parent() {
+            cands.push(pp.join("map_files"));
+        }
+    }
+    cands.into_iter().find(|c| c.is_dir()).ok_or_else(|| {
+        anyhow!(
+            "no map_files/ folder next to {} or its parent; pass the maps folder explicitly",
+            dir.display()
+        )
+    })
+}
+
+enum LoaderKind {
+    Synthetic(Box<super::synthetic::SyntheticWorld>),
+    Av1(MapStore),
+    Av2,
+}
+
+/// A prepared source: its work items and what is needed to load them (maps, world).
+pub struct Loader {
+    kind: LoaderKind,
+    items: Vec<Item>,
+    cfg: PreprocessConfig,
+}
+
+impl Loader {
+    /// Work items in source order.
+    pub fn items(&self) -> &[Item] {
+        &self.items
+    }
+
+    /// Loads and preprocesses one item.
+    pub fn load(&self, item: &Item) -> Result<Scenario> {
+        match (&self.kind, item) {
+            (LoaderKind::Synthetic(w), Item::Synthetic(i)) => w.scenario(*i, &self.cfg),
+            (LoaderKind::Av1(store), Item::File(p)) => {
+                super::av1::load_scenario(p, store, &self.cfg)
+            }
+            (LoaderKind::Av2, Item::File(p)) => super::av2::load_scenario_dir(p, &self.cfg),
+            _ => bail!("item {item} does not belong to this source"),
+        }
+    }
+
+    /// Loads items in parallel (order kept); failures are skipped and reported.
+    pub fn run(&self, items: &[Item]) -> (Vec<Scenario>, SkipReport) {
+        run_items(items, |it| self.load(it))
+    }
+}
+
+impl DataSource {
+    /// Prepares the source for loading (lists files, finds maps, builds the synthetic world).
+    /// Not available for `cache:` sources, which hold no raw items.
+    pub fn loader(&self, opts: &LoadOptions) -> Result<Loader> {
+        let set_scales = |mut c: PreprocessConfig| {
+            if let Some(k) = opts.num_scales {
+                c.graph.num_scales = k;
+            }
+            c
+        };
+        let limit = |mut v: Vec<Item>| {
+            if let Some(l) = opts.limit {
+                v.truncate(l);
+            }
+            v
+        };
+        Ok(match self {
+            DataSource::Cache { dir } => {
+                bail!(
+                    "cache:{} holds preprocessed scenarios, not raw items",
+                    dir.display()
+                )
+            }
+            DataSource::Synthetic { n, seed } => Loader {
+                kind: LoaderKind::Synthetic(Box::new(super::synthetic::SyntheticWorld::new(
+                    &super::synthetic::SyntheticConfig::default(),
+                    *seed,
+                ))),
+                items: limit((0..*n as u64).map(Item::Synthetic).collect()),
+                cfg: set_scales(PreprocessConfig::av1()),
+            },
+            DataSource::Av1 { dir, maps } => {
+                let items = limit(av1_csvs(dir)?.into_iter().map(Item::File).collect());
+                let maps_dir = match maps {
+                    Some(m) => m.clone(),
+                    None => av1_maps_dir(dir)?,
+                };
+                Loader {
+                    kind: LoaderKind::Av1(MapStore::new(maps_dir)),
+                    items,
+                    cfg: set_scales(PreprocessConfig::av1()),
+                }
+            }
+            DataSource::Av2 { dir } => Loader {
+                kind: LoaderKind::Av2,
+                items: limit(
+                    super::av2::scenario_dirs(dir)?
+                        .into_iter()
+                        .map(Item::File)
+                        .collect(),
+                ),
+                cfg: set_scales(PreprocessConfig::av2()),
+            },
+        })
+    }
+
+    /// Loads every scenario of the source in parallel (source order kept); failures are
+    /// skipped and reported. Fails only when the source itself cannot be read.
+    pub fn load_scenarios(&self, opts: &LoadOptions) -> Result<(Vec<Scenario>, SkipReport)> {
+        if let DataSource::Cache { dir } = self {
+            let (mut sc, rep) = super::cache::read_cache_dir(dir)?;
+            if let Some(l) = opts.limit {
+                sc.truncate(l);
+            }
+            return Ok((sc, rep));
+        }
+        let loader = self.loader(opts)?;
+        Ok(loader.run(loader.items()))
+    }
+}
+
+/// Runs `f` over items in parallel, keeping order; errors become skip entries.
+pub fn run_items<F>(items: &[Item], f: F) -> (Vec<Scenario>, SkipReport)
+where
+    F: Fn(&Item) -> Result<Scenario> + Sync,
+{
+    let results: Vec<Result<Scenario>> = items.par_iter().map(&f).collect();
+    let mut rep = SkipReport {
+        total: items.len(),
+        skipped: Vec::new(),
+    };
+    let mut out = Vec::with_capacity(items.len());
+    for (it, r) in items.iter().zip(results) {
+        match r {
+            Ok(s) => out.push(s),
+            Err(e) => rep.skipped.push((it.to_string(), format!("{e:#}"))),
+        }
+    }
+    (out, rep)
+}
