@@ -2,7 +2,12 @@
 //! reference backend that serves as the oracle.
 
 pub mod backend;
+pub mod baselines;
+pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod eval;
 pub mod model;
+pub mod metrics;
 pub mod reference_check;
+pub mod train;

@@ -1,1 +1,304 @@
-fn main() {}
+//! `lanegcn`: a thin CLI over the library.
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand, ValueEnum};
+use lanegcn::backend::cpu::CpuBackend;
+use lanegcn::backend::Backend;
+use lanegcn::config::Config;
+use lanegcn::data::source::{DataSource, LoadOptions};
+use lanegcn::data::Scenario;
+use lanegcn::train::{NanPolicy, TrainOptions};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(name = "lanegcn", version, about = "LaneGCN motion forecasting: train and evaluate on any GPU (wgpu) or on the CPU")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Device {
+    /// The best GPU adapter found (falls back to the CPU backend when only a software adapter exists).
+    Gpu,
+    /// The CPU reference backend (multi-threaded).
+    Cpu,
+}
+
+#[derive(clap::Args, Clone)]
+struct DataArgs {
+    /// Training data: synthetic[:N[:SEED]] | av1:DIR | av2:DIR | cache:DIR.
+    #[arg(long, default_value = "synthetic")]
+    data: String,
+    /// Map folder for av1: data (default: a map_files/ folder next to DIR or its parent).
+    #[arg(long)]
+    maps: Option<PathBuf>,
+    /// Number of synthetic scenarios (for --data synthetic).
+    #[arg(long)]
+    scenarios: Option<usize>,
+    /// Seed of the synthetic world and of initialisation and shuffling.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Train LaneGCN (default: the paper's model on the embedded synthetic world).
+    Train {
+        #[command(flatten)]
+        data: DataArgs,
+        /// Validation data (same forms as --data). Default for synthetic: a held-out synthetic set.
+        #[arg(long)]
+        val: Option<String>,
+        #[arg(long)]
+        epochs: Option<usize>,
+        #[arg(long)]
+        batch_size: Option<usize>,
+        /// Learning rates of the step schedule, comma separated (e.g. 1e-3,1e-4).
+        #[arg(long, value_delimiter = ',')]
+        lr: Option<Vec<f32>>,
+        /// Epochs at which the learning rate steps, comma separated (e.g. 32).
+        #[arg(long, value_delimiter = ',')]
+        lr_epochs: Option<Vec<f32>>,
+        #[arg(long, value_enum, default_value_t = Device::Gpu)]
+        device: Device,
+        /// Adapter name substring (also WGPU_ADAPTER_NAME).
+        #[arg(long)]
+        adapter: Option<String>,
+        /// A TOML or JSON file with model, loss and optimiser settings (see README).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Run directory (config, metrics.jsonl, checkpoints).
+        #[arg(long, default_value = "runs/latest")]
+        out: PathBuf,
+        /// Resume from a checkpoint (e.g. RUN_DIR/last.safetensors).
+        #[arg(long)]
+        resume: Option<PathBuf>,
+        /// Also checkpoint every N steps (0: at epoch ends only).
+        #[arg(long, default_value_t = 0)]
+        checkpoint_every: usize,
+        #[arg(long, default_value_t = 10)]
+        log_every: usize,
+        #[arg(long, value_enum, default_value_t = NanPolicy::Skip)]
+        on_nan: NanPolicy,
+        #[arg(long, default_value_t = 20)]
+        max_skipped: usize,
+        /// Limit the number of training scenarios loaded.
+        #[arg(long)]
+        limit: Option<usize>,
+    },
+    /// Evaluate a checkpoint next to the constant-velocity and lane-following baselines.
+    Eval {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[command(flatten)]
+        data: DataArgs,
+        #[arg(long, value_enum, default_value_t = Device::Cpu)]
+        device: Device,
+        #[arg(long)]
+        adapter: Option<String>,
+        #[arg(long, default_value_t = 32)]
+        batch_size: usize,
+        #[arg(long)]
+        limit: Option<usize>,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Compare with the official LaneGCN fixture (shared/fixtures/official_lanegcn).
+    ReferenceCheck {
+        #[arg(long)]
+        fixture: PathBuf,
+        /// The AV1 CSV folder holding the fixture's sequences (checks preprocessing too).
+        #[arg(long)]
+        data: Option<String>,
+        #[arg(long)]
+        maps: Option<PathBuf>,
+        #[arg(long, value_enum, default_value_t = Device::Cpu)]
+        device: Device,
+        #[arg(long)]
+        adapter: Option<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Parameter counts, and the adapters wgpu sees.
+    Info {
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+}
+
+fn load_config(path: Option<&PathBuf>) -> Result<Config> {
+    let Some(p) = path else { return Ok(Config::default()) };
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading config {}", p.display()))?;
+    let cfg: Config = if p.extension().is_some_and(|e| e == "json") {
+        serde_json::from_str(&text).with_context(|| format!("{}: invalid config", p.display()))?
+    } else {
+        toml::from_str(&text).with_context(|| format!("{}: invalid config", p.display()))?
+    };
+    if cfg.model.actor_widths.last() != Some(&cfg.model.channels) {
+        bail!("{}: model.actor_widths must end with model.channels", p.display());
+    }
+    if cfg.optim.lr.len() != cfg.optim.lr_epochs.len() + 1 {
+        bail!("{}: optim.lr needs one more entry than optim.lr_epochs", p.display());
+    }
+    Ok(cfg)
+}
+
+fn source(spec: &str, maps: &Option<PathBuf>, scenarios: Option<usize>, seed: u64) -> Result<DataSource> {
+    let mut s: DataSource = spec.parse()?;
+    match &mut s {
+        DataSource::Av1 { maps: m, .. } => *m = maps.clone(),
+        DataSource::Synthetic { n, seed: sd } => {
+            if let Some(c) = scenarios {
+                *n = c;
+            }
+            if !spec.contains(':') {
+                *sd = seed;
+            }
+        }
+        _ => {}
+    }
+    Ok(s)
+}
+
+fn load(src: &DataSource, limit: Option<usize>, cfg: &Config) -> Result<Vec<Scenario>> {
+    let t = std::time::Instant::now();
+    let (sc, rep) = src.load_scenarios(&LoadOptions { limit, num_scales: Some(cfg.model.num_scales) })?;
+    eprintln!("data {src}: {rep} ({:.1} s)", t.elapsed().as_secs_f64());
+    if sc.is_empty() {
+        bail!("data {src}: no scenario could be loaded");
+    }
+    if let Some(s) = sc.iter().find(|s| s.obs_steps != cfg.model.obs_steps || s.pred_steps != cfg.model.pred_steps) {
+        bail!(
+            "data {src}: scenario {} has {}/{} observed/predicted steps but the model expects {}/{} (set model.obs_steps / model.pred_steps)",
+            s.id, s.obs_steps, s.pred_steps, cfg.model.obs_steps, cfg.model.pred_steps
+        );
+    }
+    Ok(sc)
+}
+
+fn main() {
+    if let Err(e) = run() {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Info { config } => {
+            let cfg = load_config(config.as_ref())?;
+            let ps = lanegcn::model::ParamSet::init(&cfg.model, 0);
+            println!("parameters: {}", ps.num_elements());
+            for (m, c) in ps.module_counts() {
+                println!("  {m:<10} {c:>9}");
+            }
+            println!("parameter tensors: {}", ps.len());
+            print_adapters();
+            Ok(())
+        }
+        Cmd::ReferenceCheck { fixture, data, maps, device, adapter, json } => {
+            let _ = (&data, &maps, &adapter);
+            let sc = lanegcn::data::fixture::load_fixture_scenarios(&fixture)?;
+            let mut items = Vec::new();
+            if let Some(d) = &data {
+                let DataSource::Av1 { dir, .. } = d.parse::<DataSource>()? else {
+                    bail!("--data must be av1:CSV_DIR for reference-check");
+                };
+                items.extend(lanegcn::reference_check::check_preprocessing(&fixture, &dir, maps.as_deref())?);
+            }
+            match device {
+                Device::Cpu => items.extend(lanegcn::reference_check::check_model(&mut CpuBackend::<f32>::new(), &fixture, &sc)?),
+                Device::Gpu => bail!("--device gpu: the GPU backend is not wired into reference-check yet"),
+            }
+            let ok = if json {
+                let pass = items.iter().all(|i| i.pass);
+                println!("{}", serde_json::json!({"items": items, "pass": pass}));
+                pass
+            } else {
+                lanegcn::reference_check::print_items(&items)
+            };
+            if !ok {
+                std::process::exit(2);
+            }
+            Ok(())
+        }
+        Cmd::Train { data, val, epochs, batch_size, lr, lr_epochs, device, adapter, config, out, resume, checkpoint_every, log_every, on_nan, max_skipped, limit } => {
+            let mut cfg = load_config(config.as_ref())?;
+            if let Some(lr) = lr {
+                cfg.optim.lr = lr;
+            }
+            if let Some(e) = lr_epochs {
+                cfg.optim.lr_epochs = e;
+            }
+            let synthetic = data.data.starts_with("synthetic");
+            // Defaults sized so the synthetic demo finishes in minutes.
+            let epochs = epochs.unwrap_or(if synthetic { 4 } else { 36 });
+            if synthetic && cfg.optim.lr_epochs == lanegcn::config::OptimConfig::default().lr_epochs {
+                cfg.optim.lr_epochs = vec![(epochs as f32 * 0.8).ceil()];
+            }
+            if cfg.optim.lr.len() != cfg.optim.lr_epochs.len() + 1 {
+                bail!("--lr needs one more value than --lr-epochs");
+            }
+            let bs = batch_size.unwrap_or(32);
+            let scen = data.scenarios.or(synthetic.then_some(512));
+            let train_src = source(&data.data, &data.maps, scen, data.seed)?;
+            let train_set = load(&train_src, limit, &cfg)?;
+            let val_spec = val.or_else(|| synthetic.then(|| "synthetic".to_string()));
+            let val_set = match val_spec {
+                Some(v) => {
+                    // A held-out synthetic world: another seed than training's.
+                    let vs = source(&v, &data.maps, Some(128), data.seed.wrapping_add(1_000_003))?;
+                    Some(load(&vs, None, &cfg)?)
+                }
+                None => None,
+            };
+            let opts = TrainOptions { epochs, batch_size: bs, seed: data.seed, out: out.clone(), resume, log_every, checkpoint_every, nan_policy: on_nan, max_skipped, progress: true, max_steps: None };
+            let _ = adapter;
+            let summary = match device {
+                Device::Cpu => train_on(&mut CpuBackend::<f32>::new(), &cfg, &opts, &train_set, val_set.as_deref())?,
+                Device::Gpu => {
+                    eprintln!("device: the GPU backend is not available in this build yet; using the CPU backend");
+                    train_on(&mut CpuBackend::<f32>::new(), &cfg, &opts, &train_set, val_set.as_deref())?
+                }
+            };
+            eprintln!(
+                "done: {} steps, loss {:.4} -> {:.4}, {} batches skipped; run directory {}",
+                summary.steps,
+                summary.first_loss.unwrap_or(f64::NAN),
+                summary.last_loss.unwrap_or(f64::NAN),
+                summary.skipped_batches,
+                out.display()
+            );
+            Ok(())
+        }
+        Cmd::Eval { checkpoint, data, device, adapter, batch_size, limit, json } => {
+            let ck = lanegcn::checkpoint::Checkpoint::load(&checkpoint, &Config::default())?;
+            let cfg = ck.config.clone();
+            let src = source(&data.data, &data.maps, data.scenarios.or(Some(512)), data.seed)?;
+            let set = load(&src, limit, &cfg)?;
+            let _ = adapter;
+            let report = match device {
+                Device::Cpu => lanegcn::eval::evaluate(&mut CpuBackend::<f32>::new(), &cfg, &ck.params, &set, batch_size),
+                Device::Gpu => bail!("--device gpu: not available in this build yet"),
+            };
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                print!("{}", report.table());
+            }
+            Ok(())
+        }
+    }
+}
+
+fn train_on<B: Backend>(be: &mut B, cfg: &Config, opts: &TrainOptions, train: &[Scenario], val: Option<&[Scenario]>) -> Result<lanegcn::train::TrainSummary> {
+    eprintln!("backend: {}", be.name());
+    lanegcn::train::train(be, cfg, opts, train, val)
+}
+
+fn print_adapters() {
+    println!("adapters: (GPU backend not wired yet)");
+}

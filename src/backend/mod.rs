@@ -241,6 +241,12 @@ pub trait Backend {
         p: &LossParams,
     ) -> (Self::T, Self::T, Self::T);
 
+    /// Index of the first tensor holding a NaN or ±Inf, if any (the non-finite guard).
+    /// The default downloads; a backend may override it with a reduction kernel.
+    fn first_non_finite(&mut self, xs: &[&Self::T]) -> Option<usize> {
+        xs.iter().position(|x| self.download(x).iter().any(|v| !v.is_finite()))
+    }
+
     /// One Adam step in place on (param, m, v) with gradient g.
     fn adam_step(
         &mut self,

@@ -31,12 +31,7 @@ impl Pairs {
 /// `tgt_ctrs[i]`/`ctx_ctrs[i]` are the [n, 2] centres of scenario i.
 /// With `quirk`, the index offsets advance only past scenarios that have a pair, as in the
 /// reference implementation (see `ModelConfig::att_offset_quirk`).
-pub fn find_pairs(
-    tgt_ctrs: &[&[f32]],
-    ctx_ctrs: &[&[f32]],
-    radius: f32,
-    quirk: bool,
-) -> Pairs {
+pub fn find_pairs(tgt_ctrs: &[&[f32]], ctx_ctrs: &[&[f32]], radius: f32, quirk: bool) -> Pairs {
     let mut tgt = Vec::new();
     let mut ctx = Vec::new();
     let mut dist = Vec::new();

@@ -63,7 +63,10 @@ pub fn param_specs(cfg: &ModelConfig) -> Vec<(String, Vec<usize>)> {
     // PredNet.
     for k in 0..cfg.num_modes {
         linear_res_specs(&mut add, &format!("pred_net.pred.{k}.0"), c);
-        add(format!("pred_net.pred.{k}.1.weight"), &[2 * cfg.pred_steps, c]);
+        add(
+            format!("pred_net.pred.{k}.1.weight"),
+            &[2 * cfg.pred_steps, c],
+        );
         add(format!("pred_net.pred.{k}.1.bias"), &[2 * cfg.pred_steps]);
     }
     add("pred_net.att_dest.dist.0.weight".into(), &[c, 2]);
@@ -151,7 +154,11 @@ pub struct ParamSet {
 
 impl ParamSet {
     fn from_parts(names: Vec<String>, shapes: Vec<Vec<usize>>, values: Vec<Vec<f32>>) -> Self {
-        let index = names.iter().enumerate().map(|(i, n)| (n.clone(), i)).collect();
+        let index = names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| (n.clone(), i))
+            .collect();
         ParamSet {
             names,
             shapes,

@@ -15,23 +15,73 @@ pub enum Op<B: Backend> {
     Input,
     /// Parameter number `usize` of the parameter set.
     Param(usize),
-    Linear { x: Var, w: Var, b: Option<Var> },
-    Conv1d { x: Var, w: Var, stride: usize },
-    GroupNorm { x: Var, g: Var, b: Var, relu: bool, stats: B::T },
-    Relu { x: Var },
-    Add { a: Var, b: Var, relu: bool },
-    Upsample2 { x: Var },
-    LastStep { x: Var, t: usize },
+    Linear {
+        x: Var,
+        w: Var,
+        b: Option<Var>,
+    },
+    Conv1d {
+        x: Var,
+        w: Var,
+        stride: usize,
+    },
+    GroupNorm {
+        x: Var,
+        g: Var,
+        b: Var,
+        relu: bool,
+        stats: B::T,
+    },
+    Relu {
+        x: Var,
+    },
+    Add {
+        a: Var,
+        b: Var,
+        relu: bool,
+    },
+    Upsample2 {
+        x: Var,
+    },
+    LastStep {
+        x: Var,
+        t: usize,
+    },
     /// y = gather-sum over `fwd`; the backward gathers over `bwd` (the transpose).
-    Gather { x: Var, bwd: DevCsr<B> },
+    Gather {
+        x: Var,
+        bwd: DevCsr<B>,
+    },
     /// y[p] = a[p] + b[ib[p]] + c[ic[p]]; `bsum`/`csum` sum pair rows back per b/c row.
-    PairAdd { a: Var, b: Var, c: Var, bsum: DevCsr<B>, csum: DevCsr<B> },
-    Concat { xs: Vec<Var> },
+    PairAdd {
+        a: Var,
+        b: Var,
+        c: Var,
+        bsum: DevCsr<B>,
+        csum: DevCsr<B>,
+    },
+    Concat {
+        xs: Vec<Var>,
+    },
     /// Column block `part` of `x` split by `widths`.
-    SplitPart { x: Var, part: usize, widths: Vec<usize> },
-    RepeatRows { x: Var, k: usize },
-    Reshape { x: Var },
-    LaneConv { x: Var, ws: Vec<Var>, rels: Vec<(B::I, B::I)>, rels_t: Vec<(B::I, B::I)> },
+    SplitPart {
+        x: Var,
+        part: usize,
+        widths: Vec<usize>,
+    },
+    RepeatRows {
+        x: Var,
+        k: usize,
+    },
+    Reshape {
+        x: Var,
+    },
+    LaneConv {
+        x: Var,
+        ws: Vec<Var>,
+        rels: Vec<(B::I, B::I)>,
+        rels_t: Vec<(B::I, B::I)>,
+    },
 }
 
 pub struct Tape<B: Backend> {
@@ -87,7 +137,17 @@ impl<B: Backend> Tape<B> {
     pub fn group_norm(&mut self, be: &mut B, x: Var, g: Var, b: Var, relu: bool) -> Var {
         let (y, stats) = be.group_norm_forward(&self.vals[x], &self.vals[g], &self.vals[b], relu);
         let ng = self.ng(&[x, g, b]);
-        self.push(Op::GroupNorm { x, g, b, relu, stats }, y, ng)
+        self.push(
+            Op::GroupNorm {
+                x,
+                g,
+                b,
+                relu,
+                stats,
+            },
+            y,
+            ng,
+        )
     }
     pub fn relu(&mut self, be: &mut B, x: Var) -> Var {
         let y = be.relu_forward(&self.vals[x]);
@@ -113,7 +173,14 @@ impl<B: Backend> Tape<B> {
     pub fn gather(&mut self, be: &mut B, x: Var, fwd: &DevCsr<B>, bwd: &DevCsr<B>) -> Var {
         let y = be.csr_gather_sum(&fwd.0, &fwd.1, fwd.2, &self.vals[x]);
         let ng = self.ng(&[x]);
-        self.push(Op::Gather { x, bwd: bwd.clone() }, y, ng)
+        self.push(
+            Op::Gather {
+                x,
+                bwd: bwd.clone(),
+            },
+            y,
+            ng,
+        )
     }
     #[allow(clippy::too_many_arguments)]
     pub fn pair_add(
@@ -192,7 +259,12 @@ impl<B: Backend> Tape<B> {
 
     /// Reverse pass from seed gradients. Returns the gradient of every `Param` by parameter
     /// index (None for parameters that received none).
-    pub fn backward(&self, be: &mut B, seeds: Vec<(Var, B::T)>, num_params: usize) -> Vec<Option<B::T>> {
+    pub fn backward(
+        &self,
+        be: &mut B,
+        seeds: Vec<(Var, B::T)>,
+        num_params: usize,
+    ) -> Vec<Option<B::T>> {
         let n = self.vals.len();
         let mut grads: Vec<Option<B::T>> = (0..n).map(|_| None).collect();
         fn acc<B: Backend>(be: &mut B, g: &mut [Option<B::T>], v: Var, d: B::T) {
@@ -220,8 +292,13 @@ impl<B: Backend> Tape<B> {
                     })
                 }
                 Op::Linear { x, w, b } => {
-                    let (dx, dw, db) =
-                        be.linear_backward(&self.vals[*x], &self.vals[*w], &dy, ng(*x), b.is_some());
+                    let (dx, dw, db) = be.linear_backward(
+                        &self.vals[*x],
+                        &self.vals[*w],
+                        &dy,
+                        ng(*x),
+                        b.is_some(),
+                    );
                     if let Some(dx) = dx {
                         acc(be, &mut grads, *x, dx);
                     }
@@ -238,7 +315,13 @@ impl<B: Backend> Tape<B> {
                     }
                     acc(be, &mut grads, *w, dw);
                 }
-                Op::GroupNorm { x, g, b, relu, stats } => {
+                Op::GroupNorm {
+                    x,
+                    g,
+                    b,
+                    relu,
+                    stats,
+                } => {
                     let (dx, dg, db) = be.group_norm_backward(
                         &self.vals[*x],
                         &self.vals[*g],
@@ -256,7 +339,11 @@ impl<B: Backend> Tape<B> {
                     acc(be, &mut grads, *x, dx);
                 }
                 Op::Add { a, b, relu } => {
-                    let d = if *relu { be.relu_backward(&self.vals[i], &dy) } else { dy };
+                    let d = if *relu {
+                        be.relu_backward(&self.vals[i], &dy)
+                    } else {
+                        dy
+                    };
                     acc(be, &mut grads, *a, d.clone());
                     acc(be, &mut grads, *b, d);
                 }
@@ -272,7 +359,13 @@ impl<B: Backend> Tape<B> {
                     let dx = be.csr_gather_sum(&bwd.0, &bwd.1, bwd.2, &dy);
                     acc(be, &mut grads, *x, dx);
                 }
-                Op::PairAdd { a, b, c, bsum, csum } => {
+                Op::PairAdd {
+                    a,
+                    b,
+                    c,
+                    bsum,
+                    csum,
+                } => {
                     if ng(*b) {
                         let db = be.csr_gather_sum(&bsum.0, &bsum.1, bsum.2, &dy);
                         acc(be, &mut grads, *b, db);
@@ -320,7 +413,12 @@ impl<B: Backend> Tape<B> {
                     let dx = be.reshape(&dy, &shape);
                     acc(be, &mut grads, *x, dx);
                 }
-                Op::LaneConv { x, ws, rels, rels_t } => {
+                Op::LaneConv {
+                    x,
+                    ws,
+                    rels,
+                    rels_t,
+                } => {
                     let wt: Vec<&B::T> = ws.iter().map(|&w| &self.vals[w]).collect();
                     let (dx, dws) =
                         be.lane_conv_backward(&self.vals[*x], &wt, rels, rels_t, &dy, ng(*x));

@@ -30,7 +30,12 @@ pub fn pred_loss_cpu<R: Real>(
     let k = p.num_modes;
     let t = p.pred_steps;
     assert_eq!(off.cols(), k * t * 2, "pred_loss: offsets {:?}", off.shape);
-    let (ctrs, frames, gt, has) = (&inp.ctrs.data, &inp.frames.data, &inp.gt.data, &inp.has.data);
+    let (ctrs, frames, gt, has) = (
+        &inp.ctrs.data,
+        &inp.frames.data,
+        &inp.gt.data,
+        &inp.has.data,
+    );
     let zero = R::zero();
     let mgn = R::c(p.mgn as f64);
     let mut cls_sum = zero;

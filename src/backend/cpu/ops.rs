@@ -23,7 +23,19 @@ pub fn linear_forward<R: Real>(x: &Tensor<R>, w: &Tensor<R>, b: Option<&Tensor<R
     }
     let beta = if b.is_some() { R::one() } else { R::zero() };
     R::gemm(
-        n, i, o, R::one(), &x.data, i as isize, 1, &w.data, 1, i as isize, beta, &mut y, o as isize,
+        n,
+        i,
+        o,
+        R::one(),
+        &x.data,
+        i as isize,
+        1,
+        &w.data,
+        1,
+        i as isize,
+        beta,
+        &mut y,
+        o as isize,
         1,
     );
     Tensor::new(y, &[n, o])
@@ -43,15 +55,39 @@ pub fn linear_backward<R: Real>(
     let dx = need_dx.then(|| {
         let mut dx = vec![R::zero(); n * i];
         R::gemm(
-            n, o, i, R::one(), &dy.data, o as isize, 1, &w.data, i as isize, 1, R::zero(), &mut dx,
-            i as isize, 1,
+            n,
+            o,
+            i,
+            R::one(),
+            &dy.data,
+            o as isize,
+            1,
+            &w.data,
+            i as isize,
+            1,
+            R::zero(),
+            &mut dx,
+            i as isize,
+            1,
         );
         Tensor::new(dx, &x.shape)
     });
     let mut dw = vec![R::zero(); o * i];
     R::gemm(
-        o, n, i, R::one(), &dy.data, 1, o as isize, &x.data, i as isize, 1, R::zero(), &mut dw,
-        i as isize, 1,
+        o,
+        n,
+        i,
+        R::one(),
+        &dy.data,
+        1,
+        o as isize,
+        &x.data,
+        i as isize,
+        1,
+        R::zero(),
+        &mut dw,
+        i as isize,
+        1,
     );
     let db = bias.then(|| Tensor::new(col_sums(&dy.data, o), &[o]));
     (dx, Tensor::new(dw, &w.shape), db)
@@ -81,21 +117,23 @@ fn im2col<R: Real>(x: &Tensor<R>, k: usize, stride: usize) -> (Vec<R>, usize) {
     let pad = (k - 1) / 2;
     let w = ci * k;
     let mut cols = vec![R::zero(); n * to * w];
-    cols.par_chunks_mut(to * w).enumerate().for_each(|(s, out)| {
-        let xs = &x.data[s * t * ci..(s + 1) * t * ci];
-        for tt in 0..to {
-            for kk in 0..k {
-                let src = (tt * stride + kk) as isize - pad as isize;
-                if src < 0 || src >= t as isize {
-                    continue;
-                }
-                let src = src as usize;
-                for c in 0..ci {
-                    out[tt * w + c * k + kk] = xs[src * ci + c];
+    cols.par_chunks_mut(to * w)
+        .enumerate()
+        .for_each(|(s, out)| {
+            let xs = &x.data[s * t * ci..(s + 1) * t * ci];
+            for tt in 0..to {
+                for kk in 0..k {
+                    let src = (tt * stride + kk) as isize - pad as isize;
+                    if src < 0 || src >= t as isize {
+                        continue;
+                    }
+                    let src = src as usize;
+                    for c in 0..ci {
+                        out[tt * w + c * k + kk] = xs[src * ci + c];
+                    }
                 }
             }
-        }
-    });
+        });
     (cols, to)
 }
 
@@ -108,8 +146,20 @@ pub fn conv1d_forward<R: Real>(x: &Tensor<R>, w: &Tensor<R>, stride: usize) -> T
     let mut y = vec![R::zero(); n * to * co];
     let kk = ci * k;
     R::gemm(
-        n * to, kk, co, R::one(), &cols, kk as isize, 1, &w.data, 1, kk as isize, R::zero(), &mut y,
-        co as isize, 1,
+        n * to,
+        kk,
+        co,
+        R::one(),
+        &cols,
+        kk as isize,
+        1,
+        &w.data,
+        1,
+        kk as isize,
+        R::zero(),
+        &mut y,
+        co as isize,
+        1,
     );
     Tensor::new(y, &[n, to, co])
 }
@@ -129,14 +179,38 @@ pub fn conv1d_backward<R: Real>(
     let m = n * to;
     let mut dw = vec![R::zero(); co * kk];
     R::gemm(
-        co, m, kk, R::one(), &dy.data, 1, co as isize, &cols, kk as isize, 1, R::zero(), &mut dw,
-        kk as isize, 1,
+        co,
+        m,
+        kk,
+        R::one(),
+        &dy.data,
+        1,
+        co as isize,
+        &cols,
+        kk as isize,
+        1,
+        R::zero(),
+        &mut dw,
+        kk as isize,
+        1,
     );
     let dx = need_dx.then(|| {
         let mut dcols = vec![R::zero(); m * kk];
         R::gemm(
-            m, co, kk, R::one(), &dy.data, co as isize, 1, &w.data, kk as isize, 1, R::zero(),
-            &mut dcols, kk as isize, 1,
+            m,
+            co,
+            kk,
+            R::one(),
+            &dy.data,
+            co as isize,
+            1,
+            &w.data,
+            kk as isize,
+            1,
+            R::zero(),
+            &mut dcols,
+            kk as isize,
+            1,
         );
         // col2im: scatter each column back to its input step (per sample, no races).
         let pad = (k - 1) / 2;
@@ -222,7 +296,11 @@ pub fn group_norm_backward<R: Real>(
             let mut sg = R::zero();
             let mut sgx = R::zero();
             for j in 0..f {
-                let d = if relu && yr[j] <= R::zero() { R::zero() } else { dyr[j] };
+                let d = if relu && yr[j] <= R::zero() {
+                    R::zero()
+                } else {
+                    dyr[j]
+                };
                 let xh = (xr[j] - mean) * rstd;
                 let ch = j % c;
                 pr[ch] = pr[ch] + d * xh;
@@ -300,7 +378,9 @@ pub fn add_n<R: Real>(xs: &[&Tensor<R>]) -> Tensor<R> {
     let mut out = (*xs[0].data).clone();
     for x in &xs[1..] {
         assert_eq!(x.len(), out.len(), "add_n shapes");
-        out.par_iter_mut().zip(x.data.par_iter()).for_each(|(o, &v)| *o = *o + v);
+        out.par_iter_mut()
+            .zip(x.data.par_iter())
+            .for_each(|(o, &v)| *o = *o + v);
     }
     Tensor::new(out, &xs[0].shape)
 }
@@ -318,16 +398,18 @@ fn upsample_taps(o: usize, t: usize) -> (usize, usize, f64) {
 pub fn upsample2_forward<R: Real>(x: &Tensor<R>) -> Tensor<R> {
     let (n, t, c) = (x.shape[0], x.shape[1], x.shape[2]);
     let mut y = vec![R::zero(); n * 2 * t * c];
-    y.par_chunks_mut(2 * t * c).enumerate().for_each(|(s, out)| {
-        let xs = &x.data[s * t * c..(s + 1) * t * c];
-        for o in 0..2 * t {
-            let (i0, i1, l) = upsample_taps(o, t);
-            let (l1, l0) = (R::c(l), R::c(1.0 - l));
-            for ch in 0..c {
-                out[o * c + ch] = l0 * xs[i0 * c + ch] + l1 * xs[i1 * c + ch];
+    y.par_chunks_mut(2 * t * c)
+        .enumerate()
+        .for_each(|(s, out)| {
+            let xs = &x.data[s * t * c..(s + 1) * t * c];
+            for o in 0..2 * t {
+                let (i0, i1, l) = upsample_taps(o, t);
+                let (l1, l0) = (R::c(l), R::c(1.0 - l));
+                for ch in 0..c {
+                    out[o * c + ch] = l0 * xs[i0 * c + ch] + l1 * xs[i1 * c + ch];
+                }
             }
-        }
-    });
+        });
     Tensor::new(y, &[n, 2 * t, c])
 }
 
@@ -507,8 +589,20 @@ pub fn lane_conv_forward<R: Real>(
     let o = ws[0].shape[0];
     let mut y = vec![R::zero(); m * o];
     R::gemm(
-        m, c, o, R::one(), &x.data, c as isize, 1, &ws[0].data, 1, c as isize, R::zero(), &mut y,
-        o as isize, 1,
+        m,
+        c,
+        o,
+        R::one(),
+        &x.data,
+        c as isize,
+        1,
+        &ws[0].data,
+        1,
+        c as isize,
+        R::zero(),
+        &mut y,
+        o as isize,
+        1,
     );
     for ((off, idx), w) in rels.iter().zip(&ws[1..]) {
         if idx.is_empty() {
@@ -516,8 +610,20 @@ pub fn lane_conv_forward<R: Real>(
         }
         let g = csr_gather_sum(off, idx, m, x);
         R::gemm(
-            m, c, o, R::one(), &g.data, c as isize, 1, &w.data, 1, c as isize, R::one(), &mut y,
-            o as isize, 1,
+            m,
+            c,
+            o,
+            R::one(),
+            &g.data,
+            c as isize,
+            1,
+            &w.data,
+            1,
+            c as isize,
+            R::one(),
+            &mut y,
+            o as isize,
+            1,
         );
     }
     Tensor::new(y, &[m, o])
@@ -548,7 +654,9 @@ pub fn lane_conv_backward<R: Real>(
         if let (Some(dx), Some(dg)) = (dx.as_mut(), dg) {
             let (toff, tidx) = &rels_t[r];
             let back = csr_gather_sum(toff, tidx, m, &dg);
-            dx.par_iter_mut().zip(back.data.par_iter()).for_each(|(a, &b)| *a = *a + b);
+            dx.par_iter_mut()
+                .zip(back.data.par_iter())
+                .for_each(|(a, &b)| *a = *a + b);
         }
     }
     (dx.map(|d| Tensor::new(d, &x.shape)), dws)

@@ -1,1 +1,1152 @@
 //! The GPU backend (wgpu + WGSL kernels in `shaders/`).
+//!
+//! Every op records compute dispatches into a pending command list; nothing is submitted
+//! until a download (or the per-submission parameter arena fills), so a training step is a
+//! handful of submissions. Tensors are pooled buffers (see `pool`), pipelines are compiled
+//! once per (shader, entry point), and every reduction has a fixed order: no float atomics,
+//! so repeating a step on the same adapter is bit-identical.
+
+mod context;
+mod pool;
+
+pub use context::{list_adapters, AdapterSummary, GpuContext};
+pub use pool::PoolStats;
+
+use crate::backend::{AdamParams, Backend, LossInputs, LossParams};
+use pool::{Pool, PoolBuf};
+use std::collections::HashMap;
+use std::num::NonZeroU64;
+use std::sync::Arc;
+
+/// The shader files, one per op family.
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Debug)]
+pub enum Shader {
+    Matmul,
+    Conv1d,
+    Norm,
+    Elementwise,
+    Laneconv,
+    Loss,
+    Adam,
+}
+
+impl Shader {
+    pub const ALL: [Shader; 7] = [
+        Shader::Matmul,
+        Shader::Conv1d,
+        Shader::Norm,
+        Shader::Elementwise,
+        Shader::Laneconv,
+        Shader::Loss,
+        Shader::Adam,
+    ];
+    pub fn file(self) -> &'static str {
+        match self {
+            Shader::Matmul => "matmul.wgsl",
+            Shader::Conv1d => "conv1d.wgsl",
+            Shader::Norm => "norm.wgsl",
+            Shader::Elementwise => "elementwise.wgsl",
+            Shader::Laneconv => "laneconv.wgsl",
+            Shader::Loss => "loss.wgsl",
+            Shader::Adam => "adam.wgsl",
+        }
+    }
+    pub fn source(self) -> &'static str {
+        macro_rules! src {
+            ($f:literal) => {
+                include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/shaders/", $f))
+            };
+        }
+        match self {
+            Shader::Matmul => src!("matmul.wgsl"),
+            Shader::Conv1d => src!("conv1d.wgsl"),
+            Shader::Norm => src!("norm.wgsl"),
+            Shader::Elementwise => src!("elementwise.wgsl"),
+            Shader::Laneconv => src!("laneconv.wgsl"),
+            Shader::Loss => src!("loss.wgsl"),
+            Shader::Adam => src!("adam.wgsl"),
+        }
+    }
+}
+
+/// A device tensor: a shared pooled buffer plus its shape (clones share the buffer).
+#[derive(Clone)]
+pub struct GpuTensor {
+    buf: Arc<PoolBuf>,
+    shape: Vec<usize>,
+}
+
+impl GpuTensor {
+    pub fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    pub fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    fn rows(&self) -> usize {
+        self.shape[0]
+    }
+    fn cols(&self) -> usize {
+        self.shape[1..].iter().product()
+    }
+}
+
+/// A device u32 index buffer.
+#[derive(Clone)]
+pub struct GpuIdx {
+    buf: Arc<PoolBuf>,
+    len: usize,
+}
+
+impl GpuIdx {
+    pub fn len(&self) -> usize {
+        self.len
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+/// Accumulated GPU time of one kernel (timestamp queries).
+#[derive(Clone, Debug)]
+pub struct KernelTiming {
+    pub kernel: String,
+    pub calls: u64,
+    pub total_ms: f64,
+}
+
+struct Pipe {
+    pipeline: wgpu::ComputePipeline,
+    layout: wgpu::BindGroupLayout,
+}
+
+enum Cmd {
+    Dispatch {
+        pipe: Arc<Pipe>,
+        bg: wgpu::BindGroup,
+        groups: [u32; 3],
+        label: &'static str,
+    },
+    Clear(Arc<PoolBuf>),
+    Copy {
+        src: Arc<PoolBuf>,
+        dst: Arc<PoolBuf>,
+        bytes: u64,
+    },
+}
+
+/// One storage binding of a dispatch: (slot, buffer, bytes, read-only).
+type Bind<'a> = (u32, &'a wgpu::Buffer, u64, bool);
+
+/// Uniform parameters per dispatch: 16 words in a 256-byte slot of the arena.
+const PARAM_WORDS: usize = 16;
+const PARAM_STRIDE: u64 = 256;
+/// Dispatches per submission (arena of 1 MiB); also bounds the pending work.
+const MAX_SLOTS: usize = 4096;
+/// With timing, one timestamp pair per dispatch: 4096 queries per set.
+const MAX_TIMED: usize = 2048;
+
+pub struct GpuBackend {
+    ctx: Arc<GpuContext>,
+    pool: Pool,
+    modules: HashMap<Shader, wgpu::ShaderModule>,
+    pipes: HashMap<(Shader, &'static str), Arc<Pipe>>,
+    cmds: Vec<Cmd>,
+    params: Vec<u32>,
+    param_buf: wgpu::Buffer,
+    dummy: wgpu::Buffer,
+    timing: bool,
+    timings: HashMap<&'static str, (u64, f64)>,
+}
+
+fn f(x: f32) -> u32 {
+    x.to_bits()
+}
+
+/// Groups for `n` threads of 256: a 2-D grid (x ≤ 65535) that `gidx` in the shaders flattens.
+fn grid1(n: usize) -> [u32; 3] {
+    let g = n.div_ceil(256);
+    if g == 0 {
+        return [0, 0, 0];
+    }
+    let x = g.min(65535);
+    [x as u32, g.div_ceil(x) as u32, 1]
+}
+
+/// One workgroup per row, flattened the same way.
+fn grid_rows(n: usize) -> [u32; 3] {
+    if n == 0 {
+        return [0, 0, 0];
+    }
+    let x = n.min(65535);
+    [x as u32, n.div_ceil(x) as u32, 1]
+}
+
+impl GpuBackend {
+    /// On the adapter picked by `GpuContext::new(None)` (WGPU_ADAPTER_NAME or the best one).
+    pub fn new() -> anyhow::Result<Self> {
+        Self::with_adapter(None)
+    }
+
+    /// On the first adapter whose name contains `filter` (the CLI's `--adapter`).
+    pub fn with_adapter(filter: Option<&str>) -> anyhow::Result<Self> {
+        Ok(Self::from_context(Arc::new(GpuContext::new(filter)?)))
+    }
+
+    pub fn from_context(ctx: Arc<GpuContext>) -> Self {
+        let param_buf = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("lanegcn params"),
+            size: PARAM_STRIDE * MAX_SLOTS as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        // Bound where an op has no tensor (no bias, empty relation): never a zero-size binding.
+        let dummy = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("lanegcn dummy"),
+            size: 256,
+            usage: wgpu::BufferUsages::STORAGE,
+            mapped_at_creation: false,
+        });
+        GpuBackend {
+            ctx,
+            pool: Pool::default(),
+            modules: HashMap::new(),
+            pipes: HashMap::new(),
+            cmds: Vec::new(),
+            params: Vec::new(),
+            param_buf,
+            dummy,
+            timing: false,
+            timings: HashMap::new(),
+        }
+    }
+
+    pub fn context(&self) -> &GpuContext {
+        &self.ctx
+    }
+
+    pub fn pool_stats(&self) -> PoolStats {
+        self.pool.stats()
+    }
+
+    /// Turn per-kernel timing on (one compute pass per dispatch with timestamp writes).
+    /// Returns false, and stays off, when the adapter has no timestamp queries.
+    pub fn set_timing(&mut self, on: bool) -> bool {
+        self.flush();
+        self.timing = on && self.ctx.timestamps;
+        self.timing
+    }
+
+    /// GPU time per kernel since the last `reset_timings`, longest first.
+    pub fn kernel_timings(&mut self) -> Vec<KernelTiming> {
+        self.sync();
+        let mut v: Vec<KernelTiming> = self
+            .timings
+            .iter()
+            .map(|(k, &(c, ns))| KernelTiming {
+                kernel: k.to_string(),
+                calls: c,
+                total_ms: ns * 1e-6,
+            })
+            .collect();
+        v.sort_by(|a, b| b.total_ms.total_cmp(&a.total_ms));
+        v
+    }
+
+    pub fn reset_timings(&mut self) {
+        self.sync();
+        self.timings.clear();
+    }
+
+    /// Submit everything pending and wait for the device to finish.
+    pub fn sync(&mut self) {
+        self.flush();
+        self.ctx
+            .device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .expect("GPU device lost while waiting");
+    }
+
+    fn max_binding(&self) -> u64 {
+        self.ctx.limits.max_storage_buffer_binding_size
+    }
+
+    /// Clear error rather than silent truncation when a tensor passes the binding limit.
+    fn check_size(&self, bytes: u64, what: &str, shape: &[usize]) {
+        let lim = self.max_binding();
+        assert!(
+            bytes <= lim,
+            "GPU backend: {what} of shape {shape:?} needs {bytes} bytes, more than this \
+             adapter's max_storage_buffer_binding_size of {lim} bytes ({}); use a smaller batch",
+            self.ctx.info.name
+        );
+    }
+
+    fn alloc(&mut self, shape: &[usize], what: &str) -> GpuTensor {
+        let n: usize = shape.iter().product();
+        let bytes = n as u64 * 4;
+        self.check_size(bytes, what, shape);
+        let max = self.ctx.limits.max_buffer_size;
+        GpuTensor {
+            buf: self.pool.get(&self.ctx.device, bytes, false, max),
+            shape: shape.to_vec(),
+        }
+    }
+
+    fn module(&mut self, sh: Shader) -> wgpu::ShaderModule {
+        if let Some(m) = self.modules.get(&sh) {
+            return m.clone();
+        }
+        let m = self
+            .ctx
+            .device
+            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(sh.file()),
+                source: wgpu::ShaderSource::Wgsl(sh.source().into()),
+            });
+        self.modules.insert(sh, m.clone());
+        m
+    }
+
+    fn pipe(&mut self, sh: Shader, entry: &'static str, binds: &[Bind]) -> Arc<Pipe> {
+        if let Some(p) = self.pipes.get(&(sh, entry)) {
+            return p.clone();
+        }
+        let module = self.module(sh);
+        let dev = &self.ctx.device;
+        let mut entries = vec![wgpu::BindGroupLayoutEntry {
+            binding: 0,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        }];
+        for &(slot, _, _, ro) in binds {
+            entries.push(wgpu::BindGroupLayoutEntry {
+                binding: slot,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Storage { read_only: ro },
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            });
+        }
+        let layout = dev.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some(entry),
+            entries: &entries,
+        });
+        let pl = dev.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(entry),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let pipeline = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(entry),
+            layout: Some(&pl),
+            module: &module,
+            entry_point: Some(entry),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        let p = Arc::new(Pipe { pipeline, layout });
+        self.pipes.insert((sh, entry), p.clone());
+        p
+    }
+
+    /// Record one dispatch. Zero-size grids are skipped (nothing to compute).
+    fn launch(&mut self, sh: Shader, entry: &'static str, params: &[u32], binds: &[Bind], groups: [u32; 3]) {
+        if groups.contains(&0) {
+            return;
+        }
+        let cap = if self.timing { MAX_TIMED } else { MAX_SLOTS };
+        if self.params.len() / PARAM_WORDS >= cap {
+            self.flush();
+        }
+        let pipe = self.pipe(sh, entry, binds);
+        let slot = self.params.len() / PARAM_WORDS;
+        let mut words = [0u32; PARAM_WORDS];
+        words[..params.len()].copy_from_slice(params);
+        self.params.extend_from_slice(&words);
+        // The arena keeps 256-byte slots (the largest uniform offset alignment).
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: &self.param_buf,
+                offset: slot as u64 * PARAM_STRIDE,
+                size: NonZeroU64::new((PARAM_WORDS * 4) as u64),
+            }),
+        }];
+        for &(b, buf, bytes, _) in binds {
+            entries.push(wgpu::BindGroupEntry {
+                binding: b,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: buf,
+                    offset: 0,
+                    size: NonZeroU64::new(bytes.max(4)),
+                }),
+            });
+        }
+        let bg = self
+            .ctx
+            .device
+            .create_bind_group(&wgpu::BindGroupDescriptor {
+                label: None,
+                layout: &pipe.layout,
+                entries: &entries,
+            });
+        self.cmds.push(Cmd::Dispatch {
+            pipe,
+            bg,
+            groups,
+            label: entry,
+        });
+    }
+
+    /// Submit the pending commands (no wait).
+    fn flush(&mut self) {
+        if self.cmds.is_empty() {
+            return;
+        }
+        let staged: Vec<u32> = self
+            .params
+            .chunks(PARAM_WORDS)
+            .flat_map(|w| {
+                let mut s = [0u32; (PARAM_STRIDE / 4) as usize];
+                s[..PARAM_WORDS].copy_from_slice(w);
+                s
+            })
+            .collect();
+        let q = &self.ctx.queue;
+        if !staged.is_empty() {
+            // Applied before this submission's commands, after the previous submissions.
+            q.write_buffer(&self.param_buf, 0, bytemuck::cast_slice(&staged));
+        }
+        let dev = &self.ctx.device;
+        let mut enc = dev.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        let n_disp = self
+            .cmds
+            .iter()
+            .filter(|c| matches!(c, Cmd::Dispatch { .. }))
+            .count();
+        let timed = self.timing && n_disp > 0;
+        let qs = timed.then(|| {
+            dev.create_query_set(&wgpu::QuerySetDescriptor {
+                label: None,
+                ty: wgpu::QueryType::Timestamp,
+                count: 2 * n_disp as u32,
+            })
+        });
+        let mut labels = Vec::new();
+        let mut i = 0;
+        while i < self.cmds.len() {
+            match &self.cmds[i] {
+                Cmd::Dispatch { .. } => {
+                    let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: None,
+                        timestamp_writes: qs.as_ref().map(|q| wgpu::ComputePassTimestampWrites {
+                            query_set: q,
+                            beginning_of_pass_write_index: Some(2 * labels.len() as u32),
+                            end_of_pass_write_index: Some(2 * labels.len() as u32 + 1),
+                        }),
+                    });
+                    // One pass for a run of dispatches; with timing, one pass per dispatch.
+                    while let Some(Cmd::Dispatch {
+                        pipe,
+                        bg,
+                        groups,
+                        label,
+                    }) = self.cmds.get(i)
+                    {
+                        pass.set_pipeline(&pipe.pipeline);
+                        pass.set_bind_group(0, bg, &[]);
+                        pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+                        i += 1;
+                        if timed {
+                            labels.push(*label);
+                            break;
+                        }
+                    }
+                }
+                Cmd::Clear(b) => {
+                    enc.clear_buffer(b.raw(), 0, None);
+                    i += 1;
+                }
+                Cmd::Copy { src, dst, bytes } => {
+                    enc.copy_buffer_to_buffer(src.raw(), 0, dst.raw(), 0, *bytes);
+                    i += 1;
+                }
+            }
+        }
+        let resolve = qs.as_ref().map(|q| {
+            let bytes = 16 * labels.len() as u64;
+            let rb = dev.create_buffer(&wgpu::BufferDescriptor {
+                label: None,
+                size: bytes,
+                usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+                mapped_at_creation: false,
+            });
+            let read = dev.create_buffer(&wgpu::BufferDescriptor {
+                label: None,
+                size: bytes,
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            enc.resolve_query_set(q, 0..2 * labels.len() as u32, &rb, 0);
+            enc.copy_buffer_to_buffer(&rb, 0, &read, 0, bytes);
+            read
+        });
+        q.submit([enc.finish()]);
+        self.cmds.clear();
+        self.params.clear();
+        if let Some(read) = resolve {
+            let ticks: Vec<u64> = bytemuck::cast_slice(&self.map_read(&read, 16 * labels.len() as u64)).to_vec();
+            let period = self.ctx.queue.get_timestamp_period() as f64;
+            for (j, l) in labels.iter().enumerate() {
+                let ns = ticks[2 * j + 1].saturating_sub(ticks[2 * j]) as f64 * period;
+                let e = self.timings.entry(l).or_insert((0, 0.0));
+                e.0 += 1;
+                e.1 += ns;
+            }
+        }
+    }
+
+    fn map_read(&self, buf: &wgpu::Buffer, bytes: u64) -> Vec<u8> {
+        let slice = buf.slice(0..bytes);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.ctx
+            .device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .expect("GPU device lost while reading back");
+        rx.recv()
+            .expect("map callback")
+            .expect("mapping a readback buffer failed");
+        let out = slice
+            .get_mapped_range()
+            .expect("mapped readback range")
+            .to_vec();
+        buf.unmap();
+        out
+    }
+
+    fn read_bytes(&mut self, src: &Arc<PoolBuf>, bytes: u64) -> Vec<u8> {
+        if bytes == 0 {
+            return Vec::new();
+        }
+        let max = self.ctx.limits.max_buffer_size;
+        let rb = self.pool.get(&self.ctx.device, bytes, true, max);
+        self.cmds.push(Cmd::Copy {
+            src: src.clone(),
+            dst: rb.clone(),
+            bytes,
+        });
+        self.flush();
+        self.map_read(rb.raw(), bytes)
+    }
+
+    fn write_bytes(&mut self, dst: &Arc<PoolBuf>, data: &[u8]) {
+        if data.is_empty() {
+            return;
+        }
+        // Queue writes land before the pending commands, which may still read this (recycled)
+        // buffer: submit those first so the order is the program order.
+        self.flush();
+        self.ctx.queue.write_buffer(dst.raw(), 0, data);
+    }
+
+    fn copy_of(&mut self, t: &GpuTensor) -> GpuTensor {
+        let out = self.alloc(&t.shape, "copy");
+        if !t.is_empty() {
+            self.cmds.push(Cmd::Copy {
+                src: t.buf.clone(),
+                dst: out.buf.clone(),
+                bytes: t.len() as u64 * 4,
+            });
+        }
+        out
+    }
+
+    /// Copy on write for the in-place Adam step, as the CPU's `Arc::make_mut`.
+    fn make_unique(&mut self, t: &mut GpuTensor) {
+        if Arc::strong_count(&t.buf) > 1 {
+            *t = self.copy_of(t);
+        }
+    }
+
+    fn ro<'a>(&self, slot: u32, t: &'a GpuTensor) -> Bind<'a> {
+        (slot, t.buf.raw(), t.len() as u64 * 4, true)
+    }
+    fn rw<'a>(&self, slot: u32, t: &'a GpuTensor) -> Bind<'a> {
+        (slot, t.buf.raw(), t.len() as u64 * 4, false)
+    }
+    fn roi<'a>(&self, slot: u32, t: &'a GpuIdx) -> Bind<'a> {
+        (slot, t.buf.raw(), t.len as u64 * 4, true)
+    }
+
+    /// C[M, N] (+)= A·B (+ bias) with A(m, k) = a[m·sa.0 + k·sa.1], B(k, n) = b[k·sb.0 + n·sb.1].
+    /// Long reductions with few output tiles (dw = dyᵀ·x over many rows) are split along K
+    /// into partials reduced in split order: deterministic, and enough workgroups to fill a GPU.
+    #[allow(clippy::too_many_arguments)]
+    fn gemm(
+        &mut self,
+        (m, n, k): (usize, usize, usize),
+        a: &GpuTensor,
+        sa: (usize, usize),
+        b: &GpuTensor,
+        sb: (usize, usize),
+        c: &GpuTensor,
+        accumulate: bool,
+        bias: Option<&GpuTensor>,
+    ) {
+        if m == 0 || n == 0 {
+            return;
+        }
+        let (tm, tn) = (m.div_ceil(64), n.div_ceil(64));
+        assert!(
+            tm <= 65535 && tn <= 65535,
+            "GPU backend: a {m}×{n} matrix product has more than 65535 row or column tiles"
+        );
+        let mut splits = 1;
+        if k >= 4096 && tm * tn < 256 {
+            let cap = (64 << 20) / (m * n * 4).max(1);
+            splits = k.div_ceil(2048).min(32).min(cap).max(1);
+        }
+        let kchunk = k.div_ceil(splits).div_ceil(16).max(1) * 16;
+        let splits = k.div_ceil(kchunk).max(1);
+        let flags = bias.is_some() as u32 | ((accumulate as u32) << 1);
+        let dummy = self.dummy.clone();
+        let bias_bind: Bind = match bias {
+            Some(t) => self.ro(4, t),
+            None => (4, &dummy, 16, true),
+        };
+        let p = |flags: u32| {
+            [
+                m as u32,
+                n as u32,
+                k as u32,
+                sa.0 as u32,
+                sa.1 as u32,
+                sb.0 as u32,
+                sb.1 as u32,
+                flags,
+                kchunk as u32,
+                splits as u32,
+            ]
+        };
+        if splits == 1 {
+            let binds = [self.ro(1, a), self.ro(2, b), self.rw(3, c), bias_bind];
+            self.launch(Shader::Matmul, "gemm", &p(flags), &binds, [tn as u32, tm as u32, 1]);
+        } else {
+            let part = self.alloc(&[splits, m, n], "split-K partials");
+            let binds = [self.ro(1, a), self.ro(2, b), self.rw(3, &part), (4, &dummy, 16, true)];
+            self.launch(Shader::Matmul, "gemm", &p(4), &binds, [tn as u32, tm as u32, splits as u32]);
+            let binds = [self.rw(3, c), bias_bind, self.ro(5, &part)];
+            self.launch(Shader::Matmul, "gemm_reduce", &p(flags), &binds, grid1(m * n));
+        }
+    }
+
+    /// db[C] = column sums of dy[N, C]: chunk partials, then a sum over chunks in order.
+    fn col_sums(&mut self, dy: &GpuTensor, n: usize, c: usize) -> GpuTensor {
+        let db = self.alloc(&[c], "bias gradient");
+        let rpc = n.div_ceil(1024).max(64);
+        let chunks = n.div_ceil(rpc);
+        let part = self.alloc(&[chunks.max(1), c], "column-sum partials");
+        let p = [n as u32, c as u32, 0, 0, 0, 0, 0, 0, rpc as u32, chunks as u32];
+        let cg = c.div_ceil(64) as u32;
+        let binds = [self.ro(1, dy), self.rw(3, &part)];
+        self.launch(Shader::Matmul, "col_sums_partial", &p, &binds, [cg, chunks as u32, 1]);
+        let binds = [self.rw(3, &db), self.ro(5, &part)];
+        self.launch(Shader::Matmul, "col_sums_reduce", &p, &binds, [cg, 1, 1]);
+        db
+    }
+
+    /// An element-wise launch over `n` outputs.
+    fn ew(&mut self, sh: Shader, entry: &'static str, n: usize, p: &[u32], binds: &[Bind]) {
+        let mut params = vec![n as u32];
+        params.extend_from_slice(p);
+        self.launch(sh, entry, &params, binds, grid1(n));
+    }
+
+    fn im2col(&mut self, x: &GpuTensor, k: usize, stride: usize) -> (GpuTensor, usize) {
+        let (n, t, ci) = (x.shape[0], x.shape[1], x.shape[2]);
+        let pad = (k - 1) / 2;
+        let to = (t + 2 * pad - k) / stride + 1;
+        let cols = self.alloc(&[n * to, ci * k], "conv1d im2col columns");
+        let p = [t, ci, k, stride, pad, to].map(|v| v as u32);
+        let binds = [self.ro(1, x), self.rw(3, &cols)];
+        self.ew(Shader::Conv1d, "im2col", cols.len(), &p, &binds);
+        (cols, to)
+    }
+
+    fn add_acc(&mut self, acc: &GpuTensor, x: &GpuTensor) {
+        let binds = [self.ro(1, x), self.rw(3, acc)];
+        self.ew(Shader::Elementwise, "add_acc", acc.len(), &[], &binds);
+    }
+}
+
+impl Backend for GpuBackend {
+    type T = GpuTensor;
+    type I = GpuIdx;
+
+    fn name(&self) -> String {
+        format!(
+            "gpu ({}, {:?}{})",
+            self.ctx.info.name,
+            self.ctx.info.backend,
+            if self.ctx.is_software { ", software" } else { "" }
+        )
+    }
+    fn shape<'a>(&self, t: &'a GpuTensor) -> &'a [usize] {
+        &t.shape
+    }
+    fn upload(&mut self, data: &[f32], shape: &[usize]) -> GpuTensor {
+        assert_eq!(data.len(), shape.iter().product::<usize>(), "upload: data vs shape {shape:?}");
+        let t = self.alloc(shape, "uploaded tensor");
+        self.write_bytes(&t.buf, bytemuck::cast_slice(data));
+        t
+    }
+    fn upload_idx(&mut self, data: &[u32]) -> GpuIdx {
+        let bytes = data.len() as u64 * 4;
+        self.check_size(bytes, "index tensor", &[data.len()]);
+        let max = self.ctx.limits.max_buffer_size;
+        let buf = self.pool.get(&self.ctx.device, bytes, false, max);
+        self.write_bytes(&buf, bytemuck::cast_slice(data));
+        GpuIdx {
+            buf,
+            len: data.len(),
+        }
+    }
+    fn download(&mut self, t: &GpuTensor) -> Vec<f32> {
+        let b = self.read_bytes(&t.buf, t.len() as u64 * 4);
+        bytemuck::pod_collect_to_vec(&b)
+    }
+    fn zeros(&mut self, shape: &[usize]) -> GpuTensor {
+        let t = self.alloc(shape, "zeros");
+        self.cmds.push(Cmd::Clear(t.buf.clone()));
+        t
+    }
+    fn reshape(&mut self, t: &GpuTensor, shape: &[usize]) -> GpuTensor {
+        assert_eq!(t.len(), shape.iter().product::<usize>(), "reshape size");
+        GpuTensor {
+            buf: t.buf.clone(),
+            shape: shape.to_vec(),
+        }
+    }
+
+    fn linear_forward(&mut self, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>) -> GpuTensor {
+        let (n, i) = (x.rows(), x.cols());
+        let o = w.shape[0];
+        assert_eq!(w.cols(), i, "linear: x has {i} columns, w is {:?}", w.shape);
+        let y = self.alloc(&[n, o], "linear output");
+        self.gemm((n, o, i), x, (i, 1), w, (1, i), &y, false, b);
+        y
+    }
+    fn linear_backward(
+        &mut self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        dy: &GpuTensor,
+        need_dx: bool,
+        bias: bool,
+    ) -> (Option<GpuTensor>, GpuTensor, Option<GpuTensor>) {
+        let (n, i) = (x.rows(), x.cols());
+        let o = w.shape[0];
+        assert_eq!(dy.len(), n * o, "linear_backward: dy shape {:?}", dy.shape);
+        let dx = need_dx.then(|| {
+            let dx = self.alloc(&x.shape, "linear dx");
+            self.gemm((n, i, o), dy, (o, 1), w, (i, 1), &dx, false, None);
+            dx
+        });
+        let dw = self.alloc(&w.shape, "linear dw");
+        self.gemm((o, i, n), dy, (1, o), x, (i, 1), &dw, false, None);
+        let db = bias.then(|| self.col_sums(dy, n, o));
+        (dx, dw, db)
+    }
+
+    fn conv1d_forward(&mut self, x: &GpuTensor, w: &GpuTensor, stride: usize) -> GpuTensor {
+        let (co, ci, k) = (w.shape[0], w.shape[1], w.shape[2]);
+        assert_eq!(x.shape[2], ci, "conv1d: x {:?} vs w {:?}", x.shape, w.shape);
+        let n = x.shape[0];
+        let (cols, to) = self.im2col(x, k, stride);
+        let kk = ci * k;
+        let y = self.alloc(&[n, to, co], "conv1d output");
+        self.gemm((n * to, co, kk), &cols, (kk, 1), w, (1, kk), &y, false, None);
+        y
+    }
+    fn conv1d_backward(
+        &mut self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        dy: &GpuTensor,
+        stride: usize,
+        need_dx: bool,
+    ) -> (Option<GpuTensor>, GpuTensor) {
+        let (co, ci, k) = (w.shape[0], w.shape[1], w.shape[2]);
+        let (n, t) = (x.shape[0], x.shape[1]);
+        let (cols, to) = self.im2col(x, k, stride);
+        let kk = ci * k;
+        let m = n * to;
+        let dw = self.alloc(&w.shape, "conv1d dw");
+        self.gemm((co, kk, m), dy, (1, co), &cols, (kk, 1), &dw, false, None);
+        drop(cols);
+        let dx = need_dx.then(|| {
+            let dcols = self.alloc(&[m, kk], "conv1d column gradient");
+            self.gemm((m, kk, co), dy, (co, 1), w, (kk, 1), &dcols, false, None);
+            let dx = self.alloc(&x.shape, "conv1d dx");
+            let p = [t, ci, k, stride, (k - 1) / 2, to].map(|v| v as u32);
+            let binds = [self.ro(1, &dcols), self.rw(3, &dx)];
+            self.ew(Shader::Conv1d, "col2im", n * t * ci, &p, &binds);
+            dx
+        });
+        (dx, dw)
+    }
+
+    fn group_norm_forward(
+        &mut self,
+        x: &GpuTensor,
+        gamma: &GpuTensor,
+        beta: &GpuTensor,
+        relu: bool,
+    ) -> (GpuTensor, GpuTensor) {
+        let (n, fw) = (x.rows(), x.cols());
+        let c = gamma.len();
+        assert_eq!(fw % c, 0, "group_norm: row of {fw} values, {c} channels");
+        let y = self.alloc(&x.shape, "group_norm output");
+        let stats = self.alloc(&[n, 2], "group_norm stats");
+        let p = [n as u32, fw as u32, c as u32, relu as u32];
+        let binds = [
+            self.ro(1, x),
+            self.ro(2, gamma),
+            self.ro(3, beta),
+            self.rw(4, &y),
+            self.rw(5, &stats),
+        ];
+        self.launch(Shader::Norm, "group_norm_forward", &p, &binds, grid_rows(n));
+        (y, stats)
+    }
+    fn group_norm_backward(
+        &mut self,
+        x: &GpuTensor,
+        gamma: &GpuTensor,
+        stats: &GpuTensor,
+        y: &GpuTensor,
+        dy: &GpuTensor,
+        relu: bool,
+    ) -> (GpuTensor, GpuTensor, GpuTensor) {
+        let (n, fw) = (x.rows(), x.cols());
+        let c = gamma.len();
+        let dx = self.alloc(&x.shape, "group_norm dx");
+        let rpc = n.div_ceil(1024).max(32);
+        let chunks = n.div_ceil(rpc);
+        let p = [n, fw, c, relu as usize, rpc, chunks].map(|v| v as u32);
+        let binds = [
+            self.ro(1, x),
+            self.ro(2, gamma),
+            self.ro(6, stats),
+            self.ro(7, y),
+            self.ro(8, dy),
+            self.rw(9, &dx),
+        ];
+        self.launch(Shader::Norm, "group_norm_backward", &p, &binds, grid_rows(n));
+        let part = self.alloc(&[chunks.max(1), 2 * c], "group_norm dγ/dβ partials");
+        let binds = [
+            self.ro(1, x),
+            self.ro(6, stats),
+            self.ro(7, y),
+            self.ro(8, dy),
+            self.rw(10, &part),
+        ];
+        let cg = c.div_ceil(64) as u32;
+        self.launch(Shader::Norm, "group_norm_backward_params", &p, &binds, [cg, chunks as u32, 1]);
+        let dg = self.alloc(&gamma.shape, "group_norm dγ");
+        let db = self.alloc(&gamma.shape, "group_norm dβ");
+        let binds = [self.ro(11, &part), self.rw(12, &dg), self.rw(13, &db)];
+        let g2 = (2 * c).div_ceil(64) as u32;
+        self.launch(Shader::Norm, "group_norm_backward_reduce", &p, &binds, [g2, 1, 1]);
+        (dx, dg, db)
+    }
+
+    fn relu_forward(&mut self, x: &GpuTensor) -> GpuTensor {
+        let y = self.alloc(&x.shape, "relu output");
+        let binds = [self.ro(1, x), self.rw(3, &y)];
+        self.ew(Shader::Elementwise, "relu_forward", x.len(), &[], &binds);
+        y
+    }
+    fn relu_backward(&mut self, y: &GpuTensor, dy: &GpuTensor) -> GpuTensor {
+        assert_eq!(y.len(), dy.len(), "relu_backward shapes");
+        let dx = self.alloc(&y.shape, "relu dx");
+        let binds = [self.ro(1, y), self.ro(2, dy), self.rw(3, &dx)];
+        self.ew(Shader::Elementwise, "relu_backward", y.len(), &[], &binds);
+        dx
+    }
+    fn add_forward(&mut self, a: &GpuTensor, b: &GpuTensor, relu: bool) -> GpuTensor {
+        assert_eq!(a.len(), b.len(), "add: {:?} vs {:?}", a.shape, b.shape);
+        let y = self.alloc(&a.shape, "add output");
+        let binds = [self.ro(1, a), self.ro(2, b), self.rw(3, &y)];
+        self.ew(Shader::Elementwise, "add_forward", a.len(), &[relu as u32], &binds);
+        y
+    }
+    fn upsample2_forward(&mut self, x: &GpuTensor) -> GpuTensor {
+        let (n, t, c) = (x.shape[0], x.shape[1], x.shape[2]);
+        let y = self.alloc(&[n, 2 * t, c], "upsample2 output");
+        let binds = [self.ro(1, x), self.rw(3, &y)];
+        self.ew(Shader::Elementwise, "upsample2_forward", y.len(), &[t as u32, c as u32], &binds);
+        y
+    }
+    fn upsample2_backward(&mut self, dy: &GpuTensor) -> GpuTensor {
+        let (n, t2, c) = (dy.shape[0], dy.shape[1], dy.shape[2]);
+        let t = t2 / 2;
+        let dx = self.alloc(&[n, t, c], "upsample2 dx");
+        let binds = [self.ro(1, dy), self.rw(3, &dx)];
+        self.ew(Shader::Elementwise, "upsample2_backward", dx.len(), &[t as u32, c as u32], &binds);
+        dx
+    }
+    fn last_step_forward(&mut self, x: &GpuTensor) -> GpuTensor {
+        let (n, t, c) = (x.shape[0], x.shape[1], x.shape[2]);
+        let y = self.alloc(&[n, c], "last_step output");
+        let binds = [self.ro(1, x), self.rw(3, &y)];
+        self.ew(Shader::Elementwise, "last_step_forward", n * c, &[t as u32, c as u32], &binds);
+        y
+    }
+    fn last_step_backward(&mut self, dy: &GpuTensor, t: usize) -> GpuTensor {
+        let (n, c) = (dy.rows(), dy.cols());
+        let dx = self.alloc(&[n, t, c], "last_step dx");
+        let binds = [self.ro(1, dy), self.rw(3, &dx)];
+        self.ew(Shader::Elementwise, "last_step_backward", n * t * c, &[t as u32, c as u32], &binds);
+        dx
+    }
+    fn csr_gather_sum(&mut self, offsets: &GpuIdx, idx: &GpuIdx, rows: usize, x: &GpuTensor) -> GpuTensor {
+        let c = x.cols();
+        assert_eq!(offsets.len, rows + 1, "csr offsets");
+        let mut shape = x.shape.clone();
+        shape[0] = rows;
+        let y = self.alloc(&shape, "csr_gather_sum output");
+        let binds = [self.ro(1, x), self.rw(3, &y), self.roi(4, offsets), self.roi(5, idx)];
+        self.ew(Shader::Laneconv, "csr_gather_sum", rows * c, &[c as u32], &binds);
+        y
+    }
+    fn pair_add(&mut self, a: &GpuTensor, b: &GpuTensor, ib: &GpuIdx, c: &GpuTensor, ic: &GpuIdx) -> GpuTensor {
+        let (p, w) = (a.rows(), a.cols());
+        assert!(ib.len >= p && ic.len >= p, "pair_add: {p} pairs, index lengths {} / {}", ib.len, ic.len);
+        let y = self.alloc(&a.shape, "pair_add output");
+        let binds = [
+            self.ro(1, a),
+            self.ro(2, b),
+            self.rw(3, &y),
+            self.roi(4, ib),
+            self.roi(5, ic),
+            self.ro(6, c),
+        ];
+        self.ew(Shader::Elementwise, "pair_add", p * w, &[w as u32], &binds);
+        y
+    }
+    fn concat_cols(&mut self, xs: &[&GpuTensor]) -> GpuTensor {
+        let n = xs[0].rows();
+        let total: usize = xs.iter().map(|x| x.cols()).sum();
+        let y = self.alloc(&[n, total], "concat_cols output");
+        let mut off = 0;
+        for x in xs {
+            let w = x.cols();
+            assert_eq!(x.rows(), n, "concat_cols rows");
+            let binds = [self.ro(1, x), self.rw(3, &y)];
+            self.ew(Shader::Elementwise, "concat_cols", n * w, &[w as u32, total as u32, off as u32], &binds);
+            off += w;
+        }
+        y
+    }
+    fn split_cols(&mut self, x: &GpuTensor, widths: &[usize]) -> Vec<GpuTensor> {
+        let (n, c) = (x.rows(), x.cols());
+        assert_eq!(widths.iter().sum::<usize>(), c, "split_cols widths");
+        let mut off = 0;
+        let mut outs = Vec::new();
+        for &w in widths {
+            let y = self.alloc(&[n, w], "split_cols part");
+            let binds = [self.ro(1, x), self.rw(3, &y)];
+            self.ew(Shader::Elementwise, "split_cols", n * w, &[w as u32, c as u32, off as u32], &binds);
+            off += w;
+            outs.push(y);
+        }
+        outs
+    }
+    fn repeat_rows(&mut self, x: &GpuTensor, k: usize) -> GpuTensor {
+        let (n, c) = (x.rows(), x.cols());
+        let y = self.alloc(&[n * k, c], "repeat_rows output");
+        let binds = [self.ro(1, x), self.rw(3, &y)];
+        self.ew(Shader::Elementwise, "repeat_rows", n * k * c, &[k as u32, c as u32], &binds);
+        y
+    }
+    fn sum_row_groups(&mut self, dy: &GpuTensor, k: usize) -> GpuTensor {
+        let c = dy.cols();
+        let n = dy.rows() / k;
+        let y = self.alloc(&[n, c], "sum_row_groups output");
+        let binds = [self.ro(1, dy), self.rw(3, &y)];
+        self.ew(Shader::Elementwise, "sum_row_groups", n * c, &[k as u32, c as u32], &binds);
+        y
+    }
+    fn add_n(&mut self, xs: &[&GpuTensor]) -> GpuTensor {
+        if xs.len() == 1 {
+            return self.copy_of(xs[0]);
+        }
+        // Left to right, as the CPU: ((x0 + x1) + x2) + …
+        let out = self.add_forward(xs[0], xs[1], false);
+        for x in &xs[2..] {
+            assert_eq!(x.len(), out.len(), "add_n shapes");
+            self.add_acc(&out, x);
+        }
+        out
+    }
+    fn dest_offsets(&mut self, off: &GpuTensor, ctrs: &GpuTensor, k: usize) -> GpuTensor {
+        let n = off.rows();
+        let per = off.cols() / k;
+        let e = self.alloc(&[n * k, 2], "dest_offsets output");
+        let binds = [self.ro(1, off), self.ro(2, ctrs), self.rw(3, &e)];
+        let p = [k as u32, per as u32, off.cols() as u32];
+        self.ew(Shader::Elementwise, "dest_offsets", n * k * 2, &p, &binds);
+        e
+    }
+
+    fn lane_conv_forward(&mut self, x: &GpuTensor, ws: &[&GpuTensor], rels: &[(GpuIdx, GpuIdx)]) -> GpuTensor {
+        let (m, c) = (x.rows(), x.cols());
+        let o = ws[0].shape[0];
+        let y = self.alloc(&[m, o], "lane_conv output");
+        self.gemm((m, o, c), x, (c, 1), ws[0], (1, c), &y, false, None);
+        for ((off, idx), w) in rels.iter().zip(&ws[1..]) {
+            if idx.is_empty() {
+                continue;
+            }
+            // Gather, then accumulate its product into y: one relation aggregate live at a time.
+            let g = self.csr_gather_sum(off, idx, m, x);
+            self.gemm((m, o, c), &g, (c, 1), w, (1, c), &y, true, None);
+        }
+        y
+    }
+    fn lane_conv_backward(
+        &mut self,
+        x: &GpuTensor,
+        ws: &[&GpuTensor],
+        rels: &[(GpuIdx, GpuIdx)],
+        rels_t: &[(GpuIdx, GpuIdx)],
+        dy: &GpuTensor,
+        need_dx: bool,
+    ) -> (Option<GpuTensor>, Vec<GpuTensor>) {
+        let m = x.rows();
+        let (dx, dw0, _) = self.linear_backward(x, ws[0], dy, need_dx, false);
+        let mut dws = vec![dw0];
+        for (r, w) in ws[1..].iter().enumerate() {
+            let (off, idx) = &rels[r];
+            if idx.is_empty() {
+                dws.push(self.zeros(&w.shape));
+                continue;
+            }
+            let g = self.csr_gather_sum(off, idx, m, x);
+            let (dg, dw, _) = self.linear_backward(&g, w, dy, need_dx, false);
+            dws.push(dw);
+            if let (Some(dx), Some(dg)) = (dx.as_ref(), dg) {
+                let (toff, tidx) = &rels_t[r];
+                let back = self.csr_gather_sum(toff, tidx, m, &dg);
+                self.add_acc(dx, &back);
+            }
+        }
+        (dx, dws)
+    }
+
+    fn pred_loss(
+        &mut self,
+        off: &GpuTensor,
+        cls: &GpuTensor,
+        inp: &LossInputs<GpuTensor, GpuIdx>,
+        p: &LossParams,
+    ) -> (GpuTensor, GpuTensor, GpuTensor) {
+        let n = off.rows();
+        let (k, t) = (p.num_modes, p.pred_steps);
+        assert_eq!(off.cols(), k * t * 2, "pred_loss: offsets {:?}", off.shape);
+        assert!(k <= 24, "pred_loss on the GPU supports at most 24 modes (violator bit mask)");
+        let params = [
+            n as u32,
+            k as u32,
+            t as u32,
+            0,
+            f(p.cls_coef),
+            f(p.reg_coef),
+            f(p.mgn),
+            f(p.cls_th),
+            f(p.cls_ignore),
+        ];
+        let part = self.alloc(&[n, 4], "pred_loss per-actor terms");
+        let info = self.alloc(&[n], "pred_loss per-actor modes");
+        // terms[4] then the two loss scales the gradients read.
+        let terms8 = self.alloc(&[8], "pred_loss terms");
+        let binds = [
+            self.ro(1, off),
+            self.ro(2, cls),
+            self.ro(3, &inp.ctrs),
+            self.ro(4, &inp.frames),
+            self.ro(5, &inp.gt),
+            self.ro(6, &inp.has),
+            self.rw(7, &part),
+            self.rw(8, &info),
+        ];
+        self.launch(Shader::Loss, "pred_loss_actor", &params, &binds, grid1(n));
+        let binds = [self.ro(9, &part), self.rw(10, &terms8)];
+        self.launch(Shader::Loss, "pred_loss_reduce", &params, &binds, [1, 1, 1]);
+        let d_cls = self.alloc(&cls.shape, "pred_loss d_cls");
+        let binds = [self.ro(11, &info), self.ro(12, &terms8), self.rw(14, &d_cls)];
+        self.launch(Shader::Loss, "pred_loss_grad_cls", &params, &binds, grid1(n));
+        let d_off = self.alloc(&off.shape, "pred_loss d_off");
+        let binds = [
+            self.ro(1, off),
+            self.ro(3, &inp.ctrs),
+            self.ro(4, &inp.frames),
+            self.ro(5, &inp.gt),
+            self.ro(6, &inp.has),
+            self.ro(11, &info),
+            self.ro(12, &terms8),
+            self.rw(13, &d_off),
+        ];
+        self.launch(Shader::Loss, "pred_loss_grad_off", &params, &binds, grid1(n * k * t));
+        let terms = GpuTensor {
+            buf: terms8.buf.clone(),
+            shape: vec![4],
+        };
+        (terms, d_off, d_cls)
+    }
+
+    fn adam_step(&mut self, param: &mut GpuTensor, grad: &GpuTensor, m: &mut GpuTensor, v: &mut GpuTensor, p: &AdamParams) {
+        assert!(
+            param.len() == grad.len() && m.len() == grad.len() && v.len() == grad.len(),
+            "adam_step shapes"
+        );
+        self.make_unique(param);
+        self.make_unique(m);
+        self.make_unique(v);
+        // Bias corrections in f64 then rounded, exactly as the CPU step.
+        let bc1 = 1.0 - (p.beta1 as f64).powi(p.step as i32);
+        let bc2 = 1.0 - (p.beta2 as f64).powi(p.step as i32);
+        let params = [
+            f((p.lr as f64 / bc1) as f32),
+            f(bc2.sqrt() as f32),
+            f(p.beta1),
+            f(p.beta2),
+            f(p.eps),
+        ];
+        let binds = [self.ro(1, grad), self.rw(2, param), self.rw(3, m), self.rw(4, v)];
+        self.ew(Shader::Adam, "adam_step", grad.len(), &params, &binds);
+    }
+}
+
+impl Drop for GpuBackend {
+    fn drop(&mut self) {
+        // Pending work still runs; nothing else to release (buffers return to the pool).
+        self.flush();
+    }
+}

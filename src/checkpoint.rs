@@ -1,0 +1,123 @@
+//! Checkpoints: parameters (official names), Adam state and progress in one safetensors file,
+//! written atomically (temp file, fsync, rename) so an interrupted run never leaves a corrupt one.
+
+use crate::config::Config;
+use crate::model::ParamSet;
+use anyhow::{anyhow, bail, Context, Result};
+use safetensors::tensor::TensorView;
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::Path;
+
+pub const FORMAT: &str = "lanegcn-checkpoint-v1";
+
+/// Training progress stored with a checkpoint.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Progress {
+    /// Adam steps taken.
+    pub step: u64,
+    /// Epoch to continue in (0-based) and the next batch index inside it.
+    pub epoch: usize,
+    pub batch: usize,
+    pub seed: u64,
+    /// Best validation minFDE6 so far.
+    pub best_fde6: Option<f64>,
+    /// Batches skipped for non-finite values so far.
+    pub skipped_batches: usize,
+}
+
+/// Everything a checkpoint holds.
+pub struct Checkpoint {
+    pub params: ParamSet,
+    /// Adam first and second moments, in parameter order (empty for weights-only files).
+    pub m: Vec<Vec<f32>>,
+    pub v: Vec<Vec<f32>>,
+    pub progress: Progress,
+    pub config: Config,
+}
+
+/// Write a file atomically: temp file in the same folder, fsync, rename over the target.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp{}",
+        path.file_name().and_then(|n| n.to_str()).unwrap_or("out"),
+        std::process::id()
+    ));
+    {
+        let mut f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        f.write_all(bytes).with_context(|| format!("writing {}", tmp.display()))?;
+        f.sync_all().with_context(|| format!("syncing {}", tmp.display()))?;
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+impl Checkpoint {
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let mut views: Vec<(String, TensorView<'_>)> = Vec::new();
+        for (i, name) in self.params.names.iter().enumerate() {
+            let shape = self.params.shapes[i].clone();
+            views.push((
+                name.clone(),
+                TensorView::new(safetensors::Dtype::F32, shape.clone(), bytemuck::cast_slice(&self.params.values[i]))?,
+            ));
+            if !self.m.is_empty() {
+                views.push((format!("adam.m.{name}"), TensorView::new(safetensors::Dtype::F32, shape.clone(), bytemuck::cast_slice(&self.m[i]))?));
+                views.push((format!("adam.v.{name}"), TensorView::new(safetensors::Dtype::F32, shape, bytemuck::cast_slice(&self.v[i]))?));
+            }
+        }
+        let mut meta = HashMap::new();
+        meta.insert("format".to_string(), FORMAT.to_string());
+        meta.insert("progress".to_string(), serde_json::to_string(&self.progress)?);
+        meta.insert("config".to_string(), serde_json::to_string(&self.config)?);
+        let bytes = safetensors::serialize(views, &Some(meta))?;
+        write_atomic(path, &bytes)
+    }
+
+    /// Load a checkpoint written by `save`, or a plain weights file with the official names
+    /// (then the config must be given and Adam starts fresh).
+    pub fn load(path: &Path, default_config: &Config) -> Result<Checkpoint> {
+        let bytes = std::fs::read(path).with_context(|| format!("reading checkpoint {}", path.display()))?;
+        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
+            .map_err(|e| anyhow!("{}: not a safetensors checkpoint ({e})", path.display()))?;
+        let st = safetensors::SafeTensors::deserialize(&bytes)
+            .map_err(|e| anyhow!("{}: not a safetensors checkpoint ({e})", path.display()))?;
+        let meta = header.metadata().clone().unwrap_or_default();
+        let config: Config = match meta.get("config") {
+            Some(c) => serde_json::from_str(c).with_context(|| format!("{}: bad config metadata", path.display()))?,
+            None => default_config.clone(),
+        };
+        if let Some(f) = meta.get("format") {
+            if f != FORMAT {
+                bail!("{}: checkpoint format {f:?}, this build reads {FORMAT:?}", path.display());
+            }
+        }
+        let progress: Progress = match meta.get("progress") {
+            Some(p) => serde_json::from_str(p).with_context(|| format!("{}: bad progress metadata", path.display()))?,
+            None => Progress::default(),
+        };
+        let mut params = ParamSet::init(&config.model, 0);
+        params.load_from(&st, path)?;
+        let mut m = Vec::new();
+        let mut v = Vec::new();
+        if st.tensor(&format!("adam.m.{}", params.names[0])).is_ok() {
+            for (i, name) in params.names.iter().enumerate() {
+                for (key, out) in [("m", &mut m), ("v", &mut v)] {
+                    let t = st
+                        .tensor(&format!("adam.{key}.{name}"))
+                        .map_err(|_| anyhow!("{}: Adam state `adam.{key}.{name}` is missing", path.display()))?;
+                    if t.shape() != params.shapes[i].as_slice() || t.dtype() != safetensors::Dtype::F32 {
+                        bail!("{}: Adam state `adam.{key}.{name}` has the wrong shape or dtype", path.display());
+                    }
+                    out.push(bytemuck::pod_collect_to_vec::<u8, f32>(t.data()));
+                }
+            }
+        }
+        Ok(Checkpoint { params, m, v, progress, config })
+    }
+}

@@ -1,0 +1,121 @@
+//! Argoverse metrics on the agent: minADE/minFDE/MR for K = 1 and K = 6, brier-minFDE.
+
+use serde::Serialize;
+
+/// Multi-modal prediction of one agent, modes best-scored first, world frame.
+#[derive(Clone, Debug, Default)]
+pub struct AgentPred {
+    /// modes[k][t] = (x, y).
+    pub modes: Vec<Vec<[f64; 2]>>,
+    /// Probabilities of the modes (softmax of the scores) when the predictor has scores.
+    pub probs: Option<Vec<f64>>,
+}
+
+/// Running sums of the metrics over scenarios.
+#[derive(Clone, Debug, Default)]
+pub struct MetricSums {
+    pub n: usize,
+    ade1: f64,
+    fde1: f64,
+    mr1: f64,
+    ade6: f64,
+    fde6: f64,
+    mr6: f64,
+    brier6: f64,
+}
+
+/// Final metric values.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+#[allow(non_snake_case)]
+pub struct Metrics {
+    pub minADE1: f64,
+    pub minFDE1: f64,
+    pub MR1: f64,
+    pub minADE6: f64,
+    pub minFDE6: f64,
+    pub MR6: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub brierFDE6: Option<f64>,
+}
+
+/// Miss threshold on the final displacement (m).
+pub const MISS_M: f64 = 2.0;
+
+impl MetricSums {
+    /// Add one agent: `gt[t]` with validity `has[t]`. ADE averages the valid steps; FDE is the
+    /// error at the last valid step. Agents without a valid future are not counted.
+    pub fn add(&mut self, p: &AgentPred, gt: &[[f64; 2]], has: &[bool]) {
+        let Some(last) = has.iter().rposition(|&h| h) else { return };
+        let err = |m: &Vec<[f64; 2]>| {
+            let mut s = 0.0;
+            let mut c = 0usize;
+            for t in 0..gt.len() {
+                if has[t] {
+                    s += ((m[t][0] - gt[t][0]).powi(2) + (m[t][1] - gt[t][1]).powi(2)).sqrt();
+                    c += 1;
+                }
+            }
+            let f = ((m[last][0] - gt[last][0]).powi(2) + (m[last][1] - gt[last][1]).powi(2)).sqrt();
+            (s / c as f64, f)
+        };
+        let errs: Vec<(f64, f64)> = p.modes.iter().map(err).collect();
+        let (a1, f1) = errs[0];
+        // The K = 6 figures take the mode of minimum FDE (the reference's pred_metrics).
+        let k = errs.len().min(6);
+        let best = (0..k).min_by(|&a, &b| errs[a].1.total_cmp(&errs[b].1)).unwrap_or(0);
+        let (a6, f6) = errs[best];
+        self.n += 1;
+        self.ade1 += a1;
+        self.fde1 += f1;
+        self.mr1 += (f1 > MISS_M) as u8 as f64;
+        self.ade6 += a6;
+        self.fde6 += f6;
+        self.mr6 += (f6 > MISS_M) as u8 as f64;
+        let pb = p.probs.as_ref().map(|pr| pr[best]).unwrap_or(1.0);
+        self.brier6 += f6 + (1.0 - pb).powi(2);
+    }
+
+    pub fn finish(&self, with_brier: bool) -> Metrics {
+        let n = self.n.max(1) as f64;
+        Metrics {
+            minADE1: self.ade1 / n,
+            minFDE1: self.fde1 / n,
+            MR1: self.mr1 / n,
+            minADE6: self.ade6 / n,
+            minFDE6: self.fde6 / n,
+            MR6: self.mr6 / n,
+            brierFDE6: with_brier.then_some(self.brier6 / n),
+        }
+    }
+}
+
+/// Softmax of raw scores (for brier-minFDE).
+pub fn softmax(s: &[f64]) -> Vec<f64> {
+    let m = s.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b));
+    let e: Vec<f64> = s.iter().map(|&v| (v - m).exp()).collect();
+    let z: f64 = e.iter().sum();
+    e.into_iter().map(|v| v / z).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn metrics_of_a_hand_computed_case() {
+        let gt: Vec<[f64; 2]> = (0..3).map(|t| [t as f64, 0.0]).collect();
+        let has = vec![true; 3];
+        // Mode 0 is 3 m off everywhere (top-scored); mode 1 is exact.
+        let m0: Vec<[f64; 2]> = (0..3).map(|t| [t as f64, 3.0]).collect();
+        let p = AgentPred {
+            modes: vec![m0, gt.clone()],
+            probs: Some(vec![0.75, 0.25]),
+        };
+        let mut s = MetricSums::default();
+        s.add(&p, &gt, &has);
+        let m = s.finish(true);
+        assert_eq!((m.minADE1, m.minFDE1, m.MR1), (3.0, 3.0, 1.0));
+        assert_eq!((m.minADE6, m.minFDE6, m.MR6), (0.0, 0.0, 0.0));
+        assert!((m.brierFDE6.unwrap() - 0.5625).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,334 @@
+//! The training loop: seeded shuffling, Adam with the step schedule, validation, metrics log,
+//! atomic checkpoints, exact resume, and a guard against non-finite losses and gradients.
+
+use crate::backend::cpu::loss_from_terms;
+use crate::backend::{AdamParams, Backend};
+use crate::checkpoint::{Checkpoint, Progress};
+use crate::config::Config;
+use crate::data::batch::Batch;
+use crate::data::Scenario;
+use crate::metrics::{softmax, AgentPred, MetricSums, Metrics};
+use crate::model::{DevBatch, LaneGcn, ParamSet};
+use anyhow::{bail, Context, Result};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// What to do when a batch gives a non-finite loss or gradient.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+pub enum NanPolicy {
+    /// Skip the batch (parameters untouched), up to `max_skipped` batches in the run.
+    Skip,
+    /// Stop the run; the last checkpoint on disk is kept as it is.
+    Stop,
+}
+
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    pub epochs: usize,
+    pub batch_size: usize,
+    pub seed: u64,
+    pub out: PathBuf,
+    pub resume: Option<PathBuf>,
+    /// Log a train line every this many steps.
+    pub log_every: usize,
+    /// Also checkpoint every this many steps (0 = at epoch ends only).
+    pub checkpoint_every: usize,
+    pub nan_policy: NanPolicy,
+    pub max_skipped: usize,
+    /// Show a progress bar.
+    pub progress: bool,
+    /// Stop after this many steps in this invocation (tests of interruption).
+    pub max_steps: Option<u64>,
+}
+
+#[derive(Clone, Debug)]
+pub struct TrainSummary {
+    pub steps: u64,
+    pub first_loss: Option<f64>,
+    pub last_loss: Option<f64>,
+    pub val: Vec<(usize, Metrics)>,
+    pub skipped_batches: usize,
+    pub params: ParamSet,
+}
+
+/// The shuffled scenario order of an epoch: a function of (seed, epoch) only, which is what
+/// makes a resumed run identical to an uninterrupted one.
+pub fn epoch_order(n: usize, seed: u64, epoch: usize) -> Vec<usize> {
+    let mut idx: Vec<usize> = (0..n).collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    idx.shuffle(&mut rng);
+    idx
+}
+
+/// Agent predictions (modes sorted by score, world frame) of a forward pass.
+pub fn agent_predictions(off: &[f32], cls: &[f32], scenarios: &[&Scenario], k: usize, t: usize) -> Vec<AgentPred> {
+    let per = 2 * t;
+    let mut out = Vec::new();
+    let mut a = 0;
+    for s in scenarios {
+        let sc = &cls[a * k..(a + 1) * k];
+        let mut order: Vec<usize> = (0..k).collect();
+        order.sort_by(|&x, &y| sc[y].total_cmp(&sc[x]));
+        let r = s.rot.map(|v| v as f64);
+        let (cx, cy) = (s.ctrs[0], s.ctrs[1]);
+        let modes = order
+            .iter()
+            .map(|&m| {
+                (0..t)
+                    .map(|st| {
+                        let b = a * k * per + m * per + 2 * st;
+                        let lx = (off[b] + cx) as f64;
+                        let ly = (off[b + 1] + cy) as f64;
+                        [lx * r[0] + ly * r[2] + s.orig[0] as f64, lx * r[1] + ly * r[3] + s.orig[1] as f64]
+                    })
+                    .collect()
+            })
+            .collect();
+        let scores: Vec<f64> = order.iter().map(|&m| sc[m] as f64).collect();
+        out.push(AgentPred { modes, probs: Some(softmax(&scores)) });
+        a += s.num_actors;
+    }
+    out
+}
+
+/// Agent ground truth of a scenario: (positions, validity).
+pub fn agent_truth(s: &Scenario) -> (Vec<[f64; 2]>, Vec<bool>) {
+    let t = s.pred_steps;
+    let gt = (0..t).map(|i| [s.gt_preds[2 * i] as f64, s.gt_preds[2 * i + 1] as f64]).collect();
+    let has = s.has_preds[..t].iter().map(|&h| h > 0).collect();
+    (gt, has)
+}
+
+/// Forward the model over scenarios in batches; returns agent predictions and the mean loss.
+pub fn predict<B: Backend>(
+    be: &mut B,
+    model: &LaneGcn<B>,
+    cfg: &Config,
+    scenarios: &[Scenario],
+    batch_size: usize,
+) -> (Vec<AgentPred>, f64) {
+    let mc = &cfg.model;
+    let mut preds = Vec::with_capacity(scenarios.len());
+    let (mut loss_sum, mut nb) = (0.0, 0usize);
+    let lp = crate::model::lanegcn::loss_params(mc, &cfg.loss);
+    for chunk in scenarios.chunks(batch_size.max(1)) {
+        let refs: Vec<&Scenario> = chunk.iter().collect();
+        let batch = Batch::new(&refs, mc);
+        let bt = DevBatch::upload(be, &batch, mc);
+        let fw = model.forward(be, &bt);
+        let (terms, _, _) = be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
+        let terms: Vec<f64> = be.download(&terms).iter().map(|&v| v as f64).collect();
+        loss_sum += loss_from_terms(&terms);
+        nb += 1;
+        let off = be.download(fw.tape.val(fw.off));
+        let cls = be.download(fw.tape.val(fw.cls));
+        preds.extend(agent_predictions(&off, &cls, &refs, mc.num_modes, mc.pred_steps));
+    }
+    (preds, loss_sum / nb.max(1) as f64)
+}
+
+/// Metrics of agent predictions against the scenarios' ground truth.
+pub fn evaluate_preds(preds: &[AgentPred], scenarios: &[Scenario], brier: bool) -> Metrics {
+    let mut m = MetricSums::default();
+    for (p, s) in preds.iter().zip(scenarios) {
+        let (gt, has) = agent_truth(s);
+        m.add(p, &gt, &has);
+    }
+    m.finish(brier)
+}
+
+struct Log {
+    f: std::fs::File,
+}
+impl Log {
+    fn write(&mut self, v: serde_json::Value) -> Result<()> {
+        writeln!(self.f, "{v}").context("writing metrics.jsonl")?;
+        self.f.flush()?;
+        Ok(())
+    }
+}
+
+/// Train on `train` (validating on `val` after each epoch) with backend `be`.
+pub fn train<B: Backend>(
+    be: &mut B,
+    cfg: &Config,
+    opts: &TrainOptions,
+    train: &[Scenario],
+    val: Option<&[Scenario]>,
+) -> Result<TrainSummary> {
+    let mc = &cfg.model;
+    let bs = opts.batch_size.max(1);
+    if train.len() < bs {
+        bail!("{} training scenarios are fewer than one batch of {bs}", train.len());
+    }
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
+    crate::checkpoint::write_atomic(&opts.out.join("config.json"), serde_json::to_string_pretty(cfg)?.as_bytes())?;
+    let mut log = Log {
+        f: std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(opts.out.join("metrics.jsonl"))
+            .context("opening metrics.jsonl")?,
+    };
+
+    // Initial state: fresh, or from a checkpoint.
+    let (params, mut m_host, mut v_host, mut prog) = match &opts.resume {
+        Some(p) => {
+            let ck = Checkpoint::load(p, cfg)?;
+            if ck.config.model != cfg.model {
+                bail!("{}: the checkpoint's model config differs from this run's", p.display());
+            }
+            (ck.params, ck.m, ck.v, ck.progress)
+        }
+        None => (ParamSet::init(mc, opts.seed), Vec::new(), Vec::new(), Progress { seed: opts.seed, ..Default::default() }),
+    };
+    let seed = prog.seed;
+    let mut model = LaneGcn::new(be, mc, &params);
+    if m_host.is_empty() {
+        m_host = params.values.iter().map(|v| vec![0.0; v.len()]).collect();
+        v_host = m_host.clone();
+    }
+    let mut m: Vec<B::T> = m_host.iter().zip(&params.shapes).map(|(d, s)| be.upload(d, s)).collect();
+    let mut v: Vec<B::T> = v_host.iter().zip(&params.shapes).map(|(d, s)| be.upload(d, s)).collect();
+    drop((m_host, v_host));
+
+    let nb = train.len() / bs;
+    let mut summary = TrainSummary { steps: 0, first_loss: None, last_loss: None, val: Vec::new(), skipped_batches: prog.skipped_batches, params: params.clone() };
+    let save = |be: &mut B, model: &LaneGcn<B>, m: &[B::T], v: &[B::T], prog: &Progress, name: &str| -> Result<()> {
+        let ck = Checkpoint {
+            params: model.to_param_set(be, &params),
+            m: m.iter().map(|t| be.download(t)).collect(),
+            v: v.iter().map(|t| be.download(t)).collect(),
+            progress: prog.clone(),
+            config: cfg.clone(),
+        };
+        ck.save(&opts.out.join(name))
+    };
+    let mut steps_here = 0u64;
+    'epochs: while prog.epoch < opts.epochs {
+        let epoch = prog.epoch;
+        let order = epoch_order(train.len(), seed, epoch);
+        let bar = if opts.progress {
+            let b = indicatif::ProgressBar::new(nb as u64);
+            b.set_style(
+                indicatif::ProgressStyle::with_template("epoch {prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed}<{eta})")
+                    .unwrap()
+                    .progress_chars("=> "),
+            );
+            b.set_prefix(format!("{}/{}", epoch + 1, opts.epochs));
+            b.set_position(prog.batch as u64);
+            Some(b)
+        } else {
+            None
+        };
+        let t_epoch = Instant::now();
+        let mut seen = 0usize;
+        while prog.batch < nb {
+            if opts.max_steps.is_some_and(|ms| steps_here >= ms) {
+                break 'epochs;
+            }
+            let bi = prog.batch;
+            let refs: Vec<&Scenario> = order[bi * bs..(bi + 1) * bs].iter().map(|&i| &train[i]).collect();
+            let batch = Batch::new(&refs, mc);
+            let bt = DevBatch::upload(be, &batch, mc);
+            let (terms, grads, fw) = model.loss_and_grads(be, &bt, &cfg.loss);
+            drop(fw);
+            let terms: Vec<f64> = be.download(&terms).iter().map(|&x| x as f64).collect();
+            let loss = loss_from_terms(&terms);
+            // Guard: nothing non-finite reaches the parameters.
+            let bad = if !loss.is_finite() {
+                Some("loss".to_string())
+            } else {
+                let refs: Vec<&B::T> = grads.iter().collect();
+                be.first_non_finite(&refs).map(|i| format!("gradient of `{}`", model.names[i]))
+            };
+            prog.batch += 1;
+            if let Some(what) = bad {
+                log.write(serde_json::json!({"kind": "non_finite", "epoch": epoch, "batch": bi, "tensor": what}))?;
+                match opts.nan_policy {
+                    NanPolicy::Stop => bail!("non-finite {what} at epoch {epoch} batch {bi}: stopped; the last checkpoint in {} is intact", opts.out.display()),
+                    NanPolicy::Skip => {
+                        prog.skipped_batches += 1;
+                        summary.skipped_batches = prog.skipped_batches;
+                        if prog.skipped_batches > opts.max_skipped {
+                            bail!("non-finite {what} at epoch {epoch} batch {bi}: {} batches skipped, more than --max-skipped {}; the last checkpoint in {} is intact", prog.skipped_batches, opts.max_skipped, opts.out.display());
+                        }
+                        continue;
+                    }
+                }
+            }
+            // The reference advances the epoch counter before the step and sets lr from it.
+            let epoch_f = epoch as f32 + prog.batch as f32 / nb as f32;
+            let lr = cfg.optim.lr_at(epoch_f);
+            prog.step += 1;
+            let ap = AdamParams { lr, beta1: cfg.optim.beta1, beta2: cfg.optim.beta2, eps: cfg.optim.eps, step: prog.step as u32 };
+            for i in 0..model.params.len() {
+                be.adam_step(&mut model.params[i], &grads[i], &mut m[i], &mut v[i], &ap);
+            }
+            drop(grads);
+            steps_here += 1;
+            summary.steps += 1;
+            summary.first_loss.get_or_insert(loss);
+            summary.last_loss = Some(loss);
+            seen += bs;
+            let sps = seen as f64 / t_epoch.elapsed().as_secs_f64().max(1e-9);
+            if let Some(b) = &bar {
+                b.set_message(format!("loss {loss:.4} lr {lr:.0e} {sps:.1} scen/s"));
+                b.set_position(prog.batch as u64);
+            }
+            if prog.step % opts.log_every.max(1) as u64 == 0 || prog.batch == nb {
+                log.write(serde_json::json!({
+                    "kind": "train", "step": prog.step, "epoch": epoch_f, "loss": loss,
+                    "cls_loss": terms[0], "num_cls": terms[1], "reg_loss": terms[2], "num_reg": terms[3],
+                    "lr": lr, "scenarios_per_s": sps,
+                }))?;
+            }
+            if opts.checkpoint_every > 0 && prog.step % opts.checkpoint_every as u64 == 0 {
+                save(be, &model, &m, &v, &prog, "last.safetensors")?;
+            }
+        }
+        if let Some(b) = bar {
+            b.finish();
+        }
+        if prog.batch < nb {
+            break;
+        }
+        prog.epoch += 1;
+        prog.batch = 0;
+        if let Some(val) = val {
+            let (preds, vloss) = predict(be, &model, cfg, val, bs);
+            let met = evaluate_preds(&preds, val, mc.obs_steps == 50);
+            let mut line = serde_json::to_value(&met)?;
+            line["kind"] = "val".into();
+            line["epoch"] = (prog.epoch).into();
+            line["loss"] = vloss.into();
+            line["scenarios"] = val.len().into();
+            log.write(line)?;
+            if opts.progress {
+                eprintln!(
+                    "val epoch {}: loss {vloss:.4} minADE1 {:.3} minFDE1 {:.3} MR1 {:.3} | minADE6 {:.3} minFDE6 {:.3} MR6 {:.3}",
+                    prog.epoch, met.minADE1, met.minFDE1, met.MR1, met.minADE6, met.minFDE6, met.MR6
+                );
+            }
+            let improved = prog.best_fde6.is_none_or(|b| met.minFDE6 < b);
+            if improved {
+                prog.best_fde6 = Some(met.minFDE6);
+            }
+            summary.val.push((prog.epoch, met));
+            save(be, &model, &m, &v, &prog, "last.safetensors")?;
+            if improved {
+                save(be, &model, &m, &v, &prog, "best.safetensors")?;
+            }
+        } else {
+            save(be, &model, &m, &v, &prog, "last.safetensors")?;
+        }
+    }
+    if opts.max_steps.is_some() && prog.epoch < opts.epochs {
+        save(be, &model, &m, &v, &prog, "last.safetensors")?;
+    }
+    summary.params = model.to_param_set(be, &params);
+    Ok(summary)
+}
