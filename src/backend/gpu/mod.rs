@@ -362,7 +362,14 @@ impl GpuBackend {
     }
 
     /// Record one dispatch. Zero-size grids are skipped (nothing to compute).
-    fn launch(&mut self, sh: Shader, entry: &'static str, params: &[u32], binds: &[Bind], groups: [u32; 3]) {
+    fn launch(
+        &mut self,
+        sh: Shader,
+        entry: &'static str,
+        params: &[u32],
+        binds: &[Bind],
+        groups: [u32; 3],
+    ) {
         if groups.contains(&0) {
             return;
         }
@@ -507,7 +514,8 @@ impl GpuBackend {
         self.cmds.clear();
         self.params.clear();
         if let Some(read) = resolve {
-            let ticks: Vec<u64> = bytemuck::cast_slice(&self.map_read(&read, 16 * labels.len() as u64)).to_vec();
+            let ticks: Vec<u64> =
+                bytemuck::cast_slice(&self.map_read(&read, 16 * labels.len() as u64)).to_vec();
             let period = self.ctx.queue.get_timestamp_period() as f64;
             for (j, l) in labels.iter().enumerate() {
                 let ns = ticks[2 * j + 1].saturating_sub(ticks[2 * j]) as f64 * period;
@@ -645,13 +653,36 @@ impl GpuBackend {
         };
         if splits == 1 {
             let binds = [self.ro(1, a), self.ro(2, b), self.rw(3, c), bias_bind];
-            self.launch(Shader::Matmul, "gemm", &p(flags), &binds, [tn as u32, tm as u32, 1]);
+            self.launch(
+                Shader::Matmul,
+                "gemm",
+                &p(flags),
+                &binds,
+                [tn as u32, tm as u32, 1],
+            );
         } else {
             let part = self.alloc(&[splits, m, n], "split-K partials");
-            let binds = [self.ro(1, a), self.ro(2, b), self.rw(3, &part), (4, &dummy, 16, true)];
-            self.launch(Shader::Matmul, "gemm", &p(4), &binds, [tn as u32, tm as u32, splits as u32]);
+            let binds = [
+                self.ro(1, a),
+                self.ro(2, b),
+                self.rw(3, &part),
+                (4, &dummy, 16, true),
+            ];
+            self.launch(
+                Shader::Matmul,
+                "gemm",
+                &p(4),
+                &binds,
+                [tn as u32, tm as u32, splits as u32],
+            );
             let binds = [self.rw(3, c), bias_bind, self.ro(5, &part)];
-            self.launch(Shader::Matmul, "gemm_reduce", &p(flags), &binds, grid1(m * n));
+            self.launch(
+                Shader::Matmul,
+                "gemm_reduce",
+                &p(flags),
+                &binds,
+                grid1(m * n),
+            );
         }
     }
 
@@ -661,10 +692,27 @@ impl GpuBackend {
         let rpc = n.div_ceil(1024).max(64);
         let chunks = n.div_ceil(rpc);
         let part = self.alloc(&[chunks.max(1), c], "column-sum partials");
-        let p = [n as u32, c as u32, 0, 0, 0, 0, 0, 0, rpc as u32, chunks as u32];
+        let p = [
+            n as u32,
+            c as u32,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            rpc as u32,
+            chunks as u32,
+        ];
         let cg = c.div_ceil(64) as u32;
         let binds = [self.ro(1, dy), self.rw(3, &part)];
-        self.launch(Shader::Matmul, "col_sums_partial", &p, &binds, [cg, chunks as u32, 1]);
+        self.launch(
+            Shader::Matmul,
+            "col_sums_partial",
+            &p,
+            &binds,
+            [cg, chunks as u32, 1],
+        );
         let binds = [self.rw(3, &db), self.ro(5, &part)];
         self.launch(Shader::Matmul, "col_sums_reduce", &p, &binds, [cg, 1, 1]);
         db
@@ -703,14 +751,22 @@ impl Backend for GpuBackend {
             "gpu ({}, {:?}{})",
             self.ctx.info.name,
             self.ctx.info.backend,
-            if self.ctx.is_software { ", software" } else { "" }
+            if self.ctx.is_software {
+                ", software"
+            } else {
+                ""
+            }
         )
     }
     fn shape<'a>(&self, t: &'a GpuTensor) -> &'a [usize] {
         &t.shape
     }
     fn upload(&mut self, data: &[f32], shape: &[usize]) -> GpuTensor {
-        assert_eq!(data.len(), shape.iter().product::<usize>(), "upload: data vs shape {shape:?}");
+        assert_eq!(
+            data.len(),
+            shape.iter().product::<usize>(),
+            "upload: data vs shape {shape:?}"
+        );
         let t = self.alloc(shape, "uploaded tensor");
         self.write_bytes(&t.buf, bytemuck::cast_slice(data));
         t
@@ -780,7 +836,16 @@ impl Backend for GpuBackend {
         let (cols, to) = self.im2col(x, k, stride);
         let kk = ci * k;
         let y = self.alloc(&[n, to, co], "conv1d output");
-        self.gemm((n * to, co, kk), &cols, (kk, 1), w, (1, kk), &y, false, None);
+        self.gemm(
+            (n * to, co, kk),
+            &cols,
+            (kk, 1),
+            w,
+            (1, kk),
+            &y,
+            false,
+            None,
+        );
         y
     }
     fn conv1d_backward(
@@ -857,7 +922,13 @@ impl Backend for GpuBackend {
             self.ro(8, dy),
             self.rw(9, &dx),
         ];
-        self.launch(Shader::Norm, "group_norm_backward", &p, &binds, grid_rows(n));
+        self.launch(
+            Shader::Norm,
+            "group_norm_backward",
+            &p,
+            &binds,
+            grid_rows(n),
+        );
         let part = self.alloc(&[chunks.max(1), 2 * c], "group_norm dγ/dβ partials");
         let binds = [
             self.ro(1, x),
@@ -867,12 +938,24 @@ impl Backend for GpuBackend {
             self.rw(10, &part),
         ];
         let cg = c.div_ceil(64) as u32;
-        self.launch(Shader::Norm, "group_norm_backward_params", &p, &binds, [cg, chunks as u32, 1]);
+        self.launch(
+            Shader::Norm,
+            "group_norm_backward_params",
+            &p,
+            &binds,
+            [cg, chunks as u32, 1],
+        );
         let dg = self.alloc(&gamma.shape, "group_norm dγ");
         let db = self.alloc(&gamma.shape, "group_norm dβ");
         let binds = [self.ro(11, &part), self.rw(12, &dg), self.rw(13, &db)];
         let g2 = (2 * c).div_ceil(64) as u32;
-        self.launch(Shader::Norm, "group_norm_backward_reduce", &p, &binds, [g2, 1, 1]);
+        self.launch(
+            Shader::Norm,
+            "group_norm_backward_reduce",
+            &p,
+            &binds,
+            [g2, 1, 1],
+        );
         (dx, dg, db)
     }
 
@@ -893,14 +976,26 @@ impl Backend for GpuBackend {
         assert_eq!(a.len(), b.len(), "add: {:?} vs {:?}", a.shape, b.shape);
         let y = self.alloc(&a.shape, "add output");
         let binds = [self.ro(1, a), self.ro(2, b), self.rw(3, &y)];
-        self.ew(Shader::Elementwise, "add_forward", a.len(), &[relu as u32], &binds);
+        self.ew(
+            Shader::Elementwise,
+            "add_forward",
+            a.len(),
+            &[relu as u32],
+            &binds,
+        );
         y
     }
     fn upsample2_forward(&mut self, x: &GpuTensor) -> GpuTensor {
         let (n, t, c) = (x.shape[0], x.shape[1], x.shape[2]);
         let y = self.alloc(&[n, 2 * t, c], "upsample2 output");
         let binds = [self.ro(1, x), self.rw(3, &y)];
-        self.ew(Shader::Elementwise, "upsample2_forward", y.len(), &[t as u32, c as u32], &binds);
+        self.ew(
+            Shader::Elementwise,
+            "upsample2_forward",
+            y.len(),
+            &[t as u32, c as u32],
+            &binds,
+        );
         y
     }
     fn upsample2_backward(&mut self, dy: &GpuTensor) -> GpuTensor {
@@ -908,36 +1003,83 @@ impl Backend for GpuBackend {
         let t = t2 / 2;
         let dx = self.alloc(&[n, t, c], "upsample2 dx");
         let binds = [self.ro(1, dy), self.rw(3, &dx)];
-        self.ew(Shader::Elementwise, "upsample2_backward", dx.len(), &[t as u32, c as u32], &binds);
+        self.ew(
+            Shader::Elementwise,
+            "upsample2_backward",
+            dx.len(),
+            &[t as u32, c as u32],
+            &binds,
+        );
         dx
     }
     fn last_step_forward(&mut self, x: &GpuTensor) -> GpuTensor {
         let (n, t, c) = (x.shape[0], x.shape[1], x.shape[2]);
         let y = self.alloc(&[n, c], "last_step output");
         let binds = [self.ro(1, x), self.rw(3, &y)];
-        self.ew(Shader::Elementwise, "last_step_forward", n * c, &[t as u32, c as u32], &binds);
+        self.ew(
+            Shader::Elementwise,
+            "last_step_forward",
+            n * c,
+            &[t as u32, c as u32],
+            &binds,
+        );
         y
     }
     fn last_step_backward(&mut self, dy: &GpuTensor, t: usize) -> GpuTensor {
         let (n, c) = (dy.rows(), dy.cols());
         let dx = self.alloc(&[n, t, c], "last_step dx");
         let binds = [self.ro(1, dy), self.rw(3, &dx)];
-        self.ew(Shader::Elementwise, "last_step_backward", n * t * c, &[t as u32, c as u32], &binds);
+        self.ew(
+            Shader::Elementwise,
+            "last_step_backward",
+            n * t * c,
+            &[t as u32, c as u32],
+            &binds,
+        );
         dx
     }
-    fn csr_gather_sum(&mut self, offsets: &GpuIdx, idx: &GpuIdx, rows: usize, x: &GpuTensor) -> GpuTensor {
+    fn csr_gather_sum(
+        &mut self,
+        offsets: &GpuIdx,
+        idx: &GpuIdx,
+        rows: usize,
+        x: &GpuTensor,
+    ) -> GpuTensor {
         let c = x.cols();
         assert_eq!(offsets.len, rows + 1, "csr offsets");
         let mut shape = x.shape.clone();
         shape[0] = rows;
         let y = self.alloc(&shape, "csr_gather_sum output");
-        let binds = [self.ro(1, x), self.rw(3, &y), self.roi(4, offsets), self.roi(5, idx)];
-        self.ew(Shader::Laneconv, "csr_gather_sum", rows * c, &[c as u32], &binds);
+        let binds = [
+            self.ro(1, x),
+            self.rw(3, &y),
+            self.roi(4, offsets),
+            self.roi(5, idx),
+        ];
+        self.ew(
+            Shader::Laneconv,
+            "csr_gather_sum",
+            rows * c,
+            &[c as u32],
+            &binds,
+        );
         y
     }
-    fn pair_add(&mut self, a: &GpuTensor, b: &GpuTensor, ib: &GpuIdx, c: &GpuTensor, ic: &GpuIdx) -> GpuTensor {
+    fn pair_add(
+        &mut self,
+        a: &GpuTensor,
+        b: &GpuTensor,
+        ib: &GpuIdx,
+        c: &GpuTensor,
+        ic: &GpuIdx,
+    ) -> GpuTensor {
         let (p, w) = (a.rows(), a.cols());
-        assert!(ib.len >= p && ic.len >= p, "pair_add: {p} pairs, index lengths {} / {}", ib.len, ic.len);
+        assert!(
+            ib.len >= p && ic.len >= p,
+            "pair_add: {p} pairs, index lengths {} / {}",
+            ib.len,
+            ic.len
+        );
         let y = self.alloc(&a.shape, "pair_add output");
         let binds = [
             self.ro(1, a),
@@ -959,7 +1101,13 @@ impl Backend for GpuBackend {
             let w = x.cols();
             assert_eq!(x.rows(), n, "concat_cols rows");
             let binds = [self.ro(1, x), self.rw(3, &y)];
-            self.ew(Shader::Elementwise, "concat_cols", n * w, &[w as u32, total as u32, off as u32], &binds);
+            self.ew(
+                Shader::Elementwise,
+                "concat_cols",
+                n * w,
+                &[w as u32, total as u32, off as u32],
+                &binds,
+            );
             off += w;
         }
         y
@@ -972,7 +1120,13 @@ impl Backend for GpuBackend {
         for &w in widths {
             let y = self.alloc(&[n, w], "split_cols part");
             let binds = [self.ro(1, x), self.rw(3, &y)];
-            self.ew(Shader::Elementwise, "split_cols", n * w, &[w as u32, c as u32, off as u32], &binds);
+            self.ew(
+                Shader::Elementwise,
+                "split_cols",
+                n * w,
+                &[w as u32, c as u32, off as u32],
+                &binds,
+            );
             off += w;
             outs.push(y);
         }
@@ -982,7 +1136,13 @@ impl Backend for GpuBackend {
         let (n, c) = (x.rows(), x.cols());
         let y = self.alloc(&[n * k, c], "repeat_rows output");
         let binds = [self.ro(1, x), self.rw(3, &y)];
-        self.ew(Shader::Elementwise, "repeat_rows", n * k * c, &[k as u32, c as u32], &binds);
+        self.ew(
+            Shader::Elementwise,
+            "repeat_rows",
+            n * k * c,
+            &[k as u32, c as u32],
+            &binds,
+        );
         y
     }
     fn sum_row_groups(&mut self, dy: &GpuTensor, k: usize) -> GpuTensor {
@@ -990,7 +1150,13 @@ impl Backend for GpuBackend {
         let n = dy.rows() / k;
         let y = self.alloc(&[n, c], "sum_row_groups output");
         let binds = [self.ro(1, dy), self.rw(3, &y)];
-        self.ew(Shader::Elementwise, "sum_row_groups", n * c, &[k as u32, c as u32], &binds);
+        self.ew(
+            Shader::Elementwise,
+            "sum_row_groups",
+            n * c,
+            &[k as u32, c as u32],
+            &binds,
+        );
         y
     }
     fn add_n(&mut self, xs: &[&GpuTensor]) -> GpuTensor {
@@ -1015,7 +1181,12 @@ impl Backend for GpuBackend {
         e
     }
 
-    fn lane_conv_forward(&mut self, x: &GpuTensor, ws: &[&GpuTensor], rels: &[(GpuIdx, GpuIdx)]) -> GpuTensor {
+    fn lane_conv_forward(
+        &mut self,
+        x: &GpuTensor,
+        ws: &[&GpuTensor],
+        rels: &[(GpuIdx, GpuIdx)],
+    ) -> GpuTensor {
         let (m, c) = (x.rows(), x.cols());
         let o = ws[0].shape[0];
         let y = self.alloc(&[m, o], "lane_conv output");
@@ -1070,7 +1241,10 @@ impl Backend for GpuBackend {
         let n = off.rows();
         let (k, t) = (p.num_modes, p.pred_steps);
         assert_eq!(off.cols(), k * t * 2, "pred_loss: offsets {:?}", off.shape);
-        assert!(k <= 24, "pred_loss on the GPU supports at most 24 modes (violator bit mask)");
+        assert!(
+            k <= 24,
+            "pred_loss on the GPU supports at most 24 modes (violator bit mask)"
+        );
         let params = [
             n as u32,
             k as u32,
@@ -1100,8 +1274,18 @@ impl Backend for GpuBackend {
         let binds = [self.ro(9, &part), self.rw(10, &terms8)];
         self.launch(Shader::Loss, "pred_loss_reduce", &params, &binds, [1, 1, 1]);
         let d_cls = self.alloc(&cls.shape, "pred_loss d_cls");
-        let binds = [self.ro(11, &info), self.ro(12, &terms8), self.rw(14, &d_cls)];
-        self.launch(Shader::Loss, "pred_loss_grad_cls", &params, &binds, grid1(n));
+        let binds = [
+            self.ro(11, &info),
+            self.ro(12, &terms8),
+            self.rw(14, &d_cls),
+        ];
+        self.launch(
+            Shader::Loss,
+            "pred_loss_grad_cls",
+            &params,
+            &binds,
+            grid1(n),
+        );
         let d_off = self.alloc(&off.shape, "pred_loss d_off");
         let binds = [
             self.ro(1, off),
@@ -1113,7 +1297,13 @@ impl Backend for GpuBackend {
             self.ro(12, &terms8),
             self.rw(13, &d_off),
         ];
-        self.launch(Shader::Loss, "pred_loss_grad_off", &params, &binds, grid1(n * k * t));
+        self.launch(
+            Shader::Loss,
+            "pred_loss_grad_off",
+            &params,
+            &binds,
+            grid1(n * k * t),
+        );
         let terms = GpuTensor {
             buf: terms8.buf.clone(),
             shape: vec![4],
@@ -1121,7 +1311,14 @@ impl Backend for GpuBackend {
         (terms, d_off, d_cls)
     }
 
-    fn adam_step(&mut self, param: &mut GpuTensor, grad: &GpuTensor, m: &mut GpuTensor, v: &mut GpuTensor, p: &AdamParams) {
+    fn adam_step(
+        &mut self,
+        param: &mut GpuTensor,
+        grad: &GpuTensor,
+        m: &mut GpuTensor,
+        v: &mut GpuTensor,
+        p: &AdamParams,
+    ) {
         assert!(
             param.len() == grad.len() && m.len() == grad.len() && v.len() == grad.len(),
             "adam_step shapes"
@@ -1139,7 +1336,12 @@ impl Backend for GpuBackend {
             f(p.beta2),
             f(p.eps),
         ];
-        let binds = [self.ro(1, grad), self.rw(2, param), self.rw(3, m), self.rw(4, v)];
+        let binds = [
+            self.ro(1, grad),
+            self.rw(2, param),
+            self.rw(3, m),
+            self.rw(4, v),
+        ];
         self.ew(Shader::Adam, "adam_step", grad.len(), &params, &binds);
     }
 }

@@ -37,7 +37,10 @@ impl PoolBuf {
 impl Drop for PoolBuf {
     fn drop(&mut self) {
         if let (Some(b), Ok(mut p)) = (self.buf.take(), self.pool.lock()) {
-            p.free.entry((self.class, self.readback)).or_default().push(b);
+            p.free
+                .entry((self.class, self.readback))
+                .or_default()
+                .push(b);
         }
     }
 }
@@ -76,7 +79,11 @@ impl Pool {
                         | wgpu::BufferUsages::COPY_DST
                 };
                 device.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some(if readback { "lanegcn readback" } else { "lanegcn tensor" }),
+                    label: Some(if readback {
+                        "lanegcn readback"
+                    } else {
+                        "lanegcn tensor"
+                    }),
                     size: class,
                     usage,
                     mapped_at_creation: false,

@@ -1,0 +1,166 @@
+// GroupNorm with one group per row of x[N, F] (channel = f mod C), eps 1e-5, optional fused
+// ReLU. One 64-thread workgroup per row; each thread sums a fixed strided subset and a fixed
+// shared-memory tree combines them, so results repeat bit for bit. dγ/dβ are a fixed-order
+// two-stage reduction: per-chunk partials over rows, then a sum over chunks in order.
+
+struct Params {
+    n: u32,
+    f: u32,
+    c: u32,
+    relu: u32,
+    rows_per_chunk: u32,
+    chunks: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> gamma: array<f32>;
+@group(0) @binding(3) var<storage, read> beta: array<f32>;
+@group(0) @binding(4) var<storage, read_write> y_out: array<f32>;
+@group(0) @binding(5) var<storage, read_write> stats_out: array<f32>;
+@group(0) @binding(6) var<storage, read> stats: array<f32>;
+@group(0) @binding(7) var<storage, read> y: array<f32>;
+@group(0) @binding(8) var<storage, read> dy: array<f32>;
+@group(0) @binding(9) var<storage, read_write> dx: array<f32>;
+@group(0) @binding(10) var<storage, read_write> part_out: array<f32>;
+@group(0) @binding(11) var<storage, read> part: array<f32>;
+@group(0) @binding(12) var<storage, read_write> dgamma: array<f32>;
+@group(0) @binding(13) var<storage, read_write> dbeta: array<f32>;
+
+const WG: u32 = 64u;
+var<workgroup> red: array<f32, 64>;
+
+// Fixed-shape tree sum over the workgroup (identical order on every adapter).
+fn wg_sum(v: f32, lid: u32) -> f32 {
+    red[lid] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s = s / 2u) {
+        if lid < s {
+            red[lid] = red[lid] + red[lid + s];
+        }
+        workgroupBarrier();
+    }
+    let r = red[0];
+    workgroupBarrier();
+    return r;
+}
+
+@compute @workgroup_size(64, 1, 1)
+fn group_norm_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let row = wid.y * nwg.x + wid.x;
+    if row >= P.n {
+        return;
+    }
+    let f = P.f;
+    let base = row * f;
+    let nf = f32(f);
+    var s = 0.0;
+    for (var j = lid; j < f; j += WG) {
+        s = s + x[base + j];
+    }
+    let mean = wg_sum(s, lid) / nf;
+    var q = 0.0;
+    for (var j = lid; j < f; j += WG) {
+        let d = x[base + j] - mean;
+        q = q + d * d;
+    }
+    let variance = wg_sum(q, lid) / nf;
+    let rstd = 1.0 / sqrt(variance + 1e-5);
+    for (var j = lid; j < f; j += WG) {
+        let ch = j % P.c;
+        var h = (x[base + j] - mean) * rstd * gamma[ch] + beta[ch];
+        if P.relu != 0u {
+            h = max(h, 0.0);
+        }
+        y_out[base + j] = h;
+    }
+    if lid == 0u {
+        stats_out[2u * row] = mean;
+        stats_out[2u * row + 1u] = rstd;
+    }
+}
+
+// dy after the ReLU mask (the mask reads the forward output y).
+fn masked_dy(i: u32) -> f32 {
+    if P.relu != 0u && y[i] <= 0.0 {
+        return 0.0;
+    }
+    return dy[i];
+}
+
+// dx = rstd·(g − mean(g) − x̂·mean(g·x̂)), g = dy·γ.
+@compute @workgroup_size(64, 1, 1)
+fn group_norm_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let row = wid.y * nwg.x + wid.x;
+    if row >= P.n {
+        return;
+    }
+    let f = P.f;
+    let base = row * f;
+    let nf = f32(f);
+    let mean = stats[2u * row];
+    let rstd = stats[2u * row + 1u];
+    var sg = 0.0;
+    var sgx = 0.0;
+    for (var j = lid; j < f; j += WG) {
+        let g = masked_dy(base + j) * gamma[j % P.c];
+        let xh = (x[base + j] - mean) * rstd;
+        sg = sg + g;
+        sgx = sgx + g * xh;
+    }
+    let mg = wg_sum(sg, lid) / nf;
+    let mgx = wg_sum(sgx, lid) / nf;
+    for (var j = lid; j < f; j += WG) {
+        let g = masked_dy(base + j) * gamma[j % P.c];
+        let xh = (x[base + j] - mean) * rstd;
+        dx[base + j] = rstd * (g - mg - xh * mgx);
+    }
+}
+
+// Stage 1 of dγ/dβ: part_out[chunk, 2C] = (Σ d·x̂, Σ d) over the chunk's rows, per channel;
+// grid (ceil(C / 64), chunks), one thread per channel.
+@compute @workgroup_size(64, 1, 1)
+fn group_norm_backward_params(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let ch = wid.x * WG + lid;
+    let c = P.c;
+    if ch >= c {
+        return;
+    }
+    let f = P.f;
+    let l = f / c;
+    let r0 = wid.y * P.rows_per_chunk;
+    let r1 = min(P.n, r0 + P.rows_per_chunk);
+    var ag = 0.0;
+    var ab = 0.0;
+    for (var r = r0; r < r1; r++) {
+        let mean = stats[2u * r];
+        let rstd = stats[2u * r + 1u];
+        for (var li = 0u; li < l; li++) {
+            let i = r * f + li * c + ch;
+            let d = masked_dy(i);
+            ag = ag + d * ((x[i] - mean) * rstd);
+            ab = ab + d;
+        }
+    }
+    part_out[wid.y * 2u * c + ch] = ag;
+    part_out[wid.y * 2u * c + c + ch] = ab;
+}
+
+// Stage 2: dγ, dβ = Σ over chunks in order; one thread per value of [2C].
+@compute @workgroup_size(64, 1, 1)
+fn group_norm_backward_reduce(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = wid.x * WG + lid;
+    let c = P.c;
+    if i >= 2u * c {
+        return;
+    }
+    var s = 0.0;
+    for (var k = 0u; k < P.chunks; k++) {
+        s = s + part[k * 2u * c + i];
+    }
+    if i < c {
+        dgamma[i] = s;
+    } else {
+        dbeta[i - c] = s;
+    }
+}

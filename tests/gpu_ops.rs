@@ -1,0 +1,574 @@
+//! Every Backend op, forward and backward, on the GPU backend against `CpuBackend<f32>` with the
+//! same random inputs at several shapes (odd sizes off the 64-wide tiles, zero rows, the C = 128
+//! LaneGCN widths). Every element is compared:
+//! - `Elem(t)`: |gpu − cpu| ≤ t·max(1, |cpu|) (element-wise ops, copies, gathers);
+//! - `Rel(t)`: |gpu − cpu| ≤ t·max|cpu| + 1e-7 (matrix products and other reductions, whose
+//!   summation order differs from the CPU's);
+//! - `Exact`: bit-equal (index copies and counts).
+//! Each case also runs twice on the GPU and must repeat bit for bit.
+//! With no adapter the tests fail (CI installs Mesa lavapipe): they never skip.
+
+use lanegcn::backend::cpu::CpuBackend;
+use lanegcn::backend::gpu::GpuBackend;
+use lanegcn::backend::{AdamParams, Backend, Csr, LossInputs, LossParams};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+#[derive(Clone, Copy, Debug)]
+enum Tol {
+    Exact,
+    Elem(f32),
+    Rel(f32),
+}
+
+struct Out {
+    name: String,
+    shape: Vec<usize>,
+    data: Vec<f32>,
+    tol: Tol,
+}
+
+type Outs = Vec<Out>;
+
+fn out<B: Backend>(be: &mut B, o: &mut Outs, name: &str, t: &B::T, tol: Tol) {
+    let shape = be.shape(t).to_vec();
+    let data = be.download(t);
+    o.push(Out {
+        name: name.to_string(),
+        shape,
+        data,
+        tol,
+    });
+}
+
+fn gpu() -> GpuBackend {
+    GpuBackend::new().unwrap_or_else(|e| {
+        panic!("the GPU tests need a wgpu adapter (CI installs Mesa lavapipe): {e:#}")
+    })
+}
+
+fn rnd(seed: u64, n: usize, lo: f32, hi: f32) -> Vec<f32> {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    (0..n).map(|_| r.gen_range(lo..hi)).collect()
+}
+
+fn compare(case: &str, cpu: &Outs, gpu: &Outs) {
+    assert_eq!(cpu.len(), gpu.len(), "{case}: output count");
+    for (c, g) in cpu.iter().zip(gpu) {
+        assert_eq!(c.shape, g.shape, "{case}/{}: shape", c.name);
+        assert_eq!(c.data.len(), g.data.len(), "{case}/{}: length", c.name);
+        let maxc = c.data.iter().fold(0f32, |a, &b| a.max(b.abs()));
+        let mut worst = (0f32, 0usize);
+        for (i, (&a, &b)) in c.data.iter().zip(&g.data).enumerate() {
+            let err = (a - b).abs();
+            let ok = match c.tol {
+                Tol::Exact => a.to_bits() == b.to_bits() || (a == 0.0 && b == 0.0),
+                Tol::Elem(t) => err <= t * a.abs().max(1.0),
+                Tol::Rel(t) => err <= t * maxc + 1e-7,
+            };
+            assert!(
+                ok && b.is_finite() == a.is_finite(),
+                "{case}/{} [{i}] of {:?}: gpu {b} vs cpu {a} (|d| = {err:e}, max|cpu| = {maxc}, tol {:?})",
+                c.name,
+                c.shape,
+                c.tol
+            );
+            if err > worst.0 {
+                worst = (err, i);
+            }
+        }
+        eprintln!(
+            "{case}/{}: {:?} max|d| = {:.2e} (max|cpu| {:.2e})",
+            c.name, c.shape, worst.0, maxc
+        );
+    }
+}
+
+fn bit_identical(case: &str, a: &Outs, b: &Outs) {
+    for (x, y) in a.iter().zip(b) {
+        let same = x
+            .data
+            .iter()
+            .zip(&y.data)
+            .all(|(p, q)| p.to_bits() == q.to_bits());
+        assert!(same, "{case}/{}: two GPU runs differ", x.name);
+    }
+}
+
+/// Run a generic case on the CPU and twice on the GPU; compare and check repeatability.
+macro_rules! check {
+    ($g:expr, $case:expr, $f:ident $(, $arg:expr)*) => {{
+        let case = $case;
+        let c = $f(&mut CpuBackend::<f32>::new() $(, $arg)*);
+        let g1 = $f($g $(, $arg)*);
+        let g2 = $f($g $(, $arg)*);
+        compare(&case, &c, &g1);
+        bit_identical(&case, &g1, &g2);
+    }};
+}
+
+// ---------------------------------------------------------------- linear
+
+fn linear_case<B: Backend>(be: &mut B, n: usize, i: usize, o: usize, bias: bool) -> Outs {
+    let s = (n * 7 + i * 13 + o) as u64;
+    let x = be.upload(&rnd(s, n * i, -1.0, 1.0), &[n, i]);
+    let w = be.upload(&rnd(s + 1, o * i, -0.5, 0.5), &[o, i]);
+    let b = be.upload(&rnd(s + 2, o, -1.0, 1.0), &[o]);
+    let dy = be.upload(&rnd(s + 3, n * o, -1.0, 1.0), &[n, o]);
+    let y = be.linear_forward(&x, &w, bias.then_some(&b));
+    let (dx, dw, db) = be.linear_backward(&x, &w, &dy, true, bias);
+    let (dx2, _, _) = be.linear_backward(&x, &w, &dy, false, false);
+    assert!(dx2.is_none());
+    let mut v = Vec::new();
+    out(be, &mut v, "y", &y, Tol::Rel(1e-5));
+    out(be, &mut v, "dx", &dx.unwrap(), Tol::Rel(1e-5));
+    out(be, &mut v, "dw", &dw, Tol::Rel(1e-5));
+    if let Some(db) = db {
+        out(be, &mut v, "db", &db, Tol::Rel(1e-5));
+    }
+    v
+}
+
+#[test]
+fn linear_forward_backward() {
+    let g = &mut gpu();
+    for &(n, i, o, bias) in &[
+        (1, 1, 1, true),
+        (37, 13, 29, true),
+        (65, 130, 3, false),
+        (0, 5, 7, true),
+        (130, 128, 128, true),
+        (333, 128, 128, false),
+        (70, 384, 128, true),
+        (4100, 33, 17, true), // long reduction: split-K for dw
+        (9000, 2, 128, true), // the map_net input linear shape (I = 2)
+    ] {
+        check!(
+            g,
+            format!("linear n={n} i={i} o={o} bias={bias}"),
+            linear_case,
+            n,
+            i,
+            o,
+            bias
+        );
+    }
+}
+
+// ---------------------------------------------------------------- conv1d
+
+fn conv_case<B: Backend>(be: &mut B, d: (usize, usize, usize, usize, usize, usize)) -> Outs {
+    let (n, t, ci, co, k, stride) = d;
+    let s = (n * 3 + t * 5 + ci * 7 + co + k + stride) as u64;
+    let x = be.upload(&rnd(s, n * t * ci, -1.0, 1.0), &[n, t, ci]);
+    let w = be.upload(&rnd(s + 1, co * ci * k, -0.5, 0.5), &[co, ci, k]);
+    let y = be.conv1d_forward(&x, &w, stride);
+    let to = be.shape(&y)[1];
+    let dy = be.upload(&rnd(s + 2, n * to * co, -1.0, 1.0), &[n, to, co]);
+    let (dx, dw) = be.conv1d_backward(&x, &w, &dy, stride, true);
+    let mut v = Vec::new();
+    out(be, &mut v, "y", &y, Tol::Rel(1e-5));
+    out(be, &mut v, "dx", &dx.unwrap(), Tol::Rel(1e-5));
+    out(be, &mut v, "dw", &dw, Tol::Rel(1e-5));
+    v
+}
+
+#[test]
+fn conv1d_forward_backward() {
+    let g = &mut gpu();
+    for &d in &[
+        (3, 20, 3, 4, 3, 1),
+        (5, 20, 4, 6, 3, 2),
+        (2, 10, 6, 6, 1, 2),
+        (7, 5, 8, 8, 3, 2),
+        (4, 9, 5, 3, 3, 2),
+        (0, 20, 3, 4, 3, 1),
+        (48, 20, 32, 32, 3, 1),
+        (40, 10, 64, 128, 3, 1),
+        (32, 5, 128, 128, 3, 1),
+    ] {
+        check!(g, format!("conv1d {d:?}"), conv_case, d);
+    }
+}
+
+// ---------------------------------------------------------------- group norm
+
+fn gn_case<B: Backend>(be: &mut B, n: usize, l: usize, c: usize, relu: bool) -> Outs {
+    let s = (n * 11 + l * 3 + c) as u64;
+    let x = be.upload(&rnd(s, n * l * c, -2.0, 3.0), &[n, l * c]);
+    let gm = be.upload(&rnd(s + 1, c, 0.5, 1.5), &[c]);
+    let bt = be.upload(&rnd(s + 2, c, -0.5, 0.5), &[c]);
+    let dy = be.upload(&rnd(s + 3, n * l * c, -1.0, 1.0), &[n, l * c]);
+    let (y, st) = be.group_norm_forward(&x, &gm, &bt, relu);
+    let (dx, dg, db) = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu);
+    let mut v = Vec::new();
+    out(be, &mut v, "y", &y, Tol::Elem(2e-5));
+    out(be, &mut v, "stats", &st, Tol::Elem(2e-5));
+    out(be, &mut v, "dx", &dx, Tol::Rel(5e-5));
+    out(be, &mut v, "dgamma", &dg, Tol::Rel(5e-5));
+    out(be, &mut v, "dbeta", &db, Tol::Rel(5e-5));
+    v
+}
+
+#[test]
+fn group_norm_forward_backward() {
+    let g = &mut gpu();
+    for &(n, l, c, relu) in &[
+        (1, 1, 5, false),
+        (33, 1, 128, true),
+        (7, 20, 32, false),
+        (200, 10, 64, true),
+        (0, 1, 8, true),
+        (3000, 1, 128, true),
+        (5, 3, 3, true),
+    ] {
+        check!(
+            g,
+            format!("group_norm n={n} l={l} c={c} relu={relu}"),
+            gn_case,
+            n,
+            l,
+            c,
+            relu
+        );
+    }
+}
+
+// ---------------------------------------------------------------- element-wise family
+
+fn elementwise_case<B: Backend>(be: &mut B, n: usize, t: usize, c: usize) -> Outs {
+    let s = (n * 5 + t * 3 + c) as u64;
+    let mut v = Vec::new();
+    let x = be.upload(&rnd(s, n * t * c, -1.0, 1.0), &[n, t, c]);
+    let x2 = be.upload(&rnd(s + 1, n * t * c, -1.0, 1.0), &[n, t, c]);
+    let x3 = be.upload(&rnd(s + 2, n * t * c, -1.0, 1.0), &[n, t, c]);
+    let r = be.relu_forward(&x);
+    out(be, &mut v, "relu_forward", &r, Tol::Exact);
+    let rb = be.relu_backward(&r, &x2);
+    out(be, &mut v, "relu_backward", &rb, Tol::Exact);
+    let a = be.add_forward(&x, &x2, false);
+    out(be, &mut v, "add", &a, Tol::Exact);
+    let ar = be.add_forward(&x, &x2, true);
+    out(be, &mut v, "add_relu", &ar, Tol::Exact);
+    let same = be.add_forward(&x, &x, true);
+    out(be, &mut v, "add_same_input", &same, Tol::Exact);
+    let an = be.add_n(&[&x, &x2, &x3]);
+    out(be, &mut v, "add_n3", &an, Tol::Exact);
+    let a1 = be.add_n(&[&x3]);
+    out(be, &mut v, "add_n1", &a1, Tol::Exact);
+    let up = be.upsample2_forward(&x);
+    out(be, &mut v, "upsample2_forward", &up, Tol::Elem(1e-6));
+    let dyu = be.upload(&rnd(s + 3, n * 2 * t * c, -1.0, 1.0), &[n, 2 * t, c]);
+    let ub = be.upsample2_backward(&dyu);
+    out(be, &mut v, "upsample2_backward", &ub, Tol::Elem(1e-6));
+    let ls = be.last_step_forward(&x);
+    out(be, &mut v, "last_step_forward", &ls, Tol::Exact);
+    let lb = be.last_step_backward(&ls, t);
+    out(be, &mut v, "last_step_backward", &lb, Tol::Exact);
+    // Column ops on [n, t·c] views.
+    let m1 = be.reshape(&x, &[n, t * c]);
+    let m2 = be.upload(&rnd(s + 4, n * 3, -1.0, 1.0), &[n, 3]);
+    let cc = be.concat_cols(&[&m1, &m2, &m1]);
+    out(be, &mut v, "concat_cols", &cc, Tol::Exact);
+    for (j, p) in be.split_cols(&cc, &[t * c, 3, t * c]).iter().enumerate() {
+        out(be, &mut v, &format!("split_cols.{j}"), p, Tol::Exact);
+    }
+    let rr = be.repeat_rows(&m2, 6);
+    out(be, &mut v, "repeat_rows", &rr, Tol::Exact);
+    let dyr = be.upload(&rnd(s + 5, n * 6 * t * c, -1.0, 1.0), &[n * 6, t * c]);
+    let sg = be.sum_row_groups(&dyr, 6);
+    out(be, &mut v, "sum_row_groups", &sg, Tol::Exact);
+    // dest_offsets on off[n, K·T·2], K = 3.
+    let kk = 3;
+    let off = be.upload(&rnd(s + 6, n * kk * t * 2, -30.0, 30.0), &[n, kk * t * 2]);
+    let ctrs = be.upload(&rnd(s + 7, n * 2, -50.0, 50.0), &[n, 2]);
+    let e = be.dest_offsets(&off, &ctrs, kk);
+    out(be, &mut v, "dest_offsets", &e, Tol::Exact);
+    let z = be.zeros(&[n, 7]);
+    out(be, &mut v, "zeros", &z, Tol::Exact);
+    v
+}
+
+#[test]
+fn elementwise_ops() {
+    let g = &mut gpu();
+    for &(n, t, c) in &[
+        (1, 1, 1),
+        (3, 5, 7),
+        (0, 4, 8),
+        (17, 20, 32),
+        (40, 10, 128),
+        (9, 2, 3),
+    ] {
+        check!(
+            g,
+            format!("elementwise n={n} t={t} c={c}"),
+            elementwise_case,
+            n,
+            t,
+            c
+        );
+    }
+}
+
+// ---------------------------------------------------------------- gathers and LaneConv
+
+fn rand_csr(seed: u64, rows: usize, cols: usize, nnz: usize) -> Csr {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    let (mut u, mut v) = (Vec::new(), Vec::new());
+    if rows > 0 && cols > 0 {
+        for _ in 0..nnz {
+            u.push(r.gen_range(0..rows as u32));
+            v.push(r.gen_range(0..cols as u32));
+        }
+    }
+    Csr::from_edges(rows, &u, &v)
+}
+
+fn gather_case<B: Backend>(be: &mut B, rows: usize, src: usize, c: usize, nnz: usize) -> Outs {
+    let s = (rows * 3 + src + c + nnz) as u64;
+    let csr = rand_csr(s, rows, src, nnz);
+    let tr = csr.transpose(src);
+    let x = be.upload(&rnd(s + 1, src * c, -1.0, 1.0), &[src, c]);
+    let (o, i) = (be.upload_idx(&csr.offsets), be.upload_idx(&csr.idx));
+    let y = be.csr_gather_sum(&o, &i, rows, &x);
+    let dy = be.upload(&rnd(s + 2, rows * c, -1.0, 1.0), &[rows, c]);
+    let (to, ti) = (be.upload_idx(&tr.offsets), be.upload_idx(&tr.idx));
+    let dx = be.csr_gather_sum(&to, &ti, src, &dy);
+    let mut v = Vec::new();
+    // Same summation order as the CPU (CSR order from zero): equal up to FMA-free rounding.
+    out(be, &mut v, "gather", &y, Tol::Elem(1e-6));
+    out(be, &mut v, "gather_transposed", &dx, Tol::Elem(1e-6));
+    // pair_add: P pairs over b[rows], c[src].
+    let p = nnz;
+    let ib: Vec<u32> = csr.idx.iter().map(|&j| j % rows.max(1) as u32).collect();
+    let a = be.upload(&rnd(s + 3, p * c, -1.0, 1.0), &[p, c]);
+    let bb = be.upload(&rnd(s + 4, rows * c, -1.0, 1.0), &[rows, c]);
+    let (ibd, icd) = (be.upload_idx(&ib), be.upload_idx(&csr.idx));
+    let pa = be.pair_add(&a, &bb, &ibd, &x, &icd);
+    out(be, &mut v, "pair_add", &pa, Tol::Exact);
+    v
+}
+
+#[test]
+fn csr_gather_sum_and_pair_add() {
+    let g = &mut gpu();
+    for &(rows, src, c, nnz) in &[
+        (1, 1, 1, 1),
+        (13, 9, 5, 40),
+        (50, 60, 128, 300),
+        (0, 5, 8, 0),
+        (20, 20, 16, 0),
+        (7, 3, 3, 2),
+        (2000, 2000, 128, 6000),
+    ] {
+        check!(
+            g,
+            format!("gather rows={rows} src={src} c={c} nnz={nnz}"),
+            gather_case,
+            rows,
+            src,
+            c,
+            nnz
+        );
+    }
+}
+
+fn lane_conv_case<B: Backend>(be: &mut B, m: usize, c: usize, nrel: usize) -> Outs {
+    let s = (m * 3 + c + nrel) as u64;
+    let x = be.upload(&rnd(s, m * c, -1.0, 1.0), &[m, c]);
+    let mut ws = Vec::new();
+    for r in 0..=nrel {
+        ws.push(be.upload(&rnd(s + 10 + r as u64, c * c, -0.3, 0.3), &[c, c]));
+    }
+    let mut rels = Vec::new();
+    let mut rels_t = Vec::new();
+    for r in 0..nrel {
+        // Relation 1 is empty, as a far dilation often is.
+        let nnz = if r == 1 { 0 } else { m + r * 3 };
+        let csr = rand_csr(s + 100 + r as u64, m, m, nnz);
+        let tr = csr.transpose(m);
+        rels.push((be.upload_idx(&csr.offsets), be.upload_idx(&csr.idx)));
+        rels_t.push((be.upload_idx(&tr.offsets), be.upload_idx(&tr.idx)));
+    }
+    let wr: Vec<&B::T> = ws.iter().collect();
+    let y = be.lane_conv_forward(&x, &wr, &rels);
+    let dy = be.upload(&rnd(s + 1, m * c, -1.0, 1.0), &[m, c]);
+    let (dx, dws) = be.lane_conv_backward(&x, &wr, &rels, &rels_t, &dy, true);
+    let mut v = Vec::new();
+    out(be, &mut v, "y", &y, Tol::Rel(1e-5));
+    out(be, &mut v, "dx", &dx.unwrap(), Tol::Rel(1e-5));
+    for (r, dw) in dws.iter().enumerate() {
+        out(be, &mut v, &format!("dw{r}"), dw, Tol::Rel(1e-5));
+    }
+    v
+}
+
+#[test]
+fn lane_conv_forward_backward() {
+    let g = &mut gpu();
+    for &(m, c, nrel) in &[(1, 4, 2), (37, 16, 3), (300, 128, 4), (0, 8, 2)] {
+        check!(
+            g,
+            format!("lane_conv m={m} c={c} rels={nrel}"),
+            lane_conv_case,
+            m,
+            c,
+            nrel
+        );
+    }
+}
+
+// ---------------------------------------------------------------- loss
+
+fn loss_case<B: Backend>(be: &mut B, n: usize, k: usize, t: usize) -> Outs {
+    let s = (n * 3 + k * 5 + t) as u64;
+    let mut r = ChaCha8Rng::seed_from_u64(s);
+    // Regressed offsets near the truth (so modes fall on both sides of cls_th), world frames
+    // with rotation, and validity masks with gaps and some actors without any.
+    let mut ctrs = Vec::new();
+    let mut frames = Vec::new();
+    let mut gt = Vec::new();
+    let mut has = Vec::new();
+    let mut off = Vec::new();
+    for a in 0..n {
+        let (cx, cy) = (r.gen_range(-20.0..20.0f32), r.gen_range(-20.0..20.0f32));
+        let th: f32 = r.gen_range(-3.0..3.0);
+        let (o1, o2) = (r.gen_range(-100.0..100.0f32), r.gen_range(-100.0..100.0f32));
+        let fr = [th.cos(), th.sin(), -th.sin(), th.cos(), o1, o2];
+        let mut local = Vec::new();
+        for ti in 0..t {
+            let lx = ti as f32 * 1.5 + r.gen_range(-0.3..0.3f32);
+            let ly = ti as f32 * 0.2;
+            local.push((lx, ly));
+            let (wx, wy) = (
+                (lx + cx) * fr[0] + (ly + cy) * fr[2] + fr[4],
+                (lx + cx) * fr[1] + (ly + cy) * fr[3] + fr[5],
+            );
+            gt.extend([wx, wy]);
+            let h = if a % 7 == 3 {
+                0.0
+            } else if r.gen_bool(0.8) {
+                1.0
+            } else {
+                0.0
+            };
+            has.push(h);
+        }
+        for m in 0..k {
+            let sc = 0.3 * m as f32;
+            for &(lx, ly) in &local {
+                off.push(lx + r.gen_range(-1.0..1.0f32) * (0.5 + sc));
+                off.push(ly + r.gen_range(-1.0..1.0f32) * (0.5 + sc));
+            }
+        }
+        ctrs.extend([cx, cy]);
+        frames.extend(fr);
+    }
+    let cls = rnd(s + 9, n * k, -1.0, 1.0);
+    let inp = LossInputs {
+        ctrs: be.upload(&ctrs, &[n, 2]),
+        frames: be.upload(&frames, &[n, 6]),
+        gt: be.upload(&gt, &[n, t, 2]),
+        has: be.upload(&has, &[n, t]),
+        _idx: std::marker::PhantomData,
+    };
+    let offd = be.upload(&off, &[n, k * t * 2]);
+    let clsd = be.upload(&cls, &[n, k]);
+    let p = LossParams {
+        num_modes: k,
+        pred_steps: t,
+        cls_coef: 1.0,
+        reg_coef: 1.0,
+        mgn: 0.2,
+        cls_th: 2.0,
+        cls_ignore: 0.2,
+    };
+    let (terms, d_off, d_cls) = be.pred_loss(&offd, &clsd, &inp, &p);
+    let mut v = Vec::new();
+    let tv = be.download(&terms);
+    let sums = be.upload(&[tv[0], tv[2]], &[2]);
+    let counts = be.upload(&[tv[1], tv[3]], &[2]);
+    out(be, &mut v, "terms.sums", &sums, Tol::Rel(1e-5));
+    out(be, &mut v, "terms.counts", &counts, Tol::Exact);
+    out(be, &mut v, "d_off", &d_off, Tol::Elem(1e-6));
+    out(be, &mut v, "d_cls", &d_cls, Tol::Elem(1e-6));
+    v
+}
+
+#[test]
+fn pred_loss_terms_and_gradients() {
+    let g = &mut gpu();
+    for &(n, k, t) in &[(1, 1, 1), (5, 3, 6), (64, 6, 30), (1000, 6, 30), (0, 6, 30)] {
+        check!(
+            g,
+            format!("pred_loss n={n} k={k} t={t}"),
+            loss_case,
+            n,
+            k,
+            t
+        );
+    }
+}
+
+// ---------------------------------------------------------------- Adam
+
+fn adam_case<B: Backend>(be: &mut B, n: usize, step: u32) -> Outs {
+    let s = n as u64 + step as u64;
+    let mut p = be.upload(&rnd(s, n, -1.0, 1.0), &[n]);
+    let g = be.upload(&rnd(s + 1, n, -1e-2, 1e-2), &[n]);
+    let mut m = be.upload(&rnd(s + 2, n, -1e-3, 1e-3), &[n]);
+    let mut v = be.upload(&rnd(s + 3, n, 0.0, 1e-5), &[n]);
+    let keep = p.clone();
+    let ap = AdamParams {
+        lr: 1e-3,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        step,
+    };
+    be.adam_step(&mut p, &g, &mut m, &mut v, &ap);
+    be.adam_step(
+        &mut p,
+        &g,
+        &mut m,
+        &mut v,
+        &AdamParams {
+            step: step + 1,
+            ..ap
+        },
+    );
+    let mut o = Vec::new();
+    out(be, &mut o, "param", &p, Tol::Elem(1e-6));
+    out(be, &mut o, "m", &m, Tol::Elem(1e-6));
+    out(be, &mut o, "v", &v, Tol::Elem(1e-6));
+    // Copy on write: the clone taken before the step keeps the old values.
+    out(be, &mut o, "param_clone_untouched", &keep, Tol::Exact);
+    o
+}
+
+#[test]
+fn adam_step_matches_torch_formula() {
+    let g = &mut gpu();
+    for &(n, step) in &[(1, 1), (1000, 1), (12345, 7), (0, 1)] {
+        check!(g, format!("adam n={n} step={step}"), adam_case, n, step);
+    }
+}
+
+// ---------------------------------------------------------------- limits
+
+#[test]
+fn too_large_a_tensor_is_a_clear_error() {
+    let mut g = gpu();
+    let lim = g.context().limits.max_storage_buffer_binding_size;
+    let n = (lim / 4 + 1) as usize;
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| g.zeros(&[n, 1])));
+    let msg = match r {
+        Ok(_) => panic!("a tensor over the binding limit was accepted"),
+        Err(e) => e.downcast_ref::<String>().cloned().unwrap_or_default(),
+    };
+    assert!(
+        msg.contains("max_storage_buffer_binding_size") && msg.contains("zeros"),
+        "{msg}"
+    );
+}
