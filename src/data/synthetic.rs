@@ -136,6 +136,9 @@ pub struct SyntheticWorld {
     pub cfg: SyntheticConfig,
     pub map: Arc<LaneMap>,
     kinds: Vec<Kind>,
+    /// Road lanes, and those of them that end at an intersection (agent start candidates).
+    roads: Vec<usize>,
+    approach: Vec<usize>,
 }
 
 struct LaneDraft {
@@ -383,7 +386,7 @@ impl SyntheticWorld {
             }
         }
         let base = 10_000_000i64 + (seed % 1000) as i64 * 100_000;
-        let kinds = drafts.iter().map(|d| d.kind).collect();
+        let kinds: Vec<Kind> = drafts.iter().map(|d| d.kind).collect();
         let lanes: Vec<Lane> = drafts
             .into_iter()
             .enumerate()
@@ -402,11 +405,26 @@ impl SyntheticWorld {
         let city = format!("SYN{seed}");
         let map = LaneMap::from_lanes(&city, lanes, "synthetic world")
             .expect("synthetic lanes are consistent");
+        let roads: Vec<usize> = (0..map.lanes.len())
+            .filter(|&i| kinds[i] == Kind::Road)
+            .collect();
+        let approach: Vec<usize> = roads
+            .iter()
+            .copied()
+            .filter(|&i| {
+                map.lanes[i].successors.iter().any(|&id| {
+                    map.lane_index(id)
+                        .is_some_and(|j| kinds[j] == Kind::Connector)
+                })
+            })
+            .collect();
         SyntheticWorld {
             seed,
             cfg: cfg.clone(),
             map: Arc::new(map),
             kinds,
+            roads,
+            approach,
         }
     }
 
@@ -544,11 +562,19 @@ impl SyntheticWorld {
         rng.set_stream(index.wrapping_add(1));
         let n_steps = self.cfg.steps;
         let lanes = &self.map.lanes;
-        let roads: Vec<usize> = (0..lanes.len())
-            .filter(|&i| self.kinds[i] == Kind::Road)
-            .collect();
-        // Agent: a moving vehicle on a road lane.
-        let agent_lane = roads[rng.gen_range(0..roads.len())];
+        // Agent: a moving vehicle on a road lane; half of the time on the last segments
+        // before an intersection, so that many agents turn or choose at a fork.
+        let (roads, approach) = (&self.roads, &self.approach);
+        let agent_lane = if !approach.is_empty() && rng.gen::<bool>() {
+            let l = approach[rng.gen_range(0..approach.len())];
+            // Sometimes one segment earlier.
+            match lanes[l].predecessors.first() {
+                Some(&p) if rng.gen::<bool>() => self.map.lane_index(p).unwrap_or(l),
+                _ => l,
+            }
+        } else {
+            roads[rng.gen_range(0..roads.len())]
+        };
         let agent_xy = self.drive(&mut rng, agent_lane, true);
         let centre = agent_xy[n_steps.min(20) - 1];
         let near = self.map.lanes_in_bbox(centre[0], centre[1], 80.0);
