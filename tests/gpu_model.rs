@@ -1,0 +1,213 @@
+//! The whole LaneGCN training step on the GPU against the CPU reference: forward (every stage
+//! output, offsets, scores), pred_loss terms, every parameter gradient from
+//! `LaneGcn::loss_and_grads`, and one Adam step; for `ModelConfig::tiny()` and for the
+//! default (paper) config on a small batch. Tolerances, per tensor, relative to its largest
+//! CPU magnitude m = max|cpu|:
+//! - forward stage outputs / offsets / scores: |gpu − cpu| ≤ 1e-5·m + 1e-6;
+//! - loss sums: ≤ 1e-4 relative; loss counts: exact;
+//! - gradients: ≤ 5e-4·m + 1e-7 (long chains of GN backward amplify rounding differences);
+//! - parameters after Adam (step 1, where the update is ≈ lr·sign(g)): ≤ 2·lr everywhere and
+//!   ≤ 1e-6·max(1, |p|) for at least 99% of elements.
+//! Also: two steps from the same state are bit-identical on the GPU, and a repeated step of
+//! the same batch allocates no new buffers.
+
+use lanegcn::backend::cpu::CpuBackend;
+use lanegcn::backend::gpu::GpuBackend;
+use lanegcn::backend::{AdamParams, Backend};
+use lanegcn::config::{LossConfig, ModelConfig};
+use lanegcn::data::batch::Batch;
+use lanegcn::data::toy::toy_scenario;
+use lanegcn::model::{DevBatch, LaneGcn, ParamSet};
+
+const LR: f32 = 1e-3;
+
+struct StepOut {
+    /// (name, values) of the forward outputs.
+    fwd: Vec<(String, Vec<f32>)>,
+    terms: Vec<f32>,
+    grads: Vec<Vec<f32>>,
+    params: Vec<Vec<f32>>,
+}
+
+fn train_step<B: Backend>(be: &mut B, cfg: &ModelConfig, ps: &ParamSet, batch: &Batch) -> StepOut {
+    let bt = DevBatch::upload(be, batch, cfg);
+    let mut model = LaneGcn::new(be, cfg, ps);
+    let (terms, grads, fw) = model.loss_and_grads(be, &bt, &LossConfig::default());
+    let mut fwd = Vec::new();
+    for (name, v) in &fw.stages {
+        fwd.push((name.to_string(), be.download(fw.tape.val(*v))));
+    }
+    fwd.push(("off".into(), be.download(fw.tape.val(fw.off))));
+    fwd.push(("cls".into(), be.download(fw.tape.val(fw.cls))));
+    drop(fw);
+    let terms = be.download(&terms);
+    let gh: Vec<Vec<f32>> = grads.iter().map(|g| be.download(g)).collect();
+    let ap = AdamParams {
+        lr: LR,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        step: 1,
+    };
+    for (i, g) in grads.iter().enumerate() {
+        let shape = be.shape(g).to_vec();
+        let mut m = be.zeros(&shape);
+        let mut v = be.zeros(&shape);
+        let mut p = model.params[i].clone();
+        be.adam_step(&mut p, g, &mut m, &mut v, &ap);
+        model.params[i] = p;
+    }
+    let params = model.params.iter().map(|p| be.download(p)).collect();
+    StepOut {
+        fwd,
+        terms,
+        grads: gh,
+        params,
+    }
+}
+
+fn max_abs(v: &[f32]) -> f32 {
+    v.iter().fold(0f32, |a, &b| a.max(b.abs()))
+}
+
+fn check_rel(what: &str, g: &[f32], c: &[f32], rel: f32, abs: f32) -> f32 {
+    assert_eq!(g.len(), c.len(), "{what}: length");
+    let m = max_abs(c);
+    let mut worst = 0f32;
+    for (i, (&a, &b)) in g.iter().zip(c).enumerate() {
+        let d = (a - b).abs();
+        assert!(
+            d <= rel * m + abs && a.is_finite(),
+            "{what}[{i}]: gpu {a} vs cpu {b} (|d| {d:e}, max|cpu| {m:e}, allowed {:e})",
+            rel * m + abs
+        );
+        worst = worst.max(d / m.max(1e-30));
+    }
+    worst
+}
+
+fn compare(label: &str, names: &[String], g: &StepOut, c: &StepOut) {
+    for ((n, gv), (_, cv)) in g.fwd.iter().zip(&c.fwd) {
+        let w = check_rel(&format!("{label} forward {n}"), gv, cv, 1e-5, 1e-6);
+        eprintln!("{label} forward {n}: max rel err {w:.2e}");
+    }
+    eprintln!("{label} terms gpu {:?} cpu {:?}", g.terms, c.terms);
+    for j in [0, 2] {
+        let d = (g.terms[j] - c.terms[j]).abs();
+        assert!(
+            d <= 1e-4 * c.terms[j].abs().max(1e-3),
+            "{label} loss term {j}: {:?} vs {:?}",
+            g.terms,
+            c.terms
+        );
+    }
+    assert_eq!(g.terms[1], c.terms[1], "{label}: num_cls");
+    assert_eq!(g.terms[3], c.terms[3], "{label}: num_reg");
+    let mut worst = (0f32, String::new());
+    for (i, n) in names.iter().enumerate() {
+        let w = check_rel(
+            &format!("{label} grad {n}"),
+            &g.grads[i],
+            &c.grads[i],
+            5e-4,
+            1e-7,
+        );
+        if w > worst.0 {
+            worst = (w, n.clone());
+        }
+    }
+    eprintln!(
+        "{label}: worst gradient rel err {:.2e} ({})",
+        worst.0, worst.1
+    );
+    let (mut total, mut close) = (0usize, 0usize);
+    for (i, n) in names.iter().enumerate() {
+        for (j, (&a, &b)) in g.params[i].iter().zip(&c.params[i]).enumerate() {
+            let d = (a - b).abs();
+            assert!(
+                d <= 2.0 * LR * 1.001,
+                "{label} param {n}[{j}] after Adam: {a} vs {b}"
+            );
+            total += 1;
+            close += (d <= 1e-6 * b.abs().max(1.0)) as usize;
+        }
+    }
+    let frac = close as f64 / total as f64;
+    eprintln!("{label}: {close}/{total} params within 1e-6 after Adam ({frac:.5})");
+    assert!(
+        frac >= 0.99,
+        "{label}: only {frac} of parameters agree after Adam"
+    );
+}
+
+fn gpu() -> GpuBackend {
+    GpuBackend::new().unwrap_or_else(|e| {
+        panic!("the GPU tests need a wgpu adapter (CI installs Mesa lavapipe): {e:#}")
+    })
+}
+
+fn batch(cfg: &ModelConfig, seeds: &[u64], actors: usize, lanes: usize, nodes: usize) -> Batch {
+    let sc: Vec<_> = seeds
+        .iter()
+        .map(|&s| toy_scenario(s, actors, lanes, nodes, cfg))
+        .collect();
+    let refs: Vec<&_> = sc.iter().collect();
+    Batch::new(&refs, cfg)
+}
+
+#[test]
+fn tiny_config_training_step_matches_cpu() {
+    let cfg = ModelConfig::tiny();
+    let ps = ParamSet::init(&cfg, 3);
+    let b = batch(&cfg, &[1, 2, 3], 5, 4, 6);
+    let c = train_step(&mut CpuBackend::<f32>::new(), &cfg, &ps, &b);
+    let mut g = gpu();
+    let gs = train_step(&mut g, &cfg, &ps, &b);
+    compare("tiny", &ps.names, &gs, &c);
+}
+
+#[test]
+fn default_config_training_step_matches_cpu() {
+    let cfg = ModelConfig::default();
+    let ps = ParamSet::init(&cfg, 7);
+    let b = batch(&cfg, &[11, 12], 6, 6, 10);
+    let c = train_step(&mut CpuBackend::<f32>::new(), &cfg, &ps, &b);
+    let mut g = gpu();
+    let gs = train_step(&mut g, &cfg, &ps, &b);
+    compare("default", &ps.names, &gs, &c);
+}
+
+#[test]
+fn training_step_is_bit_identical_and_allocation_free_when_repeated() {
+    let cfg = ModelConfig::tiny();
+    let ps = ParamSet::init(&cfg, 5);
+    let b = batch(&cfg, &[21, 22], 7, 5, 6);
+    let mut g = gpu();
+    let a = train_step(&mut g, &cfg, &ps, &b);
+    let before = g.pool_stats();
+    let a2 = train_step(&mut g, &cfg, &ps, &b);
+    let after = g.pool_stats();
+    let bits = |v: &[Vec<f32>]| -> Vec<Vec<u32>> {
+        v.iter()
+            .map(|x| x.iter().map(|f| f.to_bits()).collect())
+            .collect()
+    };
+    assert_eq!(
+        bits(&a.grads),
+        bits(&a2.grads),
+        "gradients differ between two identical steps"
+    );
+    assert_eq!(
+        bits(&a.params),
+        bits(&a2.params),
+        "parameters differ between two identical steps"
+    );
+    assert_eq!(
+        a.terms.iter().map(|f| f.to_bits()).collect::<Vec<_>>(),
+        a2.terms.iter().map(|f| f.to_bits()).collect::<Vec<_>>()
+    );
+    assert_eq!(
+        before, after,
+        "the second step of the same batch created buffers"
+    );
+}
