@@ -639,9 +639,11 @@ pub fn encode_npy_f64_2d(vals: &[f64], rows: usize, cols: usize) -> Vec<u8> {
     out
 }
 
-/// Reads the companion lane box table of a map: `(boxes, row lane ids)`, or None when either
-/// companion file is absent.
-pub fn read_box_table(dir: &Path, stem: &str) -> Result<Option<(Vec<[f64; 4]>, Vec<i64>)>> {
+/// A lane box table: rows `[x_min, y_min, x_max, y_max]` and the lane id of each row.
+pub type BoxTable = (Vec<[f64; 4]>, Vec<i64>);
+
+/// Reads the companion lane box table of a map, or None when either companion file is absent.
+pub fn read_box_table(dir: &Path, stem: &str) -> Result<Option<BoxTable>> {
     let npy = dir.join(format!("{stem}_halluc_bbox_table.npy"));
     let json = dir.join(format!("{stem}_tableidx_to_laneid_map.json"));
     if !npy.exists() || !json.exists() {

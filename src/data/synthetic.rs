@@ -135,7 +135,6 @@ pub struct SyntheticWorld {
     pub seed: u64,
     pub cfg: SyntheticConfig,
     pub map: Arc<LaneMap>,
-    kinds: Vec<Kind>,
     /// Road lanes, and those of them that end at an intersection (agent start candidates).
     roads: Vec<usize>,
     approach: Vec<usize>,
@@ -422,7 +421,6 @@ impl SyntheticWorld {
             seed,
             cfg: cfg.clone(),
             map: Arc::new(map),
-            kinds,
             roads,
             approach,
         }
