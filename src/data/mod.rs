@@ -8,13 +8,13 @@
 pub mod av1;
 pub mod av2;
 pub mod batch;
-pub mod synthetic;
-pub mod source;
 pub mod cache;
 pub mod fixture;
 pub mod lane_graph;
 pub mod map_av1;
 pub mod preprocess;
+pub mod source;
+pub mod synthetic;
 pub mod toy;
 
 /// Directed edges of one relation: `u[i]` receives from `v[i]` (both local node indices).
