@@ -1,0 +1,143 @@
+//! CPU training: Adam against a hand computation, overfitting a fixed batch, exact resume,
+//! and the non-finite guard.
+
+use lanegcn::backend::cpu::{self, CpuBackend, Tensor};
+use lanegcn::backend::AdamParams;
+use lanegcn::config::{Config, ModelConfig};
+use lanegcn::data::toy::toy_scenario;
+use lanegcn::data::Scenario;
+use lanegcn::train::{train, NanPolicy, TrainOptions};
+use std::path::PathBuf;
+
+fn tiny_config() -> Config {
+    Config {
+        model: ModelConfig::tiny(),
+        ..Default::default()
+    }
+}
+
+fn toy_set(n: usize, cfg: &ModelConfig) -> Vec<Scenario> {
+    (0..n).map(|i| toy_scenario(100 + i as u64, 3 + i % 4, 3, 4, cfg)).collect()
+}
+
+fn opts(out: PathBuf, epochs: usize, bs: usize) -> TrainOptions {
+    TrainOptions {
+        epochs,
+        batch_size: bs,
+        seed: 7,
+        out,
+        resume: None,
+        log_every: 1,
+        checkpoint_every: 0,
+        nan_policy: NanPolicy::Skip,
+        max_skipped: 5,
+        progress: false,
+        max_steps: None,
+    }
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("lanegcn-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn adam_three_steps_match_a_hand_computation() {
+    // torch.optim.Adam, lr 0.1, betas (0.9, 0.999), eps 1e-8, written out step by step.
+    let grads = [[0.5, -0.1], [0.2, 0.3], [-0.4, 0.0]];
+    let (lr, b1, b2, eps) = (0.1f64, 0.9f64, 0.999f64, 1e-8f64);
+    let mut p = [1.0f64, -2.0];
+    let (mut m, mut v) = ([0.0f64; 2], [0.0f64; 2]);
+    for (t, g) in grads.iter().enumerate() {
+        let t = (t + 1) as i32;
+        for i in 0..2 {
+            m[i] = b1 * m[i] + (1.0 - b1) * g[i];
+            v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
+            let mhat = m[i] / (1.0 - b1.powi(t));
+            let vhat = v[i] / (1.0 - b2.powi(t));
+            p[i] -= lr * mhat / (vhat.sqrt() + eps);
+        }
+    }
+    let mut pt = Tensor::<f64>::new(vec![1.0, -2.0], &[2]);
+    let mut mt = Tensor::<f64>::zeros(&[2]);
+    let mut vt = Tensor::<f64>::zeros(&[2]);
+    for (t, g) in grads.iter().enumerate() {
+        let ap = AdamParams { lr: 0.1, beta1: 0.9, beta2: 0.999, eps: 1e-8, step: t as u32 + 1 };
+        cpu::adam_step(&mut pt, &Tensor::new(g.to_vec(), &[2]), &mut mt, &mut vt, &ap);
+    }
+    for i in 0..2 {
+        // lr and betas are f32 in AdamParams: agreement to 1e-7 relative.
+        assert!((pt.data[i] - p[i]).abs() < 1e-7 * p[i].abs().max(1.0), "{} vs {}", pt.data[i], p[i]);
+    }
+    // After 3 steps the second parameter moved by about lr per step with consistent sign.
+    assert!((p[0] - 1.0).abs() > 0.05);
+}
+
+#[test]
+fn overfits_a_fixed_batch_by_ten_times() {
+    let mut cfg = tiny_config();
+    cfg.optim.lr = vec![3e-3];
+    cfg.optim.lr_epochs = vec![];
+    let set = toy_set(4, &cfg.model);
+    let out = tmp("overfit");
+    let o = opts(out.clone(), 300, 4);
+    let s = train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap();
+    let (a, b) = (s.first_loss.unwrap(), s.last_loss.unwrap());
+    assert_eq!(s.steps, 300);
+    assert!(b * 10.0 <= a, "loss {a} -> {b}: fell less than 10x in 300 steps");
+    let _ = std::fs::remove_dir_all(out);
+}
+
+#[test]
+fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
+    let cfg = tiny_config();
+    let set = toy_set(10, &cfg.model);
+    let full_dir = tmp("full");
+    let full = train(&mut CpuBackend::<f32>::new(), &cfg, &opts(full_dir.clone(), 3, 3), &set, None).unwrap();
+    assert_eq!(full.steps, 9, "10 scenarios, batch 3: 3 batches per epoch, last dropped");
+
+    // Interrupt after 4 steps (mid-epoch), resume, interrupt again after 2, resume to the end.
+    let dir = tmp("resumed");
+    let mut o = opts(dir.clone(), 3, 3);
+    o.max_steps = Some(4);
+    train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap();
+    o.resume = Some(dir.join("last.safetensors"));
+    o.max_steps = Some(2);
+    train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap();
+    o.max_steps = None;
+    let resumed = train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap();
+    for (i, (a, b)) in full.params.values.iter().zip(&resumed.params.values).enumerate() {
+        assert!(a == b, "parameter {} differs after resume", full.params.names[i]);
+    }
+    let _ = std::fs::remove_dir_all(full_dir);
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn non_finite_batches_are_skipped_or_stop_the_run_with_the_checkpoint_intact() {
+    let cfg = tiny_config();
+    let mut set = toy_set(6, &cfg.model);
+    // One scenario with a NaN input: its batch yields a NaN loss.
+    set[5].feats[5] = f32::NAN;
+    let dir = tmp("nan");
+    let mut o = opts(dir.clone(), 2, 2);
+    let s = train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap();
+    assert_eq!(s.skipped_batches, 2, "the NaN batch is skipped once per epoch");
+    assert_eq!(s.steps, 4);
+    assert!(s.params.values.iter().all(|v| v.iter().all(|x| x.is_finite())));
+    let log = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    assert!(log.contains("\"non_finite\""));
+
+    // Stop policy: the run fails with a message, and the checkpoint written before is readable.
+    let before = std::fs::read(dir.join("last.safetensors")).unwrap();
+    o.nan_policy = NanPolicy::Stop;
+    o.epochs = 3;
+    o.resume = Some(dir.join("last.safetensors"));
+    let err = train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap_err();
+    assert!(format!("{err}").contains("non-finite"), "{err}");
+    let after = std::fs::read(dir.join("last.safetensors")).unwrap();
+    assert_eq!(before, after, "the last checkpoint must be left as it was");
+    lanegcn::checkpoint::Checkpoint::load(&dir.join("last.safetensors"), &cfg).unwrap();
+    let _ = std::fs::remove_dir_all(dir);
+}
