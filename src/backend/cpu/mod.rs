@@ -1,6 +1,6 @@
 //! The CPU reference backend: every op of `Backend`, generic over f32 and f64.
 //!
-//! f32 is the training path (matrixmultiply GEMM with threads, rayon over rows); f64 serves
+//! f32 is the training path (the `gemm` crate's SIMD GEMM with threads, rayon over rows); f64 serves
 //! the finite-difference gradient checks. The loss and Adam live in their own files.
 
 mod loss;
@@ -16,7 +16,7 @@ use std::sync::Arc;
 pub trait Real:
     num_traits::Float + Default + Send + Sync + std::fmt::Debug + std::iter::Sum + 'static
 {
-    /// C = alpha·A·B + beta·C with arbitrary row/column strides (matrixmultiply's convention).
+    /// C = alpha·A·B + beta·C with arbitrary row/column strides (rs = row stride, cs = column stride).
     #[allow(clippy::too_many_arguments)]
     fn gemm(
         m: usize,
@@ -41,7 +41,7 @@ pub trait Real:
 }
 
 macro_rules! impl_real {
-    ($t:ty, $f:ident) => {
+    ($t:ty) => {
         impl Real for $t {
             #[allow(clippy::too_many_arguments)]
             fn gemm(
@@ -63,30 +63,47 @@ macro_rules! impl_real {
                 if m == 0 || n == 0 {
                     return;
                 }
-                // Bounds are checked here once so the unsafe call below only reads inside the slices.
+                if k == 0 {
+                    c.iter_mut().for_each(|v| *v = *v * beta);
+                    return;
+                }
+                // Bounds are checked here once so the unsafe call below only touches the slices.
                 let last = |r: usize, c: usize, rs: isize, cs: isize| {
-                    (r.saturating_sub(1)) as isize * rs + (c.saturating_sub(1)) as isize * cs
+                    (r - 1) as isize * rs + (c - 1) as isize * cs
                 };
-                assert!(k == 0 || (last(m, k, rsa, csa) as usize) < a.len());
-                assert!(k == 0 || (last(k, n, rsb, csb) as usize) < b.len());
-                assert!((last(m, n, rsc, csc) as usize) < c.len());
-                // SAFETY: all strides are non-negative and the largest offsets were checked above.
+                assert!((last(m, k, rsa, csa) as usize) < a.len(), "gemm: A too short");
+                assert!((last(k, n, rsb, csb) as usize) < b.len(), "gemm: B too short");
+                assert!((last(m, n, rsc, csc) as usize) < c.len(), "gemm: C too short");
+                // Threads only pay off on large products. The gemm crate splits the output
+                // (never k) between threads, so results do not depend on the thread count.
+                let par = if m * n * k >= 1 << 18 {
+                    gemm::Parallelism::Rayon(rayon::current_num_threads())
+                } else {
+                    gemm::Parallelism::None
+                };
+                // SAFETY: strides are non-negative and the largest offsets were checked above.
+                // gemm computes dst = alpha_g·dst + beta_g·lhs·rhs.
                 unsafe {
-                    matrixmultiply::$f(
+                    gemm::gemm(
                         m,
-                        k,
                         n,
-                        alpha,
-                        a.as_ptr(),
-                        rsa,
-                        csa,
-                        b.as_ptr(),
-                        rsb,
-                        csb,
-                        beta,
+                        k,
                         c.as_mut_ptr(),
-                        rsc,
                         csc,
+                        rsc,
+                        beta != 0.0,
+                        a.as_ptr(),
+                        csa,
+                        rsa,
+                        b.as_ptr(),
+                        csb,
+                        rsb,
+                        beta,
+                        alpha,
+                        false,
+                        false,
+                        false,
+                        par,
                     )
                 }
             }
@@ -99,8 +116,8 @@ macro_rules! impl_real {
         }
     };
 }
-impl_real!(f32, sgemm);
-impl_real!(f64, dgemm);
+impl_real!(f32);
+impl_real!(f64);
 
 /// A CPU tensor: shape plus shared row-major data (cheap clones, copy on write).
 #[derive(Clone, Debug)]
