@@ -8,6 +8,7 @@
 //! - gradients: ≤ 5e-4·m + 1e-7 (long chains of GN backward amplify rounding differences);
 //! - parameters after Adam (step 1, where the update is ≈ lr·sign(g)): ≤ 2·lr everywhere and
 //!   ≤ 1e-6·max(1, |p|) for at least 99% of elements.
+//!
 //! Also: two steps from the same state are bit-identical on the GPU, and a repeated step of
 //! the same batch allocates no new buffers.
 

@@ -5,6 +5,7 @@
 //! - `Rel(t)`: |gpu − cpu| ≤ t·max|cpu| + 1e-7 (matrix products and other reductions, whose
 //!   summation order differs from the CPU's);
 //! - `Exact`: bit-equal (index copies and counts).
+//!
 //! Each case also runs twice on the GPU and must repeat bit for bit.
 //! With no adapter the tests fail (CI installs Mesa lavapipe): they never skip.
 

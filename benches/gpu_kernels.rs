@@ -1,0 +1,285 @@
+//! Per-kernel-family GPU benchmarks, forward + backward, at LaneGCN shapes (C = 128).
+//! On a hardware adapter: ~48k lane nodes / ~1000 actors (batch 32); on a software adapter
+//! (lavapipe) the sizes shrink ~12× so a run takes a minute. Criterion's throughput is set to
+//! the FLOP count (matrix products: read "elem/s" as FLOP/s) or to the bytes moved (memory-bound
+//! ops: B/s). Each iteration ends with `sync()`, so it times submission + GPU execution.
+//! With timestamp queries, a per-kernel GPU-time table follows the criterion output.
+//!
+//! Run: `cargo bench --bench gpu_kernels` (`WGPU_ADAPTER_NAME=llvmpipe` to pick lavapipe).
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use lanegcn::backend::gpu::GpuBackend;
+use lanegcn::backend::{AdamParams, Backend, Csr, LossInputs, LossParams};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::time::Duration;
+
+const C: usize = 128;
+
+struct Sizes {
+    nodes: usize,
+    actors: usize,
+    pairs: usize,
+    params: usize,
+}
+
+fn rnd(seed: u64, n: usize) -> Vec<f32> {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    (0..n).map(|_| r.gen_range(-1.0..1.0)).collect()
+}
+
+/// A lane-graph-like relation: each node links to the next `hop` nodes along a chain.
+fn chain(m: usize, hop: usize) -> Csr {
+    let u: Vec<u32> = (0..m.saturating_sub(hop) as u32).collect();
+    let v: Vec<u32> = u.iter().map(|&i| i + hop as u32).collect();
+    Csr::from_edges(m, &u, &v)
+}
+
+fn bench(c: &mut Criterion) {
+    let mut g = GpuBackend::new().expect("a wgpu adapter (lavapipe works)");
+    let sw = g.context().is_software;
+    let s = if sw {
+        Sizes {
+            nodes: 4000,
+            actors: 96,
+            pairs: 16_000,
+            params: 3_701_161,
+        }
+    } else {
+        Sizes {
+            nodes: 48_000,
+            actors: 1000,
+            pairs: 200_000,
+            params: 3_701_161,
+        }
+    };
+    eprintln!("adapter: {} (software: {sw})", g.name());
+    let mut grp = c.benchmark_group("gpu");
+    grp.sample_size(10)
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(if sw { 4 } else { 3 }));
+
+    // Matmul: linear forward alone, then forward + backward (dx, dw, db).
+    let n = s.nodes;
+    let x = g.upload(&rnd(1, n * C), &[n, C]);
+    let w = g.upload(&rnd(2, C * C), &[C, C]);
+    let b = g.upload(&rnd(3, C), &[C]);
+    let dy = g.upload(&rnd(4, n * C), &[n, C]);
+    let mm = 2 * n * C * C;
+    grp.throughput(Throughput::Elements(mm as u64));
+    grp.bench_function(
+        BenchmarkId::new("linear_forward", format!("{n}x{C}x{C}")),
+        |bn| {
+            bn.iter(|| {
+                let _y = g.linear_forward(&x, &w, Some(&b));
+                g.sync();
+            })
+        },
+    );
+    grp.throughput(Throughput::Elements(3 * mm as u64));
+    grp.bench_function(
+        BenchmarkId::new("linear_fwd_bwd", format!("{n}x{C}x{C}")),
+        |bn| {
+            bn.iter(|| {
+                let _y = g.linear_forward(&x, &w, Some(&b));
+                let _d = g.linear_backward(&x, &w, &dy, true, true);
+                g.sync();
+            })
+        },
+    );
+
+    // conv1d (ActorNet output block): [actors, 20, 128] → 128, K = 3.
+    let (na, t) = (s.actors, 20);
+    let xa = g.upload(&rnd(5, na * t * C), &[na, t, C]);
+    let wc = g.upload(&rnd(6, C * C * 3), &[C, C, 3]);
+    let dya = g.upload(&rnd(7, na * t * C), &[na, t, C]);
+    grp.throughput(Throughput::Elements((3 * 2 * na * t * C * C * 3) as u64));
+    grp.bench_function(
+        BenchmarkId::new("conv1d_fwd_bwd", format!("{na}x{t}x{C}k3")),
+        |bn| {
+            bn.iter(|| {
+                let _y = g.conv1d_forward(&xa, &wc, 1);
+                let _d = g.conv1d_backward(&xa, &wc, &dya, 1, true);
+                g.sync();
+            })
+        },
+    );
+
+    // GroupNorm(+ReLU) forward + backward on [nodes, 128]: ~7 tensor passes of N·C floats.
+    let gm = g.upload(&vec![1.0; C], &[C]);
+    grp.throughput(Throughput::Bytes((7 * n * C * 4) as u64));
+    grp.bench_function(
+        BenchmarkId::new("group_norm_fwd_bwd", format!("{n}x{C}")),
+        |bn| {
+            bn.iter(|| {
+                let (y, st) = g.group_norm_forward(&x, &gm, &b, true);
+                let _d = g.group_norm_backward(&x, &gm, &st, &y, &dy, true);
+                g.sync();
+            })
+        },
+    );
+
+    // Element-wise: residual add + ReLU and its backward mask (3 + 3 passes).
+    grp.throughput(Throughput::Bytes((6 * n * C * 4) as u64));
+    grp.bench_function(
+        BenchmarkId::new("add_relu_fwd_bwd", format!("{n}x{C}")),
+        |bn| {
+            bn.iter(|| {
+                let y = g.add_forward(&x, &dy, true);
+                let _d = g.relu_backward(&y, &dy);
+                g.sync();
+            })
+        },
+    );
+
+    // Gather-sum over a chain relation and its transpose (the LaneConv graph half).
+    let rel = chain(n, 1);
+    let relt = rel.transpose(n);
+    let (ro, ri) = (g.upload_idx(&rel.offsets), g.upload_idx(&rel.idx));
+    let (to, ti) = (g.upload_idx(&relt.offsets), g.upload_idx(&relt.idx));
+    grp.throughput(Throughput::Bytes((2 * (rel.nnz() + n) * C * 4) as u64));
+    grp.bench_function(
+        BenchmarkId::new("csr_gather_sum_fwd_bwd", format!("{n}x{C}")),
+        |bn| {
+            bn.iter(|| {
+                let _y = g.csr_gather_sum(&ro, &ri, n, &x);
+                let _d = g.csr_gather_sum(&to, &ti, n, &dy);
+                g.sync();
+            })
+        },
+    );
+
+    // LaneConv with the default 14 relations (6 scales pre/suc + left/right).
+    let mut ws = vec![w.clone()];
+    let mut rels = Vec::new();
+    let mut rels_t = Vec::new();
+    for r in 0..14 {
+        let csr = chain(n, 1 << (r % 6));
+        let tr = csr.transpose(n);
+        rels.push((g.upload_idx(&csr.offsets), g.upload_idx(&csr.idx)));
+        rels_t.push((g.upload_idx(&tr.offsets), g.upload_idx(&tr.idx)));
+        ws.push(g.upload(&rnd(10 + r, C * C), &[C, C]));
+    }
+    let wr: Vec<_> = ws.iter().collect();
+    grp.throughput(Throughput::Elements((15 * 3 * 2 * n * C * C) as u64));
+    grp.bench_function(
+        BenchmarkId::new("lane_conv_fwd_bwd", format!("{n}x{C}x15")),
+        |bn| {
+            bn.iter(|| {
+                let _y = g.lane_conv_forward(&x, &wr, &rels);
+                let _d = g.lane_conv_backward(&x, &wr, &rels, &rels_t, &dy, true);
+                g.sync();
+            })
+        },
+    );
+
+    // Att pair sum: y[P, C] = a[P] + b[tgt] + c[ctx].
+    let p = s.pairs;
+    let pa = g.upload(&rnd(30, p * C), &[p, C]);
+    let tgt: Vec<u32> = (0..p as u32).map(|i| i % n as u32).collect();
+    let ctx: Vec<u32> = (0..p as u32).map(|i| (i * 7) % na as u32).collect();
+    let (it, ic) = (g.upload_idx(&tgt), g.upload_idx(&ctx));
+    grp.throughput(Throughput::Bytes((4 * p * C * 4) as u64));
+    grp.bench_function(BenchmarkId::new("pair_add", format!("{p}x{C}")), |bn| {
+        bn.iter(|| {
+            let _y = g.pair_add(&pa, &x, &it, &xa, &ic);
+            g.sync();
+        })
+    });
+
+    // Loss over the batch's actors (K = 6, T = 30).
+    let (k, tp) = (6, 30);
+    let off = g.upload(&rnd(40, na * k * tp * 2), &[na, k * tp * 2]);
+    let cls = g.upload(&rnd(41, na * k), &[na, k]);
+    let frames: Vec<f32> = (0..na)
+        .flat_map(|_| [1.0, 0.0, 0.0, 1.0, 0.0, 0.0])
+        .collect();
+    let inp = LossInputs {
+        ctrs: g.upload(&rnd(42, na * 2), &[na, 2]),
+        frames: g.upload(&frames, &[na, 6]),
+        gt: g.upload(&rnd(43, na * tp * 2), &[na, tp, 2]),
+        has: g.upload(&vec![1.0; na * tp], &[na, tp]),
+        _idx: std::marker::PhantomData,
+    };
+    let lp = LossParams {
+        num_modes: k,
+        pred_steps: tp,
+        cls_coef: 1.0,
+        reg_coef: 1.0,
+        mgn: 0.2,
+        cls_th: 2.0,
+        cls_ignore: 0.2,
+    };
+    grp.throughput(Throughput::Elements(na as u64));
+    grp.bench_function(BenchmarkId::new("pred_loss", format!("{na}actors")), |bn| {
+        bn.iter(|| {
+            let _l = g.pred_loss(&off, &cls, &inp, &lp);
+            g.sync();
+        })
+    });
+
+    // Adam over all 3.7 M parameters of the default model (7 f32 streams).
+    let np = s.params;
+    let mut pp = g.upload(&rnd(50, np), &[np]);
+    let gg = g.upload(&rnd(51, np), &[np]);
+    let mut m = g.zeros(&[np]);
+    let mut v = g.zeros(&[np]);
+    let mut step = 0;
+    grp.throughput(Throughput::Bytes((7 * np * 4) as u64));
+    grp.bench_function(BenchmarkId::new("adam_step", format!("{np}")), |bn| {
+        bn.iter(|| {
+            step += 1;
+            let ap = AdamParams {
+                lr: 1e-3,
+                beta1: 0.9,
+                beta2: 0.999,
+                eps: 1e-8,
+                step,
+            };
+            g.adam_step(&mut pp, &gg, &mut m, &mut v, &ap);
+            g.sync();
+        })
+    });
+    grp.finish();
+
+    // GPU-side time per kernel for one pass of everything above (timestamp queries).
+    if g.set_timing(true) {
+        g.reset_timings();
+        let _ = g.linear_forward(&x, &w, Some(&b));
+        let _ = g.linear_backward(&x, &w, &dy, true, true);
+        let _ = g.conv1d_forward(&xa, &wc, 1);
+        let _ = g.conv1d_backward(&xa, &wc, &dya, 1, true);
+        let (y, st) = g.group_norm_forward(&x, &gm, &b, true);
+        let _ = g.group_norm_backward(&x, &gm, &st, &y, &dy, true);
+        let _ = g.lane_conv_forward(&x, &wr, &rels);
+        let _ = g.lane_conv_backward(&x, &wr, &rels, &rels_t, &dy, true);
+        let _ = g.pair_add(&pa, &x, &it, &xa, &ic);
+        let _ = g.pred_loss(&off, &cls, &inp, &lp);
+        g.adam_step(
+            &mut pp,
+            &gg,
+            &mut m,
+            &mut v,
+            &AdamParams {
+                lr: 1e-3,
+                beta1: 0.9,
+                beta2: 0.999,
+                eps: 1e-8,
+                step: 1,
+            },
+        );
+        eprintln!("\nGPU time per kernel (timestamp queries, one pass of every family):");
+        for kt in g.kernel_timings() {
+            eprintln!(
+                "  {:<28} {:>5} calls {:>10.3} ms",
+                kt.kernel, kt.calls, kt.total_ms
+            );
+        }
+        g.set_timing(false);
+    } else {
+        eprintln!("(adapter has no timestamp queries: no per-kernel table)");
+    }
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
