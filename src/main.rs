@@ -121,6 +121,39 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Preprocess a data source into compact binary shards (`cache:DIR` for train/eval).
+    Preprocess {
+        #[command(flatten)]
+        data: DataArgs,
+        #[arg(long)]
+        out: PathBuf,
+        /// Scenarios per shard.
+        #[arg(long, default_value_t = 1024)]
+        shard_size: usize,
+    },
+    /// Write the synthetic world in the Argoverse 1 format (CSVs + city XML maps).
+    Synth {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 100)]
+        scenarios: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Training and forward throughput on reproducible AV1-sized synthetic scenarios.
+    Bench {
+        #[arg(long, value_enum, default_value_t = Device::Cpu)]
+        device: Device,
+        #[arg(long)]
+        adapter: Option<String>,
+        #[arg(long, default_value_t = 4)]
+        batch_size: usize,
+        /// Timed steps after one warm-up step.
+        #[arg(long, default_value_t = 3)]
+        steps: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Parameter counts, and the adapters wgpu sees.
     Info {
         #[arg(long)]
@@ -272,6 +305,45 @@ fn run() -> Result<()> {
                 summary.skipped_batches,
                 out.display()
             );
+            Ok(())
+        }
+        Cmd::Preprocess { data, out, shard_size } => {
+            let cfg = Config::default();
+            let src = source(&data.data, &data.maps, data.scenarios, data.seed)?;
+            let t = std::time::Instant::now();
+            let threads = rayon::current_num_threads();
+            let sum = lanegcn::data::cache::build_cache(&src, &out, shard_size, &LoadOptions { limit: None, num_scales: Some(cfg.model.num_scales) })?;
+            let secs = t.elapsed().as_secs_f64();
+            eprintln!("{}", sum.skipped);
+            println!(
+                "preprocessed {} scenarios into {} shards in {:.2} s: {:.0} sequences/s ({:.0} per core, {threads} threads) -> {}",
+                sum.scenarios,
+                sum.shards.len(),
+                secs,
+                sum.scenarios as f64 / secs,
+                sum.scenarios as f64 / secs / threads as f64,
+                out.display()
+            );
+            Ok(())
+        }
+        Cmd::Synth { out, scenarios, seed } => {
+            let world = lanegcn::data::synthetic::SyntheticWorld::new(&lanegcn::data::synthetic::SyntheticConfig::default(), seed);
+            let idx: Vec<u64> = (0..scenarios as u64).collect();
+            let files = lanegcn::data::synthetic::write_av1(&out, &world, &idx)?;
+            println!("wrote {} files to {} (read back with --data av1:{})", files.len(), out.display(), out.display());
+            Ok(())
+        }
+        Cmd::Bench { device, adapter, batch_size, steps, json } => {
+            let _ = adapter;
+            let r = match device {
+                Device::Cpu => lanegcn::bench::bench(&mut CpuBackend::<f32>::new(), batch_size, steps),
+                Device::Gpu => bail!("--device gpu: not available in this build yet"),
+            };
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                print!("{}", r.table());
+            }
             Ok(())
         }
         Cmd::Eval { checkpoint, data, device, adapter, batch_size, limit, json } => {
