@@ -3,6 +3,7 @@
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use lanegcn::backend::cpu::CpuBackend;
+use lanegcn::backend::gpu::GpuBackend;
 use lanegcn::backend::Backend;
 use lanegcn::config::Config;
 use lanegcn::data::source::{DataSource, LoadOptions};
@@ -233,7 +234,6 @@ fn run() -> Result<()> {
             Ok(())
         }
         Cmd::ReferenceCheck { fixture, data, maps, device, adapter, json } => {
-            let _ = (&data, &maps, &adapter);
             let sc = lanegcn::data::fixture::load_fixture_scenarios(&fixture)?;
             let mut items = Vec::new();
             if let Some(d) = &data {
@@ -244,7 +244,7 @@ fn run() -> Result<()> {
             }
             match device {
                 Device::Cpu => items.extend(lanegcn::reference_check::check_model(&mut CpuBackend::<f32>::new(), &fixture, &sc)?),
-                Device::Gpu => bail!("--device gpu: the GPU backend is not wired into reference-check yet"),
+                Device::Gpu => items.extend(lanegcn::reference_check::check_model(&mut open_gpu(adapter.as_deref())?, &fixture, &sc)?),
             }
             let ok = if json {
                 let pass = items.iter().all(|i| i.pass);
@@ -289,13 +289,27 @@ fn run() -> Result<()> {
                 None => None,
             };
             let opts = TrainOptions { epochs, batch_size: bs, seed: data.seed, out: out.clone(), resume, log_every, checkpoint_every, nan_policy: on_nan, max_skipped, progress: true, max_steps: None };
-            let _ = adapter;
-            let summary = match device {
-                Device::Cpu => train_on(&mut CpuBackend::<f32>::new(), &cfg, &opts, &train_set, val_set.as_deref())?,
-                Device::Gpu => {
-                    eprintln!("device: the GPU backend is not available in this build yet; using the CPU backend");
-                    train_on(&mut CpuBackend::<f32>::new(), &cfg, &opts, &train_set, val_set.as_deref())?
-                }
+            let gpu = match device {
+                Device::Cpu => None,
+                Device::Gpu => match open_gpu(adapter.as_deref()) {
+                    // A software adapter is slower than the CPU backend: use it only when asked by name.
+                    Ok(g) if g.context().is_software && adapter.is_none() && std::env::var_os("WGPU_ADAPTER_NAME").is_none() => {
+                        eprintln!(
+                            "device: only a software adapter ({}) was found; training on the CPU backend instead (name it with --adapter to use it anyway)",
+                            g.context().info.name
+                        );
+                        None
+                    }
+                    Ok(g) => Some(g),
+                    Err(e) => {
+                        eprintln!("device: no usable GPU ({e:#}); training on the CPU backend");
+                        None
+                    }
+                },
+            };
+            let summary = match gpu {
+                Some(mut g) => train_on(&mut g, &cfg, &opts, &train_set, val_set.as_deref())?,
+                None => train_on(&mut CpuBackend::<f32>::new(), &cfg, &opts, &train_set, val_set.as_deref())?,
             };
             eprintln!(
                 "done: {} steps, loss {:.4} -> {:.4}, {} batches skipped; run directory {}",
@@ -334,10 +348,9 @@ fn run() -> Result<()> {
             Ok(())
         }
         Cmd::Bench { device, adapter, batch_size, steps, json } => {
-            let _ = adapter;
             let r = match device {
                 Device::Cpu => lanegcn::bench::bench(&mut CpuBackend::<f32>::new(), batch_size, steps),
-                Device::Gpu => bail!("--device gpu: not available in this build yet"),
+                Device::Gpu => lanegcn::bench::bench(&mut open_gpu(adapter.as_deref())?, batch_size, steps),
             };
             if json {
                 println!("{}", serde_json::to_string(&r)?);
@@ -351,10 +364,9 @@ fn run() -> Result<()> {
             let cfg = ck.config.clone();
             let src = source(&data.data, &data.maps, data.scenarios.or(Some(512)), data.seed)?;
             let set = load(&src, limit, &cfg)?;
-            let _ = adapter;
             let report = match device {
                 Device::Cpu => lanegcn::eval::evaluate(&mut CpuBackend::<f32>::new(), &cfg, &ck.params, &set, batch_size),
-                Device::Gpu => bail!("--device gpu: not available in this build yet"),
+                Device::Gpu => lanegcn::eval::evaluate(&mut open_gpu(adapter.as_deref())?, &cfg, &ck.params, &set, batch_size),
             };
             if json {
                 println!("{}", serde_json::to_string(&report)?);
@@ -371,6 +383,36 @@ fn train_on<B: Backend>(be: &mut B, cfg: &Config, opts: &TrainOptions, train: &[
     lanegcn::train::train(be, cfg, opts, train, val)
 }
 
+/// Open the GPU backend on the adapter named by `--adapter` / WGPU_ADAPTER_NAME or the best one.
+fn open_gpu(adapter: Option<&str>) -> Result<GpuBackend> {
+    let g = GpuBackend::with_adapter(adapter)?;
+    let c = g.context();
+    eprintln!(
+        "adapter: {} ({:?}, {:?}){}",
+        c.info.name,
+        c.info.backend,
+        c.info.device_type,
+        if c.is_software { " — software adapter" } else { "" }
+    );
+    Ok(g)
+}
+
 fn print_adapters() {
-    println!("adapters: (GPU backend not wired yet)");
+    let list = lanegcn::backend::gpu::list_adapters();
+    if list.is_empty() {
+        println!("adapters: none found (install a Vulkan/Metal/DX12 driver; Mesa lavapipe for a software one)");
+    }
+    for a in list {
+        println!(
+            "adapter: {} | {} | {}{} | max storage binding {} MiB | workgroup memory {} KiB | {} invocations/workgroup | timestamps {}",
+            a.name,
+            a.backend,
+            a.device_type,
+            if a.is_software { " (software)" } else { "" },
+            a.max_storage_buffer_binding_size >> 20,
+            a.max_compute_workgroup_storage_size >> 10,
+            a.max_compute_invocations_per_workgroup,
+            if a.timestamp_query { "yes" } else { "no" }
+        );
+    }
 }
