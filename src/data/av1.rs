@@ -41,13 +41,16 @@ pub fn parse_csv(name: &str, text: &str, min_steps: usize) -> Result<Sequence> {
         })?;
     }
     let ncols = cols.len();
+    if ncols > 16 {
+        bail!("{name}:1: {ncols} columns, at most 16 supported");
+    }
     struct Row {
         ts: f64,
         x: f64,
         y: f64,
     }
-    let mut groups: HashMap<(String, String), Vec<Row>> = HashMap::new();
-    let mut group_line: HashMap<(String, String), usize> = HashMap::new();
+    // Keys borrow from the text: no allocation per row.
+    let mut groups: HashMap<(&str, &str), (usize, Vec<Row>)> = HashMap::new();
     let mut city: Option<String> = None;
     let mut nrows = 0usize;
     for (ln, line) in lines {
@@ -56,11 +59,18 @@ pub fn parse_csv(name: &str, text: &str, min_steps: usize) -> Result<Sequence> {
         if line.is_empty() {
             continue;
         }
-        let f: Vec<&str> = line.split(',').collect();
-        if f.len() != ncols {
+        let mut f = [""; 16];
+        let mut nf = 0;
+        for part in line.split(',') {
+            if nf < f.len() {
+                f[nf] = part;
+            }
+            nf += 1;
+        }
+        if nf != ncols {
             bail!(
                 "{name}:{line_no}: {} fields, expected {ncols} ({})",
-                f.len(),
+                nf,
                 COLUMNS.join(",")
             );
         }
@@ -85,15 +95,18 @@ pub fn parse_csv(name: &str, text: &str, min_steps: usize) -> Result<Sequence> {
             }
             _ => {}
         }
-        let key = (f[idx[1]].trim().to_string(), f[idx[2]].trim().to_string());
-        group_line.entry(key.clone()).or_insert(line_no);
-        groups.entry(key).or_default().push(Row { ts, x, y });
+        let key = (f[idx[1]].trim(), f[idx[2]].trim());
+        groups
+            .entry(key)
+            .or_insert_with(|| (line_no, Vec::new()))
+            .1
+            .push(Row { ts, x, y });
         nrows += 1;
     }
     let Some(city) = city else {
         bail!("{name}: no data rows");
     };
-    let mut stamps: Vec<f64> = groups.values().flatten().map(|r| r.ts).collect();
+    let mut stamps: Vec<f64> = groups.values().flat_map(|g| &g.1).map(|r| r.ts).collect();
     stamps.sort_by(|a, b| a.total_cmp(b));
     stamps.dedup();
     if stamps.len() < min_steps {
@@ -102,12 +115,12 @@ pub fn parse_csv(name: &str, text: &str, min_steps: usize) -> Result<Sequence> {
             stamps.len()
         );
     }
-    let mut keys: Vec<(String, String)> = groups.keys().cloned().collect();
+    let mut keys: Vec<(&str, &str)> = groups.keys().copied().collect();
     keys.sort();
     let mut tracks = Vec::with_capacity(keys.len());
     let mut agent = None;
     for key in keys {
-        let rows = &groups[&key];
+        let (first_line, rows) = &groups[&key];
         let mut steps = Vec::with_capacity(rows.len());
         let mut xy = Vec::with_capacity(rows.len());
         for r in rows {
@@ -118,7 +131,7 @@ pub fn parse_csv(name: &str, text: &str, min_steps: usize) -> Result<Sequence> {
                     key.0,
                     key.1,
                     r.ts,
-                    group_line[&key]
+                    first_line
                 );
             }
             steps.push(s);
@@ -128,8 +141,8 @@ pub fn parse_csv(name: &str, text: &str, min_steps: usize) -> Result<Sequence> {
             agent = Some(tracks.len());
         }
         tracks.push(Track {
-            track_id: key.0,
-            object_type: key.1,
+            track_id: key.0.to_string(),
+            object_type: key.1.to_string(),
             steps,
             xy,
         });

@@ -171,15 +171,13 @@ fn adjacency(edges: &EdgeList, n: usize) -> CsMat<u32> {
 
 fn to_edges(m: &CsMat<u32>) -> EdgeList {
     let mut out = EdgeList::default();
+    let mut vs: Vec<u32> = Vec::new();
     for (u, row) in m.outer_iterator().enumerate() {
-        let mut vs: Vec<usize> = row
-            .iter()
-            .filter(|(_, &x)| x != 0)
-            .map(|(v, _)| v)
-            .collect();
+        vs.clear();
+        vs.extend(row.iter().filter(|(_, &x)| x != 0).map(|(v, _)| v as u32));
         vs.sort_unstable();
-        for v in vs {
-            out.push(u as u32, v as u32);
+        for &v in &vs {
+            out.push(u as u32, v);
         }
     }
     out
