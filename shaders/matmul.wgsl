@@ -30,11 +30,13 @@ const TM: u32 = 64u;
 const TN: u32 = 64u;
 const TK: u32 = 16u;
 
-// Tiles stored k-major so the inner loop reads 4 rows / 4 columns with unit stride.
-var<workgroup> As: array<f32, 1024>;
-var<workgroup> Bs: array<f32, 1024>;
+// Tiles stored k-major as vec4 so each thread reads its 8 rows / 8 columns with 2 + 2 vector
+// loads per k: 64 FMAs per 4 shared loads (the 8×8 register tile is what makes it fast).
+var<workgroup> As: array<vec4<f32>, 256>;
+var<workgroup> Bs: array<vec4<f32>, 256>;
 
-@compute @workgroup_size(16, 16, 1)
+// 64 threads (8×8), each computing an 8×8 block of the 64×64 output tile.
+@compute @workgroup_size(8, 8, 1)
 fn gemm(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(local_invocation_id) lid3: vec3<u32>,
@@ -46,9 +48,10 @@ fn gemm(
     let kend = min(P.k, kbeg + P.kchunk);
     let tx = lid3.x;
     let ty = lid3.y;
-    var acc: array<f32, 16>;
+    // acc[2i + h] holds row ty·8 + i, columns tx·8 + 4h .. + 4.
+    var acc: array<vec4<f32>, 16>;
     for (var i = 0u; i < 16u; i++) {
-        acc[i] = 0.0;
+        acc[i] = vec4<f32>(0.0);
     }
     var k0 = kbeg;
     loop {
@@ -56,8 +59,8 @@ fn gemm(
             break;
         }
         // Load mapping follows the unit-stride dimension so global reads coalesce.
-        for (var r = 0u; r < 4u; r++) {
-            let e = lid + r * 256u;
+        for (var r = 0u; r < 16u; r++) {
+            let e = lid + r * 64u;
             var mm: u32;
             var kk: u32;
             if P.csa == 1u {
@@ -73,10 +76,10 @@ fn gemm(
             if gm < P.m && gk < kend {
                 v = A[gm * P.rsa + gk * P.csa];
             }
-            As[kk * TM + mm] = v;
+            As[kk * 16u + mm / 4u][mm % 4u] = v;
         }
-        for (var r = 0u; r < 4u; r++) {
-            let e = lid + r * 256u;
+        for (var r = 0u; r < 16u; r++) {
+            let e = lid + r * 64u;
             var nn: u32;
             var kk: u32;
             if P.csb == 1u {
@@ -92,36 +95,34 @@ fn gemm(
             if gn < P.n && gk < kend {
                 v = B[gk * P.rsb + gn * P.csb];
             }
-            Bs[kk * TN + nn] = v;
+            Bs[kk * 16u + nn / 4u][nn % 4u] = v;
         }
         workgroupBarrier();
         for (var kk = 0u; kk < TK; kk++) {
-            var a: array<f32, 4>;
-            var b: array<f32, 4>;
-            for (var i = 0u; i < 4u; i++) {
-                a[i] = As[kk * TM + ty + 16u * i];
-                b[i] = Bs[kk * TN + tx + 16u * i];
-            }
-            for (var i = 0u; i < 4u; i++) {
-                for (var j = 0u; j < 4u; j++) {
-                    acc[i * 4u + j] = acc[i * 4u + j] + a[i] * b[j];
-                }
+            let a0 = As[kk * 16u + ty * 2u];
+            let a1 = As[kk * 16u + ty * 2u + 1u];
+            let b0 = Bs[kk * 16u + tx * 2u];
+            let b1 = Bs[kk * 16u + tx * 2u + 1u];
+            var av = array<f32, 8>(a0.x, a0.y, a0.z, a0.w, a1.x, a1.y, a1.z, a1.w);
+            for (var i = 0u; i < 8u; i++) {
+                acc[2u * i] = acc[2u * i] + av[i] * b0;
+                acc[2u * i + 1u] = acc[2u * i + 1u] + av[i] * b1;
             }
         }
         workgroupBarrier();
         k0 += TK;
     }
-    for (var i = 0u; i < 4u; i++) {
-        let gm = m0 + ty + 16u * i;
+    for (var i = 0u; i < 8u; i++) {
+        let gm = m0 + ty * 8u + i;
         if gm >= P.m {
             continue;
         }
-        for (var j = 0u; j < 4u; j++) {
-            let gn = n0 + tx + 16u * j;
+        for (var j = 0u; j < 8u; j++) {
+            let gn = n0 + tx * 8u + j;
             if gn >= P.n {
                 continue;
             }
-            var v = acc[i * 4u + j];
+            var v = acc[2u * i + j / 4u][j % 4u];
             if (P.flags & 4u) != 0u {
                 C[(wid.z * P.m + gm) * P.n + gn] = v;
                 continue;
