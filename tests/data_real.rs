@@ -213,3 +213,43 @@ fn real_map_grid_query_equals_scan() {
         assert!(worst < 1e-9, "{city}: recomputed boxes differ by {worst}");
     }
 }
+
+#[test]
+fn test_split_file_gives_same_inputs_without_future() {
+    // A real file cut to its first 20 timestamps (what an AV1 test-split file holds) gives
+    // the same model inputs and an empty future.
+    let maps = MapStore::new(av1_dir().join("map_files"));
+    let cfg = PreprocessConfig::av1();
+    for name in ["11.csv", "16.csv"] {
+        let path = av1_dir().join("train/data").join(name);
+        let full = load_scenario(&path, &maps, &cfg).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let mut stamps: Vec<f64> = text
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').next().unwrap().parse().unwrap())
+            .collect();
+        stamps.sort_by(f64::total_cmp);
+        stamps.dedup();
+        let cut = stamps[19];
+        let mut short = String::from(text.lines().next().unwrap());
+        short.push('\n');
+        for l in text.lines().skip(1) {
+            if l.split(',').next().unwrap().parse::<f64>().unwrap() <= cut {
+                short += l;
+                short.push('\n');
+            }
+        }
+        let seq = lanegcn::data::av1::parse_csv(name, &short, 20).unwrap();
+        assert_eq!(seq.num_steps, 20);
+        let map = maps.get(&seq.city).unwrap();
+        let s = lanegcn::data::preprocess::preprocess(&seq, &map, &cfg).unwrap();
+        assert_eq!(s.track_ids, full.track_ids, "{name}");
+        assert_eq!(s.feats, full.feats, "{name}");
+        assert_eq!(s.ctrs, full.ctrs, "{name}");
+        assert_eq!(s.graph.ctrs, full.graph.ctrs, "{name}");
+        assert_eq!(s.graph.pre, full.graph.pre, "{name}");
+        assert!(s.has_preds.iter().all(|&h| h == 0) && s.gt_preds.iter().all(|&v| v == 0.0));
+        assert_eq!(s.pred_steps, 30);
+    }
+}
