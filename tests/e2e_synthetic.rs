@@ -1,0 +1,70 @@
+//! End to end on the synthetic world: a narrow LaneGCN trained for a few epochs on the CPU
+//! lowers its loss and beats the constant-velocity baseline on held-out scenarios (another
+//! seed of the world), and `eval` reports all three predictors.
+
+use lanegcn::backend::cpu::CpuBackend;
+use lanegcn::config::{Config, ModelConfig};
+use lanegcn::data::source::{DataSource, LoadOptions};
+use lanegcn::eval::evaluate;
+use lanegcn::train::{train, NanPolicy, TrainOptions};
+
+#[test]
+fn trains_on_synthetic_and_beats_constant_velocity() {
+    let mut cfg = Config {
+        model: ModelConfig {
+            channels: 32,
+            actor_widths: vec![16, 24, 32],
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    cfg.optim.lr = vec![2e-3, 5e-4];
+    cfg.optim.lr_epochs = vec![6.0];
+    let load = |n, seed| {
+        DataSource::Synthetic { n, seed }
+            .load_scenarios(&LoadOptions::default())
+            .unwrap()
+            .0
+    };
+    let tr = load(192, 0);
+    let va = load(64, 99);
+    let out = std::env::temp_dir().join(format!("lanegcn-e2e-{}", std::process::id()));
+    let opts = TrainOptions {
+        epochs: 8,
+        batch_size: 16,
+        seed: 0,
+        out: out.clone(),
+        resume: None,
+        log_every: 1,
+        checkpoint_every: 0,
+        nan_policy: NanPolicy::Stop,
+        max_skipped: 0,
+        progress: false,
+        max_steps: None,
+    };
+    let mut be = CpuBackend::<f32>::new();
+    let s = train(&mut be, &cfg, &opts, &tr, Some(&va)).unwrap();
+    let log = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    let losses: Vec<f64> = log
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["kind"] == "train")
+        .map(|v| v["loss"].as_f64().unwrap())
+        .collect();
+    let first: f64 = losses[..12].iter().sum::<f64>() / 12.0;
+    let last: f64 = losses[losses.len() - 12..].iter().sum::<f64>() / 12.0;
+    assert!(last < 0.6 * first, "mean loss of the first 12 steps {first:.3} vs last 12 {last:.3}");
+
+    let best = lanegcn::checkpoint::Checkpoint::load(&out.join("best.safetensors"), &cfg).unwrap();
+    let r = evaluate(&mut be, &cfg, &best.params, &va, 32);
+    eprintln!("{}", r.table());
+    assert_eq!(r.scenarios, 64);
+    assert!(
+        r.lanegcn.minFDE6 < r.constant_velocity.minFDE6,
+        "LaneGCN minFDE6 {:.3} should beat constant velocity {:.3}",
+        r.lanegcn.minFDE6,
+        r.constant_velocity.minFDE6
+    );
+    assert!(s.val.len() == 8);
+    let _ = std::fs::remove_dir_all(out);
+}
