@@ -625,9 +625,10 @@ impl GpuBackend {
             "GPU backend: a {m}×{n} matrix product has more than 65535 row or column tiles"
         );
         let mut splits = 1;
-        if k >= 4096 && tm * tn < 256 {
+        if k >= 2048 && tm * tn < 128 {
+            // ~1k rows per split: dw of a 48k-row batch gets ~190 workgroups, not 4.
             let cap = (64 << 20) / (m * n * 4).max(1);
-            splits = k.div_ceil(2048).min(32).min(cap).max(1);
+            splits = k.div_ceil(1024).min(64).min(cap).max(1);
         }
         let kchunk = k.div_ceil(splits).div_ceil(16).max(1) * 16;
         let splits = k.div_ceil(kchunk).max(1);
