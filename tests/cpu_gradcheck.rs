@@ -517,3 +517,52 @@ fn whole_model_gradients_tiny_config() {
         .unwrap();
     assert!(grads[bi].data[0].abs() < 1e-12);
 }
+
+/// Att with no pair at all in A2M and M2A (every lane 500 m away from every actor): the blocks
+/// still apply W_agt, GN, Lin and the residual; gradients stay exact.
+#[test]
+fn whole_model_gradients_with_empty_att_stages() {
+    let cfg = ModelConfig::tiny();
+    let lc = LossConfig { cls_th: 1e3, ..Default::default() };
+    let ps = ParamSet::init(&cfg, 4);
+    let mut s = toy_scenario(21, 3, 2, 3, &cfg);
+    for (i, c) in s.graph.ctrs.iter_mut().enumerate() {
+        if i % 2 == 0 {
+            *c += 500.0;
+        }
+    }
+    let batch = Batch::new(&[&s], &cfg);
+    assert!(batch.a2m.is_empty() && batch.m2a.is_empty() && !batch.a2a.is_empty());
+    let mut be = CpuBackend::<f64>::new();
+    let bt = DevBatch::upload(&mut be, &batch, &cfg);
+    let model = LaneGcn::new(&mut be, &cfg, &ps);
+    let (_, grads, fw) = model.loss_and_grads(&mut be, &bt, &lc);
+    let dest = be.dest_offsets(fw.tape.val(fw.off), &bt.actor_ctrs, cfg.num_modes);
+    let lp = lanegcn::model::lanegcn::loss_params(&cfg, &lc);
+    let h = 1e-5;
+    let mut worst = 0.0f64;
+    for (pi, name) in model.names.iter().enumerate() {
+        if !(name.starts_with("a2m") || name.starts_with("m2a") || name.starts_with("map_net.input")) {
+            continue;
+        }
+        let ga = &grads[pi];
+        let gscale = ga.data.iter().fold(1e-3f64, |m, v| m.max(v.abs()));
+        for i in [0, ga.len() / 2, ga.len() - 1] {
+            let mut lv = [0.0; 2];
+            for (j, sign) in [1.0, -1.0].iter().enumerate() {
+                let mut mp = LaneGcn::new(&mut be, &cfg, &ps);
+                mp.params = model.params.clone();
+                mp.params[pi].data_mut()[i] += sign * h;
+                let fw = mp.forward_with_dest(&mut be, &bt, Some(&dest));
+                let (t, _, _) = be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
+                lv[j] = cpu::loss_from_terms(&t.data);
+            }
+            let num = (lv[0] - lv[1]) / (2.0 * h);
+            worst = worst.max((num - ga.data[i]).abs() / gscale);
+        }
+    }
+    assert!(worst < 1e-6, "worst relative gradient error {worst:e}");
+    // The context parts of the empty Att blocks get exactly zero gradient.
+    let i = model.names.iter().position(|n| n == "m2a.att.0.ctx.1.weight").unwrap();
+    assert!(grads[i].data.iter().all(|&g| g == 0.0));
+}
