@@ -38,7 +38,10 @@ pub struct Checkpoint {
 
 /// Write a file atomically: temp file in the same folder, fsync, rename over the target.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let tmp = dir.join(format!(
         ".{}.tmp{}",
@@ -46,11 +49,15 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         std::process::id()
     ));
     {
-        let mut f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(bytes).with_context(|| format!("writing {}", tmp.display()))?;
-        f.sync_all().with_context(|| format!("syncing {}", tmp.display()))?;
+        let mut f =
+            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        f.write_all(bytes)
+            .with_context(|| format!("writing {}", tmp.display()))?;
+        f.sync_all()
+            .with_context(|| format!("syncing {}", tmp.display()))?;
     }
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
     if let Ok(d) = std::fs::File::open(dir) {
         let _ = d.sync_all();
     }
@@ -64,16 +71,37 @@ impl Checkpoint {
             let shape = self.params.shapes[i].clone();
             views.push((
                 name.clone(),
-                TensorView::new(safetensors::Dtype::F32, shape.clone(), bytemuck::cast_slice(&self.params.values[i]))?,
+                TensorView::new(
+                    safetensors::Dtype::F32,
+                    shape.clone(),
+                    bytemuck::cast_slice(&self.params.values[i]),
+                )?,
             ));
             if !self.m.is_empty() {
-                views.push((format!("adam.m.{name}"), TensorView::new(safetensors::Dtype::F32, shape.clone(), bytemuck::cast_slice(&self.m[i]))?));
-                views.push((format!("adam.v.{name}"), TensorView::new(safetensors::Dtype::F32, shape, bytemuck::cast_slice(&self.v[i]))?));
+                views.push((
+                    format!("adam.m.{name}"),
+                    TensorView::new(
+                        safetensors::Dtype::F32,
+                        shape.clone(),
+                        bytemuck::cast_slice(&self.m[i]),
+                    )?,
+                ));
+                views.push((
+                    format!("adam.v.{name}"),
+                    TensorView::new(
+                        safetensors::Dtype::F32,
+                        shape,
+                        bytemuck::cast_slice(&self.v[i]),
+                    )?,
+                ));
             }
         }
         let mut meta = HashMap::new();
         meta.insert("format".to_string(), FORMAT.to_string());
-        meta.insert("progress".to_string(), serde_json::to_string(&self.progress)?);
+        meta.insert(
+            "progress".to_string(),
+            serde_json::to_string(&self.progress)?,
+        );
         meta.insert("config".to_string(), serde_json::to_string(&self.config)?);
         let bytes = safetensors::serialize(views, &Some(meta))?;
         write_atomic(path, &bytes)
@@ -82,25 +110,59 @@ impl Checkpoint {
     /// Load a checkpoint written by `save`, or a plain weights file with the official names
     /// (then the config must be given and Adam starts fresh).
     pub fn load(path: &Path, default_config: &Config) -> Result<Checkpoint> {
-        let bytes = std::fs::read(path).with_context(|| format!("reading checkpoint {}", path.display()))?;
-        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
+        let bytes = std::fs::read(path)
+            .with_context(|| format!("reading checkpoint {}", path.display()))?;
+        Checkpoint::from_bytes(&bytes, path, default_config)
+    }
+
+    /// [`Checkpoint::load`] on the bytes of a file; `path` names it in errors. The stored
+    /// config is validated and the parameters it implies must fit in the file before anything
+    /// is allocated, so a hostile header cannot exhaust memory.
+    pub fn from_bytes(bytes: &[u8], path: &Path, default_config: &Config) -> Result<Checkpoint> {
+        let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
             .map_err(|e| anyhow!("{}: not a safetensors checkpoint ({e})", path.display()))?;
-        let st = safetensors::SafeTensors::deserialize(&bytes)
+        let st = safetensors::SafeTensors::deserialize(bytes)
             .map_err(|e| anyhow!("{}: not a safetensors checkpoint ({e})", path.display()))?;
         let meta = header.metadata().clone().unwrap_or_default();
         let config: Config = match meta.get("config") {
-            Some(c) => serde_json::from_str(c).with_context(|| format!("{}: bad config metadata", path.display()))?,
+            Some(c) => {
+                let c: Config = serde_json::from_str(c)
+                    .with_context(|| format!("{}: bad config metadata", path.display()))?;
+                c.validate()
+                    .with_context(|| format!("{}: bad config metadata", path.display()))?;
+                c
+            }
             None => default_config.clone(),
         };
         if let Some(f) = meta.get("format") {
             if f != FORMAT {
-                bail!("{}: checkpoint format {f:?}, this build reads {FORMAT:?}", path.display());
+                bail!(
+                    "{}: checkpoint format {f:?}, this build reads {FORMAT:?}",
+                    path.display()
+                );
             }
         }
         let progress: Progress = match meta.get("progress") {
-            Some(p) => serde_json::from_str(p).with_context(|| format!("{}: bad progress metadata", path.display()))?,
+            Some(p) => serde_json::from_str(p)
+                .with_context(|| format!("{}: bad progress metadata", path.display()))?,
             None => Progress::default(),
         };
+        let need = crate::model::param_specs(&config.model)
+            .iter()
+            .try_fold(0usize, |acc, (_, s)| {
+                s.iter()
+                    .try_fold(1usize, |p, &d| p.checked_mul(d))
+                    .and_then(|n| acc.checked_add(n))
+            })
+            .and_then(|n| n.checked_mul(4));
+        if need.is_none_or(|n| n > bytes.len()) {
+            bail!(
+                "{}: the model config needs {} bytes of parameters, the file has {}",
+                path.display(),
+                need.map_or("more than usize::MAX".to_string(), |n| n.to_string()),
+                bytes.len()
+            );
+        }
         let mut params = ParamSet::init(&config.model, 0);
         params.load_from(&st, path)?;
         let mut m = Vec::new();
@@ -108,16 +170,30 @@ impl Checkpoint {
         if st.tensor(&format!("adam.m.{}", params.names[0])).is_ok() {
             for (i, name) in params.names.iter().enumerate() {
                 for (key, out) in [("m", &mut m), ("v", &mut v)] {
-                    let t = st
-                        .tensor(&format!("adam.{key}.{name}"))
-                        .map_err(|_| anyhow!("{}: Adam state `adam.{key}.{name}` is missing", path.display()))?;
-                    if t.shape() != params.shapes[i].as_slice() || t.dtype() != safetensors::Dtype::F32 {
-                        bail!("{}: Adam state `adam.{key}.{name}` has the wrong shape or dtype", path.display());
+                    let t = st.tensor(&format!("adam.{key}.{name}")).map_err(|_| {
+                        anyhow!(
+                            "{}: Adam state `adam.{key}.{name}` is missing",
+                            path.display()
+                        )
+                    })?;
+                    if t.shape() != params.shapes[i].as_slice()
+                        || t.dtype() != safetensors::Dtype::F32
+                    {
+                        bail!(
+                            "{}: Adam state `adam.{key}.{name}` has the wrong shape or dtype",
+                            path.display()
+                        );
                     }
                     out.push(bytemuck::pod_collect_to_vec::<u8, f32>(t.data()));
                 }
             }
         }
-        Ok(Checkpoint { params, m, v, progress, config })
+        Ok(Checkpoint {
+            params,
+            m,
+            v,
+            progress,
+            config,
+        })
     }
 }

@@ -128,3 +128,102 @@ pub struct Config {
     pub loss: LossConfig,
     pub optim: OptimConfig,
 }
+
+/// Upper bounds accepted from outside files (a config or a checkpoint's metadata): far above
+/// any real model, low enough that a hostile value cannot make parameter allocation explode.
+const MAX_WIDTH: usize = 1 << 14;
+const MAX_LIST: usize = 64;
+const MAX_STEPS: usize = 100_000;
+
+impl Config {
+    /// Parses a TOML (or, with `is_json`, JSON) config text and validates it.
+    pub fn from_text(text: &str, is_json: bool) -> anyhow::Result<Config> {
+        let cfg: Config = if is_json {
+            serde_json::from_str(text).map_err(|e| anyhow::anyhow!("invalid JSON config: {e}"))?
+        } else {
+            toml::from_str(text).map_err(|e| anyhow::anyhow!("invalid TOML config: {e}"))?
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks the invariants the model and the schedule rely on, with bounds on every size.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        use anyhow::bail;
+        let m = &self.model;
+        let sizes = [
+            ("model.channels", m.channels, MAX_WIDTH),
+            ("model.obs_steps", m.obs_steps, MAX_STEPS),
+            ("model.pred_steps", m.pred_steps, MAX_STEPS),
+            ("model.num_modes", m.num_modes, MAX_LIST),
+            ("model.num_scales", m.num_scales, MAX_LIST),
+            ("model.num_lane_blocks", m.num_lane_blocks, MAX_LIST),
+            ("model.num_att_blocks", m.num_att_blocks, MAX_LIST),
+        ];
+        for (name, v, max) in sizes {
+            if v == 0 || v > max {
+                bail!("{name} = {v}: expected 1 to {max}");
+            }
+        }
+        if m.actor_widths.is_empty() || m.actor_widths.len() > MAX_LIST {
+            bail!(
+                "model.actor_widths has {} entries: expected 1 to {MAX_LIST}",
+                m.actor_widths.len()
+            );
+        }
+        if let Some(&w) = m.actor_widths.iter().find(|&&w| w == 0 || w > MAX_WIDTH) {
+            bail!("model.actor_widths contains {w}: expected 1 to {MAX_WIDTH}");
+        }
+        if m.actor_widths.last() != Some(&m.channels) {
+            bail!(
+                "model.actor_widths must end with model.channels ({}), found {:?}",
+                m.channels,
+                m.actor_widths
+            );
+        }
+        for (name, r) in [
+            ("model.a2m_radius", m.a2m_radius),
+            ("model.m2a_radius", m.m2a_radius),
+            ("model.a2a_radius", m.a2a_radius),
+        ] {
+            if !(r.is_finite() && r > 0.0) {
+                bail!("{name} = {r}: expected a positive finite distance");
+            }
+        }
+        let l = &self.loss;
+        for (name, v) in [
+            ("loss.cls_coef", l.cls_coef),
+            ("loss.reg_coef", l.reg_coef),
+            ("loss.mgn", l.mgn),
+            ("loss.cls_th", l.cls_th),
+            ("loss.cls_ignore", l.cls_ignore),
+        ] {
+            if !v.is_finite() {
+                bail!("{name} = {v}: expected a finite number");
+            }
+        }
+        let o = &self.optim;
+        if o.lr.is_empty() || o.lr.len() > 10_000 {
+            bail!("optim.lr has {} entries: expected 1 to 10000", o.lr.len());
+        }
+        if o.lr.len() != o.lr_epochs.len() + 1 {
+            bail!(
+                "optim.lr needs one more entry than optim.lr_epochs ({} and {})",
+                o.lr.len(),
+                o.lr_epochs.len()
+            );
+        }
+        if let Some(v) = o.lr.iter().chain(&o.lr_epochs).find(|v| !v.is_finite()) {
+            bail!("optim.lr / optim.lr_epochs contain {v}: expected finite numbers");
+        }
+        for (name, v) in [("optim.beta1", o.beta1), ("optim.beta2", o.beta2)] {
+            if !(0.0..1.0).contains(&v) {
+                bail!("{name} = {v}: expected 0 <= {name} < 1");
+            }
+        }
+        if !(o.eps.is_finite() && o.eps > 0.0) {
+            bail!("optim.eps = {}: expected a positive finite number", o.eps);
+        }
+        Ok(())
+    }
+}

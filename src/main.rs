@@ -165,18 +165,7 @@ enum Cmd {
 fn load_config(path: Option<&PathBuf>) -> Result<Config> {
     let Some(p) = path else { return Ok(Config::default()) };
     let text = std::fs::read_to_string(p).with_context(|| format!("reading config {}", p.display()))?;
-    let cfg: Config = if p.extension().is_some_and(|e| e == "json") {
-        serde_json::from_str(&text).with_context(|| format!("{}: invalid config", p.display()))?
-    } else {
-        toml::from_str(&text).with_context(|| format!("{}: invalid config", p.display()))?
-    };
-    if cfg.model.actor_widths.last() != Some(&cfg.model.channels) {
-        bail!("{}: model.actor_widths must end with model.channels", p.display());
-    }
-    if cfg.optim.lr.len() != cfg.optim.lr_epochs.len() + 1 {
-        bail!("{}: optim.lr needs one more entry than optim.lr_epochs", p.display());
-    }
-    Ok(cfg)
+    Config::from_text(&text, p.extension().is_some_and(|e| e == "json")).with_context(|| format!("{}: invalid config", p.display()))
 }
 
 fn source(spec: &str, maps: &Option<PathBuf>, scenarios: Option<usize>, seed: u64) -> Result<DataSource> {

@@ -119,13 +119,16 @@ pub fn parse_csv(name: &str, text: &str, min_steps: usize) -> Result<Sequence> {
     keys.sort();
     let mut tracks = Vec::with_capacity(keys.len());
     let mut agent = None;
+    // seen[s] = 1 + index of the last track with a row at step s: duplicate check in O(rows)
+    // (a linear `contains` per row is quadratic on a hostile file with one huge track).
+    let mut seen = vec![0usize; stamps.len()];
     for key in keys {
         let (first_line, rows) = &groups[&key];
         let mut steps = Vec::with_capacity(rows.len());
         let mut xy = Vec::with_capacity(rows.len());
         for r in rows {
             let s = stamps.partition_point(|&t| t < r.ts) as u32;
-            if steps.contains(&s) {
+            if std::mem::replace(&mut seen[s as usize], tracks.len() + 1) == tracks.len() + 1 {
                 bail!(
                     "{name}: track {} ({}) has two rows at TIMESTAMP {} (first row of the track on line {})",
                     key.0,

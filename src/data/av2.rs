@@ -12,7 +12,7 @@ use super::map_av1::{Lane, LaneMap, TurnDirection};
 use super::preprocess::{preprocess, PreprocessConfig, Sequence, Track};
 use super::Scenario;
 use anyhow::{anyhow, bail, Context, Result};
-use parquet::file::reader::{FileReader, SerializedFileReader};
+use parquet::file::reader::{ChunkReader, FileReader, SerializedFileReader};
 use parquet::record::Field;
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -136,8 +136,14 @@ fn ids(v: &serde_json::Value) -> Vec<i64> {
 pub fn read_map_json(path: &Path, city: &str) -> Result<LaneMap> {
     let what = path.display().to_string();
     let text = std::fs::read_to_string(path).with_context(|| format!("reading AV2 map {what}"))?;
+    parse_map_json(&text, &what, city)
+}
+
+/// Parses the text of a `log_map_archive_*.json` (`what` names it in errors).
+pub fn parse_map_json(text: &str, what: &str, city: &str) -> Result<LaneMap> {
+    let what = what.to_string();
     let js: serde_json::Value =
-        serde_json::from_str(&text).with_context(|| format!("parsing AV2 map {what}"))?;
+        serde_json::from_str(text).with_context(|| format!("parsing AV2 map {what}"))?;
     let segs = js["lane_segments"]
         .as_object()
         .ok_or_else(|| anyhow!("{what}: no lane_segments object"))?;
@@ -229,8 +235,14 @@ fn field_i64(f: &Field) -> Option<i64> {
 pub fn read_scenario_parquet(path: &Path) -> Result<Sequence> {
     let what = path.display().to_string();
     let file = std::fs::File::open(path).with_context(|| format!("opening {what}"))?;
+    parse_scenario_parquet(file, &what)
+}
+
+/// [`read_scenario_parquet`] on any parquet source (a file, `bytes::Bytes`); `what` names it.
+pub fn parse_scenario_parquet<R: ChunkReader + 'static>(source: R, what: &str) -> Result<Sequence> {
+    let what = what.to_string();
     let reader =
-        SerializedFileReader::new(file).with_context(|| format!("reading parquet {what}"))?;
+        SerializedFileReader::new(source).with_context(|| format!("reading parquet {what}"))?;
     let rows = reader
         .get_row_iter(None)
         .with_context(|| format!("reading rows of {what}"))?;
@@ -244,6 +256,8 @@ pub fn read_scenario_parquet(path: &Path) -> Result<Sequence> {
     let mut city = String::new();
     let mut scenario_id = String::new();
     let mut all_steps: HashSet<u32> = HashSet::new();
+    // (track, timestep) pairs seen: duplicate check in O(1) per row.
+    let mut seen: HashSet<(String, u32)> = HashSet::new();
     for (i, row) in rows.enumerate() {
         let row = row.with_context(|| format!("{what}: row {i}"))?;
         let (mut tid, mut ty, mut ts, mut x, mut y) = (None, None, None, None, None);
@@ -278,7 +292,7 @@ pub fn read_scenario_parquet(path: &Path) -> Result<Sequence> {
             steps: Vec::new(),
             xy: Vec::new(),
         });
-        if t.steps.contains(&ts) {
+        if !seen.insert((tid.clone(), ts)) {
             bail!("{what}: row {i}: track {tid} has two rows at timestep {ts}");
         }
         t.steps.push(ts);

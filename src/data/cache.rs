@@ -223,14 +223,41 @@ pub fn decode(b: &[u8]) -> Result<Scenario> {
     if orig.len() != 2 || rot.len() != 4 {
         bail!("bad orig/rot sizes");
     }
-    if feats.len() != num_actors * obs_steps * 3
-        || ctrs.len() != num_actors * 2
-        || gt_preds.len() != num_actors * pred_steps * 2
-        || has_preds.len() != num_actors * pred_steps
-        || g.ctrs.len() != num_nodes * 2
+    // Checked products: hostile counts must not overflow (a panic in debug builds).
+    let is = |len: usize, dims: &[usize]| {
+        dims.iter().try_fold(1usize, |p, &d| p.checked_mul(d)) == Some(len)
+    };
+    if !is(feats.len(), &[num_actors, obs_steps, 3])
+        || !is(ctrs.len(), &[num_actors, 2])
+        || !is(gt_preds.len(), &[num_actors, pred_steps, 2])
+        || !is(has_preds.len(), &[num_actors, pred_steps])
+        || !is(g.ctrs.len(), &[num_nodes, 2])
+        || !is(g.feats.len(), &[num_nodes, 2])
+        || !is(g.turn.len(), &[num_nodes, 2])
+        || g.control.len() != num_nodes
+        || g.intersect.len() != num_nodes
         || g.lane_idcs.len() != num_nodes
+        || !(track_ids.is_empty() || track_ids.len() == num_actors)
     {
         bail!("inconsistent array sizes in scenario {id}");
+    }
+    let nl = g.lane_ids.len();
+    if let Some(&l) = g.lane_idcs.iter().find(|&&l| nl > 0 && l as usize >= nl) {
+        bail!(
+            "scenario {id}: node lane index {l}, but the graph has {} lanes",
+            g.lane_ids.len()
+        );
+    }
+    for (kind, e) in g
+        .pre
+        .iter()
+        .chain(&g.suc)
+        .map(|e| ("pre/suc", e))
+        .chain([("left", &g.left), ("right", &g.right)])
+    {
+        if let Some(&n) = e.u.iter().chain(&e.v).find(|&&n| n as usize >= num_nodes) {
+            bail!("scenario {id}: {kind} edge names node {n}, but the lane graph has {num_nodes}");
+        }
     }
     if d.pos != b.len() {
         bail!("{} trailing bytes after scenario {id}", b.len() - d.pos);
@@ -287,8 +314,12 @@ pub fn read_shard(path: &Path) -> Result<Vec<Scenario>> {
     // concurrent truncation would be caught by the checksums below or fault the mapping.
     let mm = unsafe { memmap2::Mmap::map(&f) }
         .with_context(|| format!("mapping shard {}", path.display()))?;
-    let b: &[u8] = &mm;
-    let what = path.display();
+    parse_shard(&mm, &path.display().to_string())
+}
+
+/// Decodes the bytes of one shard (`what` names it in errors), verifying magic, version and
+/// checksums.
+pub fn parse_shard(b: &[u8], what: &str) -> Result<Vec<Scenario>> {
     if b.len() < 24 || &b[..8] != MAGIC {
         bail!("{what}: not a lanegcn cache shard (bad magic)");
     }

@@ -299,8 +299,14 @@ impl LaneMap {
 /// Float operations follow the reference order so the boxes agree to ~1e-13 m.
 pub fn halluc_bbox(centerline: &[[f64; 2]]) -> [f64; 4] {
     let mut pts: Vec<[f64; 2]> = Vec::with_capacity(centerline.len());
+    // First occurrences under float equality, in O(n) (a pairwise scan is quadratic on a hostile
+    // lane with many points): keys are bit patterns with -0.0 folded into 0.0; NaN never equals.
+    let mut seen = std::collections::HashSet::with_capacity(centerline.len());
     for p in centerline {
-        if !pts.iter().any(|q| q[0] == p[0] && q[1] == p[1]) {
+        if p[0].is_nan()
+            || p[1].is_nan()
+            || seen.insert([(p[0] + 0.0).to_bits(), (p[1] + 0.0).to_bits()])
+        {
             pts.push(*p);
         }
     }
@@ -607,7 +613,9 @@ pub fn parse_npy_f64_2d(bytes: &[u8], what: &str) -> Result<(Vec<f64>, usize, us
         _ => bail!("{what}: expected a 2-D array, shape is {dims:?}"),
     };
     let data = &bytes[hstart + hlen..];
-    if data.len() < rows * cols * 8 {
+    // Checked: a hostile shape must neither overflow nor allocate more than the file holds.
+    let nbytes = rows.checked_mul(cols).and_then(|n| n.checked_mul(8));
+    if nbytes.is_none_or(|n| data.len() < n) {
         bail!(
             "{what}: truncated data: {} bytes for shape ({rows}, {cols})",
             data.len()

@@ -1,0 +1,1 @@
+<m><node id="1" x="0" y="0"/><way lane_id="5"/></m>
