@@ -10,5 +10,7 @@ pub mod data;
 pub mod eval;
 pub mod model;
 pub mod metrics;
+pub mod plot;
+pub mod predict;
 pub mod reference_check;
 pub mod train;

@@ -160,6 +160,55 @@ enum Cmd {
         #[arg(long)]
         config: Option<PathBuf>,
     },
+    /// Write the agent's K trajectories (world frame, best-scored first) with raw scores and
+    /// probabilities: JSON (see README, "Predictions"), or for AV2 data and a .parquet FILE the
+    /// Argoverse 2 submission table.
+    Predict {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[command(flatten)]
+        data: DataArgs,
+        #[arg(long, value_enum, default_value_t = Device::Cpu)]
+        device: Device,
+        #[arg(long)]
+        adapter: Option<String>,
+        #[arg(long, default_value_t = 32)]
+        batch_size: usize,
+        #[arg(long)]
+        limit: Option<usize>,
+        /// Output file: .json, or .parquet (AV2 submission table; AV2 data only).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Plot one scenario in the agent frame: lane centerlines, past tracks, the agent's ground
+    /// truth and the model's K modes (shaded by probability). SVG or PNG by extension; PNG text
+    /// uses a built-in pixel font (upper case), no system font is needed.
+    Plot {
+        /// Checkpoint whose modes to draw (omit to plot the scene only).
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        #[command(flatten)]
+        data: DataArgs,
+        /// Scenario id (e.g. a file name or stem, an AV2 scenario id, a synthetic CITY#N) or its index in the source.
+        #[arg(long)]
+        scenario: String,
+        #[arg(long, value_enum, default_value_t = Device::Cpu)]
+        device: Device,
+        #[arg(long)]
+        adapter: Option<String>,
+        /// Output file: .svg or .png.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Plot a run's curves from RUN_DIR/metrics.jsonl: training loss vs step, validation
+    /// minADE6/minFDE6 and MR6 vs epoch. SVG or PNG by extension (PNG text: built-in pixel font).
+    PlotRun {
+        /// Run directory (or its metrics.jsonl).
+        run_dir: PathBuf,
+        /// Output file: .svg or .png.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 fn load_config(path: Option<&PathBuf>) -> Result<Config> {
@@ -346,6 +395,62 @@ fn run() -> Result<()> {
             } else {
                 print!("{}", r.table());
             }
+            Ok(())
+        }
+        Cmd::Predict { checkpoint, data, device, adapter, batch_size, limit, out } => {
+            let ck = lanegcn::checkpoint::Checkpoint::load(&checkpoint, &Config::default())?;
+            let cfg = ck.config.clone();
+            // A bare `synthetic` predicts 100 scenarios; `synthetic:N` keeps its N.
+            let src = source(&data.data, &data.maps, data.scenarios.or((data.data == "synthetic").then_some(100)), data.seed)?;
+            let set = load(&src, limit, &cfg)?;
+            let preds = match device {
+                Device::Cpu => lanegcn::predict::predict_with_params(&mut CpuBackend::<f32>::new(), &cfg, &ck.params, &set, batch_size)?,
+                Device::Gpu => lanegcn::predict::predict_with_params(&mut open_gpu(adapter.as_deref())?, &cfg, &ck.params, &set, batch_size)?,
+            };
+            let av2 = set.iter().all(|s| s.obs_steps == 50);
+            let kind = lanegcn::predict::write_predictions(&out, &cfg, &preds, av2)?;
+            println!(
+                "wrote {} predictions ({} modes x {} steps, world frame) for {} scenarios to {} ({})",
+                preds.len(),
+                cfg.model.num_modes,
+                cfg.model.pred_steps,
+                set.len(),
+                out.display(),
+                if kind == lanegcn::predict::OutputKind::Av2Parquet { "AV2 submission parquet" } else { "JSON" }
+            );
+            Ok(())
+        }
+        Cmd::Plot { checkpoint, data, scenario, device, adapter, out } => {
+            let ck = checkpoint.as_ref().map(|c| lanegcn::checkpoint::Checkpoint::load(c, &Config::default())).transpose()?;
+            let cfg = ck.as_ref().map(|c| c.config.clone()).unwrap_or_default();
+            let src = source(&data.data, &data.maps, data.scenarios, data.seed)?;
+            let sc = lanegcn::plot::find_scenario(&src, &LoadOptions { limit: None, num_scales: Some(cfg.model.num_scales) }, &scenario)?;
+            let pred = match &ck {
+                Some(ck) => {
+                    let one = std::slice::from_ref(&sc);
+                    let p = match device {
+                        Device::Cpu => lanegcn::predict::predict_with_params(&mut CpuBackend::<f32>::new(), &cfg, &ck.params, one, 1)?,
+                        Device::Gpu => lanegcn::predict::predict_with_params(&mut open_gpu(adapter.as_deref())?, &cfg, &ck.params, one, 1)?,
+                    };
+                    p.into_iter().next()
+                }
+                None => None,
+            };
+            let scene = lanegcn::plot::scene(&sc, pred.as_ref());
+            lanegcn::plot::plot_scene(&scene, &out)?;
+            println!(
+                "plotted scenario {} ({} actors, {} lane nodes, {} modes) to {}",
+                sc.id,
+                sc.num_actors,
+                sc.graph.num_nodes,
+                scene.modes.len(),
+                out.display()
+            );
+            Ok(())
+        }
+        Cmd::PlotRun { run_dir, out } => {
+            let rc = lanegcn::plot::plot_run(&run_dir, &out)?;
+            println!("plotted {} train and {} val points to {}", rc.train.len(), rc.val.len(), out.display());
             Ok(())
         }
         Cmd::Eval { checkpoint, data, device, adapter, batch_size, limit, json } => {

@@ -1,0 +1,354 @@
+//! `lanegcn predict`: the K trajectories of each scenario's agent (world frame, modes sorted by
+//! score) with their raw scores and softmax probabilities, written as JSON or, for Argoverse 2,
+//! as the official submission parquet table.
+//!
+//! JSON schema (see README, "Predictions"):
+//! `{"format": "lanegcn-predictions-v1", "frame": "world", "num_modes": K, "pred_steps": T,
+//!   "scenarios": [{"id", "city", "track_id", "modes": [{"score", "probability", "xy": [[x, y], ...]}]}]}`
+
+use crate::backend::Backend;
+use crate::config::Config;
+use crate::data::batch::Batch;
+use crate::data::Scenario;
+use crate::model::{DevBatch, LaneGcn, ParamSet};
+use crate::train::agent_predictions;
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::sync::Arc;
+
+pub const FORMAT: &str = "lanegcn-predictions-v1";
+
+/// One predicted mode of the agent.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ModePred {
+    /// Raw classification score (logit) of the mode.
+    pub score: f64,
+    /// Softmax of the scores over the K modes.
+    pub probability: f64,
+    /// T positions, world frame (m).
+    pub xy: Vec<[f64; 2]>,
+}
+
+/// The agent's prediction in one scenario, modes sorted by score (best first).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ScenarioPred {
+    pub id: String,
+    pub city: String,
+    /// The agent's track id (`Scenario::track_ids[0]`), null when the source has none.
+    pub track_id: Option<String>,
+    pub modes: Vec<ModePred>,
+}
+
+/// The JSON predictions file.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Predictions {
+    pub format: String,
+    /// Coordinate frame of `xy`: always "world".
+    pub frame: String,
+    pub num_modes: usize,
+    pub pred_steps: usize,
+    pub scenarios: Vec<ScenarioPred>,
+}
+
+impl Predictions {
+    pub fn new(cfg: &Config, scenarios: Vec<ScenarioPred>) -> Self {
+        Predictions {
+            format: FORMAT.into(),
+            frame: "world".into(),
+            num_modes: cfg.model.num_modes,
+            pred_steps: cfg.model.pred_steps,
+            scenarios,
+        }
+    }
+}
+
+/// Check that the scenarios match the model's horizons.
+pub fn check_horizons(cfg: &Config, scenarios: &[Scenario]) -> Result<()> {
+    let mc = &cfg.model;
+    if let Some(s) = scenarios
+        .iter()
+        .find(|s| s.obs_steps != mc.obs_steps || s.pred_steps != mc.pred_steps)
+    {
+        bail!(
+            "scenario {} has {}/{} observed/predicted steps but the model expects {}/{}",
+            s.id,
+            s.obs_steps,
+            s.pred_steps,
+            mc.obs_steps,
+            mc.pred_steps
+        );
+    }
+    Ok(())
+}
+
+/// Forward the model over `scenarios` in batches, exactly as `train::predict` does (without the
+/// loss), and keep the raw scores that `train::agent_predictions` turns into probabilities.
+/// K and T come from `cfg.model`.
+pub fn predict_scenarios<B: Backend>(
+    be: &mut B,
+    model: &LaneGcn<B>,
+    cfg: &Config,
+    scenarios: &[Scenario],
+    batch_size: usize,
+) -> Result<Vec<ScenarioPred>> {
+    check_horizons(cfg, scenarios)?;
+    let mc = &cfg.model;
+    let k = mc.num_modes;
+    let mut out = Vec::with_capacity(scenarios.len());
+    for chunk in scenarios.chunks(batch_size.max(1)) {
+        let refs: Vec<&Scenario> = chunk.iter().collect();
+        let batch = Batch::new(&refs, mc);
+        let bt = DevBatch::upload(be, &batch, mc);
+        let fw = model.forward(be, &bt);
+        let off = be.download(fw.tape.val(fw.off));
+        let cls = be.download(fw.tape.val(fw.cls));
+        let preds = agent_predictions(&off, &cls, &refs, k, mc.pred_steps);
+        let mut row = 0;
+        for (s, p) in refs.iter().zip(preds) {
+            // agent_predictions sorts the modes by descending score; sorting the scores the same
+            // way gives them in the same order.
+            let mut scores: Vec<f64> = cls[row * k..(row + 1) * k]
+                .iter()
+                .map(|&v| v as f64)
+                .collect();
+            scores.sort_by(|a, b| b.total_cmp(a));
+            let probs = p
+                .probs
+                .clone()
+                .unwrap_or_else(|| crate::metrics::softmax(&scores));
+            let modes = p
+                .modes
+                .into_iter()
+                .zip(scores.iter().zip(&probs))
+                .map(|(xy, (&score, &probability))| ModePred {
+                    score,
+                    probability,
+                    xy,
+                })
+                .collect();
+            out.push(ScenarioPred {
+                id: s.id.clone(),
+                city: s.city.clone(),
+                track_id: s.track_ids.first().cloned(),
+                modes,
+            });
+            row += s.num_actors;
+        }
+    }
+    Ok(out)
+}
+
+/// Build the model from `params` and predict.
+pub fn predict_with_params<B: Backend>(
+    be: &mut B,
+    cfg: &Config,
+    params: &ParamSet,
+    scenarios: &[Scenario],
+    batch_size: usize,
+) -> Result<Vec<ScenarioPred>> {
+    let model = LaneGcn::new(be, &cfg.model, params);
+    predict_scenarios(be, &model, cfg, scenarios, batch_size)
+}
+
+/// What `write_predictions` wrote.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OutputKind {
+    Json,
+    Av2Parquet,
+}
+
+/// Write predictions: the AV2 submission parquet when `av2` (scenario.obs_steps == 50) and the
+/// file ends in `.parquet`, JSON otherwise. A `.parquet` name for non-AV2 data is an error.
+pub fn write_predictions(
+    path: &Path,
+    cfg: &Config,
+    preds: &[ScenarioPred],
+    av2: bool,
+) -> Result<OutputKind> {
+    let parquet = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("parquet"));
+    if parquet {
+        if !av2 {
+            bail!(
+                "{}: the parquet output is the Argoverse 2 submission table (50 observed steps); this model observes {} steps: use a .json file",
+                path.display(),
+                cfg.model.obs_steps
+            );
+        }
+        write_av2_parquet(path, preds)?;
+        Ok(OutputKind::Av2Parquet)
+    } else {
+        let text = serde_json::to_string(&Predictions::new(cfg, preds.to_vec()))?;
+        crate::checkpoint::write_atomic(path, text.as_bytes())?;
+        Ok(OutputKind::Json)
+    }
+}
+
+/// Read a JSON predictions file.
+pub fn read_json(path: &Path) -> Result<Predictions> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a predictions file", path.display()))
+}
+
+const AV2_SCHEMA: &str = "
+message schema {
+  REQUIRED BYTE_ARRAY scenario_id (UTF8);
+  REQUIRED BYTE_ARRAY track_id (UTF8);
+  REQUIRED DOUBLE probability;
+  OPTIONAL group predicted_trajectory_x (LIST) {
+    REPEATED group list {
+      OPTIONAL DOUBLE element;
+    }
+  }
+  OPTIONAL group predicted_trajectory_y (LIST) {
+    REPEATED group list {
+      OPTIONAL DOUBLE element;
+    }
+  }
+}";
+
+/// One row of the AV2 submission table: one mode of one track.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Av2Row {
+    pub scenario_id: String,
+    pub track_id: String,
+    pub probability: f64,
+    pub x: Vec<f64>,
+    pub y: Vec<f64>,
+}
+
+/// Rows of the AV2 submission table (one per mode, modes in score order).
+pub fn av2_rows(preds: &[ScenarioPred]) -> Result<Vec<Av2Row>> {
+    let mut rows = Vec::new();
+    for p in preds {
+        let Some(tid) = &p.track_id else {
+            bail!("scenario {}: no track id for the agent (the AV2 submission needs the focal track id)", p.id);
+        };
+        for m in &p.modes {
+            rows.push(Av2Row {
+                scenario_id: p.id.clone(),
+                track_id: tid.clone(),
+                probability: m.probability,
+                x: m.xy.iter().map(|v| v[0]).collect(),
+                y: m.xy.iter().map(|v| v[1]).collect(),
+            });
+        }
+    }
+    Ok(rows)
+}
+
+/// Write the Argoverse 2 motion-forecasting submission table: columns scenario_id, track_id,
+/// probability, predicted_trajectory_x, predicted_trajectory_y (list<double>), one row per mode,
+/// world frame, probabilities summing to 1 per track (the layout `ChallengeSubmission.to_parquet`
+/// writes). List columns use the standard 3-level LIST encoding that pyarrow writes.
+pub fn write_av2_parquet(path: &Path, preds: &[ScenarioPred]) -> Result<()> {
+    use parquet::basic::Compression;
+    use parquet::data_type::{ByteArray, ByteArrayType, DoubleType};
+    use parquet::file::properties::WriterProperties;
+    use parquet::file::writer::SerializedFileWriter;
+
+    let rows = av2_rows(preds)?;
+    let schema = Arc::new(
+        parquet::schema::parser::parse_message_type(AV2_SCHEMA).context("AV2 submission schema")?,
+    );
+    let props = Arc::new(
+        WriterProperties::builder()
+            .set_compression(Compression::SNAPPY)
+            .build(),
+    );
+    let mut buf = Vec::new();
+    {
+        let mut w = SerializedFileWriter::new(&mut buf, schema, props).context("parquet writer")?;
+        let mut rg = w.next_row_group()?;
+        let mut col = 0;
+        while let Some(mut c) = rg.next_column()? {
+            match col {
+                0 | 1 => {
+                    let v: Vec<ByteArray> = rows
+                        .iter()
+                        .map(|r| {
+                            ByteArray::from(if col == 0 {
+                                r.scenario_id.as_str()
+                            } else {
+                                r.track_id.as_str()
+                            })
+                        })
+                        .collect();
+                    c.typed::<ByteArrayType>().write_batch(&v, None, None)?;
+                }
+                2 => {
+                    let v: Vec<f64> = rows.iter().map(|r| r.probability).collect();
+                    c.typed::<DoubleType>().write_batch(&v, None, None)?;
+                }
+                3 | 4 => {
+                    let (mut v, mut def, mut rep) = (Vec::new(), Vec::new(), Vec::new());
+                    for r in &rows {
+                        let xs = if col == 3 { &r.x } else { &r.y };
+                        if xs.is_empty() {
+                            // An empty (non-null) list.
+                            def.push(1);
+                            rep.push(0);
+                        }
+                        for (i, &x) in xs.iter().enumerate() {
+                            v.push(x);
+                            def.push(3);
+                            rep.push(if i == 0 { 0 } else { 1 });
+                        }
+                    }
+                    c.typed::<DoubleType>()
+                        .write_batch(&v, Some(&def), Some(&rep))?;
+                }
+                _ => bail!("unexpected parquet column {col}"),
+            }
+            c.close()?;
+            col += 1;
+        }
+        rg.close()?;
+        w.close()?;
+    }
+    crate::checkpoint::write_atomic(path, &buf)
+}
+
+/// Read an AV2 submission table back (for checks and tests).
+pub fn read_av2_parquet(path: &Path) -> Result<Vec<Av2Row>> {
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    use parquet::record::{Field, ListAccessor, RowAccessor};
+    let f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let r = SerializedFileReader::new(f)
+        .with_context(|| format!("{}: not a parquet file", path.display()))?;
+    let mut out = Vec::new();
+    for row in r.get_row_iter(None)? {
+        let row = row?;
+        let list = |i: usize| -> Result<Vec<f64>> {
+            let l = row.get_list(i)?;
+            (0..l.len()).map(|j| Ok(l.get_double(j)?)).collect()
+        };
+        let mut ids = Vec::new();
+        for (name, f) in row.get_column_iter() {
+            if name == "scenario_id" || name == "track_id" {
+                match f {
+                    Field::Str(s) => ids.push(s.clone()),
+                    other => bail!(
+                        "{}: column {name} is {other:?}, not a string",
+                        path.display()
+                    ),
+                }
+            }
+        }
+        if ids.len() != 2 {
+            bail!("{}: missing scenario_id / track_id columns", path.display());
+        }
+        out.push(Av2Row {
+            scenario_id: ids[0].clone(),
+            track_id: ids[1].clone(),
+            probability: row.get_double(2)?,
+            x: list(3)?,
+            y: list(4)?,
+        });
+    }
+    Ok(out)
+}

@@ -1,0 +1,472 @@
+//! `predict`, `plot` and `plot-run`: predictions files (JSON and the AV2 submission parquet),
+//! scene and curve plots, and clear errors on bad input.
+
+use lanegcn::backend::cpu::CpuBackend;
+use lanegcn::checkpoint::{Checkpoint, Progress};
+use lanegcn::config::{Config, ModelConfig};
+use lanegcn::data::source::{DataSource, LoadOptions};
+use lanegcn::data::toy::toy_scenario;
+use lanegcn::data::Scenario;
+use lanegcn::model::{LaneGcn, ParamSet};
+use lanegcn::predict::{self, OutputKind};
+use lanegcn::{plot, train};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("lanegcn-test-pp-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn tiny(obs: usize, pred: usize) -> Config {
+    let mut c = Config {
+        model: ModelConfig::tiny(),
+        ..Default::default()
+    };
+    c.model.obs_steps = obs;
+    c.model.pred_steps = pred;
+    c
+}
+
+fn save_checkpoint(cfg: &Config, path: &Path) {
+    Checkpoint {
+        params: ParamSet::init(&cfg.model, 3),
+        m: Vec::new(),
+        v: Vec::new(),
+        progress: Progress::default(),
+        config: cfg.clone(),
+    }
+    .save(path)
+    .unwrap();
+}
+
+fn toy_set(n: usize, cfg: &ModelConfig, track_ids: bool) -> Vec<Scenario> {
+    (0..n)
+        .map(|i| {
+            let mut s = toy_scenario(200 + i as u64, 2 + i % 4, 3, 4, cfg);
+            if track_ids {
+                s.track_ids = (0..s.num_actors)
+                    .map(|a| format!("track-{i}-{a}"))
+                    .collect();
+            }
+            s
+        })
+        .collect()
+}
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_lanegcn"))
+}
+
+/// Run the CLI; returns (success, stdout, stderr).
+fn cli(args: &[&str]) -> (bool, String, String) {
+    let o = bin().args(args).output().unwrap();
+    (
+        o.status.success(),
+        String::from_utf8_lossy(&o.stdout).into(),
+        String::from_utf8_lossy(&o.stderr).into(),
+    )
+}
+
+#[test]
+fn json_predictions_have_k_sorted_modes_of_t_world_points() {
+    let cfg = tiny(8, 6);
+    let (k, t) = (cfg.model.num_modes, cfg.model.pred_steps);
+    let mut set = toy_set(5, &cfg.model, false);
+    set[0].track_ids = vec!["agent-0".into(), "other".into()];
+    let params = ParamSet::init(&cfg.model, 3);
+    let mut be = CpuBackend::<f32>::new();
+    // Batches of 2 exercise the agent row offsets across scenarios with different actor counts.
+    let preds = predict::predict_with_params(&mut be, &cfg, &params, &set, 2).unwrap();
+    let dir = tmp("json");
+    let out = dir.join("preds.json");
+    assert_eq!(
+        predict::write_predictions(&out, &cfg, &preds, false).unwrap(),
+        OutputKind::Json
+    );
+
+    // The file parses back, with the documented keys.
+    let raw: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let sc0 = &raw["scenarios"][0];
+    for key in ["id", "city", "track_id", "modes"] {
+        assert!(sc0.get(key).is_some(), "missing key {key}");
+    }
+    for key in ["score", "probability", "xy"] {
+        assert!(sc0["modes"][0].get(key).is_some(), "missing mode key {key}");
+    }
+    assert_eq!(sc0["track_id"], "agent-0");
+    assert!(raw["scenarios"][1]["track_id"].is_null());
+    let back = predict::read_json(&out).unwrap();
+    assert_eq!(
+        (back.num_modes, back.pred_steps, back.frame.as_str()),
+        (k, t, "world")
+    );
+    assert_eq!(back.scenarios.len(), set.len());
+
+    // Same trajectories and probabilities as the training loop's predict.
+    let model = LaneGcn::new(&mut be, &cfg.model, &params);
+    let (reference, _) = train::predict(&mut be, &model, &cfg, &set, 2);
+    for ((p, s), r) in back.scenarios.iter().zip(&set).zip(&reference) {
+        assert_eq!(p.id, s.id);
+        assert_eq!(p.modes.len(), k);
+        let psum: f64 = p.modes.iter().map(|m| m.probability).sum();
+        assert!((psum - 1.0).abs() < 1e-9, "probabilities sum to {psum}");
+        let zmax = p.modes[0].score;
+        let z: f64 = p.modes.iter().map(|m| (m.score - zmax).exp()).sum();
+        for (i, m) in p.modes.iter().enumerate() {
+            assert_eq!(m.xy.len(), t);
+            if i > 0 {
+                assert!(p.modes[i - 1].score >= m.score, "modes not sorted by score");
+            }
+            assert!(
+                ((m.score - zmax).exp() / z - m.probability).abs() < 1e-9,
+                "probability is not the softmax of the scores"
+            );
+            for (a, b) in m.xy.iter().zip(&r.modes[i]) {
+                assert!((a[0] - b[0]).abs() < 1e-9 && (a[1] - b[1]).abs() < 1e-9);
+            }
+            // World frame: near the agent's world origin, and back in the agent frame near 0.
+            for &w in &m.xy {
+                let l = plot::to_agent(s, w);
+                assert!(l[0].hypot(l[1]) < 50.0, "{l:?} is not near the agent");
+                let d = (w[0] - s.orig[0] as f64).hypot(w[1] - s.orig[1] as f64);
+                assert!((d - l[0].hypot(l[1])).abs() < 1e-3);
+            }
+        }
+        let rp = r.probs.as_ref().unwrap();
+        for (m, q) in p.modes.iter().zip(rp) {
+            assert!((m.probability - q).abs() < 1e-12);
+        }
+    }
+    // A parquet name for non-AV2 data is refused with a clear message.
+    let e = predict::write_predictions(&dir.join("p.parquet"), &cfg, &preds, false).unwrap_err();
+    assert!(format!("{e:#}").contains("Argoverse 2"), "{e:#}");
+}
+
+#[test]
+fn av2_predictions_write_the_submission_parquet() {
+    // AV2 horizons (50 observed, 60 predicted steps). The model's ActorNet cannot run 50 steps
+    // yet (its FPN upsamples 13 to 26 against 25), so the predictions are made up here: the
+    // table layout is what is checked.
+    let cfg = tiny(50, 60);
+    let set = toy_set(3, &cfg.model, true);
+    let k = cfg.model.num_modes;
+    let preds: Vec<predict::ScenarioPred> = set
+        .iter()
+        .map(|s| {
+            let scores: Vec<f64> = (0..k).map(|m| 2.0 - m as f64 * 0.5).collect();
+            let probs = lanegcn::metrics::softmax(&scores);
+            predict::ScenarioPred {
+                id: s.id.clone(),
+                city: s.city.clone(),
+                track_id: s.track_ids.first().cloned(),
+                modes: (0..k)
+                    .map(|m| predict::ModePred {
+                        score: scores[m],
+                        probability: probs[m],
+                        xy: (0..60)
+                            .map(|t| {
+                                [
+                                    s.orig[0] as f64 + t as f64 * 0.1 * (m + 1) as f64,
+                                    s.orig[1] as f64 - t as f64 * 0.05,
+                                ]
+                            })
+                            .collect(),
+                    })
+                    .collect(),
+            }
+        })
+        .collect();
+    let dir = tmp("av2");
+    let out = dir.join("submission.parquet");
+    assert_eq!(
+        predict::write_predictions(&out, &cfg, &preds, true).unwrap(),
+        OutputKind::Av2Parquet
+    );
+
+    // Schema: the official column names and types.
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    let r = SerializedFileReader::new(std::fs::File::open(&out).unwrap()).unwrap();
+    let schema = r.metadata().file_metadata().schema_descr();
+    let names: Vec<String> = schema
+        .root_schema()
+        .get_fields()
+        .iter()
+        .map(|f| f.name().to_string())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "scenario_id",
+            "track_id",
+            "probability",
+            "predicted_trajectory_x",
+            "predicted_trajectory_y"
+        ]
+    );
+    assert_eq!(
+        r.metadata().file_metadata().num_rows() as usize,
+        set.len() * cfg.model.num_modes
+    );
+
+    let rows = predict::read_av2_parquet(&out).unwrap();
+    assert_eq!(rows.len(), set.len() * cfg.model.num_modes);
+    for (i, s) in set.iter().enumerate() {
+        let mine: Vec<_> = rows.iter().filter(|r| r.scenario_id == s.id).collect();
+        assert_eq!(mine.len(), cfg.model.num_modes);
+        assert!(mine.iter().all(|r| r.track_id == format!("track-{i}-0")));
+        let psum: f64 = mine.iter().map(|r| r.probability).sum();
+        assert!((psum - 1.0).abs() < 1e-9);
+        for (r, m) in mine.iter().zip(&preds[i].modes) {
+            assert_eq!(r.x.len(), 60);
+            assert_eq!(r.y.len(), 60);
+            assert_eq!(r.x, m.xy.iter().map(|p| p[0]).collect::<Vec<_>>());
+            assert_eq!(r.y, m.xy.iter().map(|p| p[1]).collect::<Vec<_>>());
+        }
+    }
+    // Without track ids the submission cannot be written.
+    let mut bad = preds.clone();
+    bad[1].track_id = None;
+    let e = predict::write_predictions(&dir.join("bad.parquet"), &cfg, &bad, true).unwrap_err();
+    assert!(format!("{e:#}").contains("track id"), "{e:#}");
+}
+
+#[test]
+fn scene_plot_svg_has_polylines_and_png_is_written() {
+    let cfg = tiny(8, 6);
+    let set = toy_set(2, &cfg.model, false);
+    let s = &set[1];
+    let preds = predict::predict_with_params(
+        &mut CpuBackend::<f32>::new(),
+        &cfg,
+        &ParamSet::init(&cfg.model, 3),
+        &set,
+        2,
+    )
+    .unwrap();
+    let sc = plot::scene(s, Some(&preds[1]));
+    // Past tracks: the agent is fully observed and ends at its current position.
+    assert_eq!(sc.tracks.len(), s.num_actors);
+    assert_eq!(sc.tracks[0].len(), cfg.model.obs_steps);
+    for (a, tr) in sc.tracks.iter().enumerate() {
+        let last = tr.last().unwrap();
+        assert!(
+            (last[0] - s.ctrs[2 * a] as f64).abs() < 1e-6
+                && (last[1] - s.ctrs[2 * a + 1] as f64).abs() < 1e-6
+        );
+    }
+    assert_eq!(sc.tracks[0][0], {
+        let f = &s.feats[..cfg.model.obs_steps * 3];
+        let sx: f64 = (1..cfg.model.obs_steps).map(|t| f[3 * t] as f64).sum();
+        let sy: f64 = (1..cfg.model.obs_steps).map(|t| f[3 * t + 1] as f64).sum();
+        [s.ctrs[0] as f64 - sx, s.ctrs[1] as f64 - sy]
+    });
+    assert_eq!(sc.lanes.len(), s.graph.num_nodes);
+    assert_eq!(sc.modes.len(), cfg.model.num_modes);
+    assert!(!sc.truth.is_empty());
+
+    let dir = tmp("scene");
+    let svg = dir.join("scene.svg");
+    plot::plot_scene(&sc, &svg).unwrap();
+    let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(text.starts_with("<svg") || text.contains("<svg"));
+    assert!(
+        text.matches("<polyline").count() >= s.graph.num_nodes / 2,
+        "too few polylines"
+    );
+    assert!(text.contains(&s.id));
+    let png = dir.join("scene.png");
+    plot::plot_scene(&sc, &png).unwrap();
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    // An unknown extension is refused.
+    assert!(plot::plot_scene(&sc, &dir.join("scene.pdf")).is_err());
+}
+
+#[test]
+fn plot_run_draws_curves_from_metrics_jsonl() {
+    let dir = tmp("run");
+    let mut lines = String::new();
+    for step in 1..=40 {
+        lines += &format!(
+            "{{\"kind\":\"train\",\"step\":{step},\"epoch\":{},\"loss\":{}}}\n",
+            step as f64 / 10.0,
+            5.0 / (1.0 + step as f64 * 0.1)
+        );
+        if step % 10 == 0 {
+            let e = step / 10;
+            lines += &format!(
+                "{{\"kind\":\"val\",\"epoch\":{e},\"minADE1\":3.0,\"minFDE1\":6.0,\"MR1\":0.7,\"minADE6\":{},\"minFDE6\":{},\"MR6\":{},\"loss\":2.0}}\n",
+                2.0 / e as f64,
+                4.0 / e as f64,
+                0.5 / e as f64
+            );
+        }
+    }
+    lines +=
+        "{\"kind\":\"non_finite\",\"epoch\":0,\"batch\":3,\"tensor\":\"loss\"}\n{\"kind\":\"tra"; // a line being written
+    std::fs::write(dir.join("metrics.jsonl"), lines).unwrap();
+    let svg = dir.join("curves.svg");
+    let rc = plot::plot_run(&dir, &svg).unwrap();
+    assert_eq!((rc.train.len(), rc.val.len(), rc.bad_lines), (40, 4, 1));
+    let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(text.contains("<polyline") && text.contains("minFDE6"));
+    let png = dir.join("curves.png");
+    plot::plot_run(&dir.join("metrics.jsonl"), &png).unwrap();
+    assert!(std::fs::metadata(&png).unwrap().len() > 1000);
+    // Through the CLI too.
+    let (ok, out, err) = cli(&[
+        "plot-run",
+        dir.to_str().unwrap(),
+        "--out",
+        dir.join("cli.svg").to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("40 train and 4 val"), "{out}");
+}
+
+#[test]
+fn bad_inputs_give_clear_errors() {
+    let cfg = tiny(8, 6);
+    let set = toy_set(3, &cfg.model, false);
+    let e = plot::select_scenario(&set, "no-such-scenario").unwrap_err();
+    assert!(
+        format!("{e}").contains("no-such-scenario") && format!("{e}").contains("toy-200"),
+        "{e}"
+    );
+    let e = plot::select_scenario(&set, "7").unwrap_err();
+    assert!(format!("{e}").contains("out of range"), "{e}");
+    let src: DataSource = "synthetic:3".parse().unwrap();
+    let e = plot::find_scenario(&src, &LoadOptions::default(), "nope").unwrap_err();
+    assert!(format!("{e}").contains("\"nope\""), "{e}");
+    // Scenarios whose horizons differ from the model's.
+    let other = toy_set(1, &tiny(10, 6).model, false);
+    let e = predict::predict_with_params(
+        &mut CpuBackend::<f32>::new(),
+        &cfg,
+        &ParamSet::init(&cfg.model, 0),
+        &other,
+        1,
+    )
+    .unwrap_err();
+    assert!(format!("{e}").contains("expects 8/6"), "{e}");
+
+    let dir = tmp("bad");
+    std::fs::write(dir.join("metrics.jsonl"), "").unwrap();
+    let e = plot::read_run(&dir).unwrap_err();
+    assert!(format!("{e}").contains("no training"), "{e}");
+    assert!(plot::read_run(&dir.join("missing")).is_err());
+
+    // The CLI exits non-zero with a message, without panicking.
+    let missing = dir.join("missing.safetensors");
+    let out = dir.join("p.json");
+    for args in [
+        vec![
+            "predict",
+            "--checkpoint",
+            missing.to_str().unwrap(),
+            "--data",
+            "synthetic:2",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        vec![
+            "plot",
+            "--checkpoint",
+            missing.to_str().unwrap(),
+            "--data",
+            "synthetic:2",
+            "--scenario",
+            "0",
+            "--out",
+            "s.svg",
+        ],
+        vec![
+            "plot",
+            "--data",
+            "synthetic:2",
+            "--scenario",
+            "unknown-id",
+            "--out",
+            "s.svg",
+        ],
+        vec!["plot-run", dir.to_str().unwrap(), "--out", "c.svg"],
+    ] {
+        let (ok, _, err) = cli(&args);
+        assert!(!ok, "{args:?} succeeded");
+        assert!(
+            err.starts_with("error:") && !err.contains("panicked"),
+            "{args:?}: {err}"
+        );
+    }
+    assert!(!out.exists());
+}
+
+#[test]
+fn cli_predict_and_plot_on_synthetic_scenarios() {
+    // A tiny model with the synthetic world's horizons (20 observed, 30 predicted steps).
+    let cfg = tiny(20, 30);
+    let dir = tmp("cli");
+    let ck = dir.join("tiny.safetensors");
+    save_checkpoint(&cfg, &ck);
+    let out = dir.join("preds.json");
+    let (ok, stdout, err) = cli(&[
+        "predict",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--data",
+        "synthetic:3:5",
+        "--device",
+        "cpu",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(
+        stdout.contains("wrote 3 predictions (3 modes x 30 steps"),
+        "{stdout}"
+    );
+    let p = predict::read_json(&out).unwrap();
+    assert_eq!(p.scenarios.len(), 3);
+    assert!(p.scenarios.iter().all(|s| s.modes.len() == 3
+        && s.modes.iter().all(|m| m.xy.len() == 30)
+        && s.track_id.is_some()));
+
+    // Plot by index and by the scenario id of the predictions file.
+    let svg = dir.join("scene.svg");
+    let (ok, stdout, err) = cli(&[
+        "plot",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--data",
+        "synthetic:3:5",
+        "--scenario",
+        "1",
+        "--out",
+        svg.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("3 modes"), "{stdout}");
+    assert!(std::fs::read_to_string(&svg).unwrap().contains("<polyline"));
+    let id = &p.scenarios[2].id;
+    let png = dir.join("scene.png");
+    let (ok, stdout, err) = cli(&[
+        "plot",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--data",
+        "synthetic:3:5",
+        "--scenario",
+        id,
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(
+        stdout.contains(&format!("plotted scenario {id} ")),
+        "{stdout}"
+    );
+}
