@@ -566,3 +566,41 @@ fn whole_model_gradients_with_empty_att_stages() {
     let i = model.names.iter().position(|n| n == "m2a.att.0.ctx.1.weight").unwrap();
     assert!(grads[i].data.iter().all(|&g| g == 0.0));
 }
+
+/// Argoverse 2 horizons (50 observed, 60 predicted steps): the ActorNet pyramid has an odd
+/// level (50 → 25 → 13); the model runs and its gradients stay exact.
+#[test]
+fn av2_horizons_run_and_differentiate() {
+    let cfg = ModelConfig { obs_steps: 50, pred_steps: 12, ..ModelConfig::tiny() };
+    let lc = LossConfig { cls_th: 1e3, ..Default::default() };
+    let ps = ParamSet::init(&cfg, 6);
+    let s = toy_scenario(31, 4, 3, 4, &cfg);
+    let batch = Batch::new(&[&s], &cfg);
+    let mut be = CpuBackend::<f64>::new();
+    let bt = DevBatch::upload(&mut be, &batch, &cfg);
+    let model = LaneGcn::new(&mut be, &cfg, &ps);
+    let (_, grads, fw) = model.loss_and_grads(&mut be, &bt, &lc);
+    let dest = be.dest_offsets(fw.tape.val(fw.off), &bt.actor_ctrs, cfg.num_modes);
+    let lp = lanegcn::model::lanegcn::loss_params(&cfg, &lc);
+    let (h, mut worst) = (1e-5, 0.0f64);
+    for (pi, name) in model.names.iter().enumerate().filter(|(_, n)| n.starts_with("actor_net")) {
+        let ga = &grads[pi];
+        let gscale = ga.data.iter().fold(1e-3f64, |m, v| m.max(v.abs()));
+        for i in [0, ga.len() - 1] {
+            let mut lv = [0.0; 2];
+            for (j, sign) in [1.0, -1.0].iter().enumerate() {
+                let mut mp = LaneGcn::new(&mut be, &cfg, &ps);
+                mp.params = model.params.clone();
+                mp.params[pi].data_mut()[i] += sign * h;
+                let fw = mp.forward_with_dest(&mut be, &bt, Some(&dest));
+                let (t, _, _) = be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
+                lv[j] = cpu::loss_from_terms(&t.data);
+            }
+            let num = (lv[0] - lv[1]) / (2.0 * h);
+            let e = (num - ga.data[i]).abs() / gscale;
+            assert!(e < 1e-6, "{name}[{i}]: relative error {e:e}");
+            worst = worst.max(e);
+        }
+    }
+    assert!(worst < 1e-6);
+}

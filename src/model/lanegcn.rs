@@ -217,8 +217,18 @@ impl<B: Backend> LaneGcn<B> {
         let last = outs.len() - 1;
         let mut o = lateral(self, be, t, last, outs[last]);
         for g in (0..last).rev() {
-            let up = t.upsample2(be, o);
+            let mut up = t.upsample2(be, o);
             let l = lateral(self, be, t, g, outs[g]);
+            // An odd length (AV2: 50 → 25 → 13 steps) upsamples to one step more than the
+            // lateral has: keep the first steps, which sit on the same half-pixel grid as in
+            // the even case (AV1's 20 → 10 → 5 never needs this).
+            let (lu, ll) = (be.shape(t.val(up))[1], be.shape(t.val(l))[1]);
+            if lu != ll {
+                let (n, c) = (be.shape(t.val(up))[0], be.shape(t.val(up))[2]);
+                let flat = t.reshape(be, up, &[n, lu * c]);
+                let keep = t.split(be, flat, &[ll * c, (lu - ll) * c])[0];
+                up = t.reshape(be, keep, &[n, ll, c]);
+            }
             o = t.add(be, up, l, false);
         }
         let o = self.res1d(be, t, "actor_net.output", o, 1);
