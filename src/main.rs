@@ -316,6 +316,12 @@ fn run() -> Result<()> {
             let bs = batch_size.unwrap_or(32);
             let scen = data.scenarios.or(synthetic.then_some(512));
             let train_src = source(&data.data, &data.maps, scen, data.seed)?;
+            if config.is_none() {
+                // Without a config file the horizons follow the data (AV2: 50 observed / 60 predicted).
+                let (o, p) = train_src.horizons();
+                cfg.model.obs_steps = o;
+                cfg.model.pred_steps = p;
+            }
             let train_set = load(&train_src, limit, &cfg)?;
             let val_spec = val.or_else(|| synthetic.then(|| "synthetic".to_string()));
             let val_set = match val_spec {

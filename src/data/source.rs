@@ -201,6 +201,15 @@ impl Loader {
 }
 
 impl DataSource {
+    /// (observed, predicted) steps of this source's scenarios: Argoverse 2 has 50/60, the
+    /// others 20/30.
+    pub fn horizons(&self) -> (usize, usize) {
+        match self {
+            DataSource::Av2 { .. } => (50, 60),
+            _ => (20, 30),
+        }
+    }
+
     /// Prepares the source for loading (lists files, finds maps, builds the synthetic world).
     /// Not available for `cache:` sources, which hold no raw items.
     pub fn loader(&self, opts: &LoadOptions) -> Result<Loader> {
