@@ -222,7 +222,8 @@ fn source(spec: &str, maps: &Option<PathBuf>, scenarios: Option<usize>, seed: u6
     match &mut s {
         DataSource::Av1 { maps: m, .. } => *m = maps.clone(),
         DataSource::Synthetic { n, seed: sd } => {
-            if let Some(c) = scenarios {
+            // An explicit `synthetic:N` wins over the default count.
+            if let (Some(c), false) = (scenarios, spec.contains(':')) {
                 *n = c;
             }
             if !spec.contains(':') {
