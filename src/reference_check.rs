@@ -40,7 +40,8 @@ impl Item {
                 _ => 1.0,
             };
             max_rel = max_rel.max(d / denom);
-            if !(d <= tol * denom) {
+            // NaN fails too: only a finite difference within tolerance passes.
+            if d.is_nan() || d > tol * denom {
                 pass = false;
             }
         }

@@ -31,14 +31,15 @@ fn dot(a: &T, b: &T) -> f64 {
 /// Compare `analytic` with the central difference of `f` around `x`.
 fn check(name: &str, x: &T, analytic: &T, f: &dyn Fn(&T) -> f64, tol: f64) {
     let h = 1e-6;
-    let mut num = vec![0.0; x.len()];
-    for i in 0..x.len() {
-        let mut xp = x.clone();
-        xp.data_mut()[i] += h;
-        let mut xm = x.clone();
-        xm.data_mut()[i] -= h;
-        num[i] = (f(&xp) - f(&xm)) / (2.0 * h);
-    }
+    let num: Vec<f64> = (0..x.len())
+        .map(|i| {
+            let mut xp = x.clone();
+            xp.data_mut()[i] += h;
+            let mut xm = x.clone();
+            xm.data_mut()[i] -= h;
+            (f(&xp) - f(&xm)) / (2.0 * h)
+        })
+        .collect();
     let scale = num.iter().fold(1e-3f64, |m, v| m.max(v.abs()));
     let err = analytic
         .data
@@ -313,11 +314,11 @@ fn lane_conv_all_relations() {
         .iter()
         .map(|&n| random_csr(&mut g, m, m, n))
         .collect();
-    let dev: Vec<(Arc<Vec<u32>>, Arc<Vec<u32>>)> = rels
+    let dev: Vec<cpu::CsrIdx> = rels
         .iter()
         .map(|c| (Arc::new(c.offsets.clone()), Arc::new(c.idx.clone())))
         .collect();
-    let devt: Vec<(Arc<Vec<u32>>, Arc<Vec<u32>>)> = rels
+    let devt: Vec<cpu::CsrIdx> = rels
         .iter()
         .map(|c| c.transpose(m))
         .map(|c| (Arc::new(c.offsets), Arc::new(c.idx)))

@@ -66,9 +66,9 @@ fn adam_three_steps_match_a_hand_computation() {
         let ap = AdamParams { lr: 0.1, beta1: 0.9, beta2: 0.999, eps: 1e-8, step: t as u32 + 1 };
         cpu::adam_step(&mut pt, &Tensor::new(g.to_vec(), &[2]), &mut mt, &mut vt, &ap);
     }
-    for i in 0..2 {
+    for (got, want) in pt.data.iter().zip(p) {
         // lr and betas are f32 in AdamParams: agreement to 1e-7 relative.
-        assert!((pt.data[i] - p[i]).abs() < 1e-7 * p[i].abs().max(1.0), "{} vs {}", pt.data[i], p[i]);
+        assert!((got - want).abs() < 1e-7 * want.abs().max(1.0), "{got} vs {want}");
     }
     // After 3 steps the second parameter moved by about lr per step with consistent sign.
     assert!((p[0] - 1.0).abs() > 0.05);

@@ -391,7 +391,10 @@ impl<B: Backend> LaneGcn<B> {
         let grads = g
             .into_iter()
             .zip(&self.params)
-            .map(|(g, p)| g.unwrap_or_else(|| be.zeros(&be.shape(p).to_vec())))
+            .map(|(g, p)| g.unwrap_or_else(|| {
+                let s = be.shape(p).to_vec();
+                be.zeros(&s)
+            }))
             .collect();
         (terms, grads, fw)
     }

@@ -62,12 +62,13 @@ pub fn pred_loss_cpu<R: Real>(
         let ctr = [ctrs[2 * a], ctrs[2 * a + 1]];
         let fr = &frames[6 * a..6 * a + 6];
         let g = [gt[(a * t + last) * 2], gt[(a * t + last) * 2 + 1]];
-        let mut dist = vec![zero; k];
-        for m in 0..k {
-            let b = a * k * t * 2 + m * t * 2 + last * 2;
-            let w = to_world([off.data[b], off.data[b + 1]], ctr, fr);
-            dist[m] = ((w[0] - g[0]) * (w[0] - g[0]) + (w[1] - g[1]) * (w[1] - g[1])).sqrt();
-        }
+        let dist: Vec<R> = (0..k)
+            .map(|m| {
+                let b = a * k * t * 2 + m * t * 2 + last * 2;
+                let w = to_world([off.data[b], off.data[b + 1]], ctr, fr);
+                ((w[0] - g[0]) * (w[0] - g[0]) + (w[1] - g[1]) * (w[1] - g[1])).sqrt()
+            })
+            .collect();
         let mut kh = 0;
         for m in 1..k {
             if dist[m] < dist[kh] {

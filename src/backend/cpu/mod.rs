@@ -14,7 +14,8 @@ use std::sync::Arc;
 
 /// Floating-point element of the CPU backend.
 pub trait Real:
-    num_traits::Float + Default + Send + Sync + std::fmt::Debug + std::iter::Sum + 'static
+    num_traits::Float
+    + std::ops::MulAssign + Default + Send + Sync + std::fmt::Debug + std::iter::Sum + 'static
 {
     /// C = alpha·A·B + beta·C with arbitrary row/column strides (rs = row stride, cs = column stride).
     #[allow(clippy::too_many_arguments)]
@@ -64,7 +65,7 @@ macro_rules! impl_real {
                     return;
                 }
                 if k == 0 {
-                    c.iter_mut().for_each(|v| *v = *v * beta);
+                    c.iter_mut().for_each(|v| *v *= beta);
                     return;
                 }
                 // Bounds are checked here once so the unsafe call below only touches the slices.

@@ -5,6 +5,9 @@ use super::{Real, Tensor};
 use crate::backend::AdamParams;
 use rayon::prelude::*;
 
+/// A CSR as the CPU backend's index tensors: (offsets, idx).
+pub type CsrIdx = (std::sync::Arc<Vec<u32>>, std::sync::Arc<Vec<u32>>);
+
 /// Rows per rayon task: enough work per task to beat the scheduling cost.
 fn row_chunk(cols: usize) -> usize {
     (16384 / cols.max(1)).max(1)
@@ -583,7 +586,7 @@ pub fn dest_offsets<R: Real>(off: &Tensor<R>, ctrs: &Tensor<R>, k: usize) -> Ten
 pub fn lane_conv_forward<R: Real>(
     x: &Tensor<R>,
     ws: &[&Tensor<R>],
-    rels: &[(std::sync::Arc<Vec<u32>>, std::sync::Arc<Vec<u32>>)],
+    rels: &[CsrIdx],
 ) -> Tensor<R> {
     let (m, c) = (x.rows(), x.cols());
     let o = ws[0].shape[0];
@@ -633,8 +636,8 @@ pub fn lane_conv_forward<R: Real>(
 pub fn lane_conv_backward<R: Real>(
     x: &Tensor<R>,
     ws: &[&Tensor<R>],
-    rels: &[(std::sync::Arc<Vec<u32>>, std::sync::Arc<Vec<u32>>)],
-    rels_t: &[(std::sync::Arc<Vec<u32>>, std::sync::Arc<Vec<u32>>)],
+    rels: &[CsrIdx],
+    rels_t: &[CsrIdx],
     dy: &Tensor<R>,
     need_dx: bool,
 ) -> (Option<Tensor<R>>, Vec<Tensor<R>>) {
