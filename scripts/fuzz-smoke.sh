@@ -40,7 +40,7 @@ maxlen() {
 fail=0
 mkdir -p fuzz/work fuzz/artifacts
 for t in "${targets[@]}"; do
-  mkdir -p "fuzz/work/$t" "fuzz/artifacts/$t"
+  mkdir -p "fuzz/work/$t" "fuzz/artifacts/$t" "fuzz/corpus/$t"
   extra=()
   for d in $(seeds "$t"); do [ -d "$d" ] && extra+=("$d"); done
   log="fuzz/work/$t.log"
