@@ -314,26 +314,6 @@ fn run() -> Result<()> {
             if cfg.optim.lr.len() != cfg.optim.lr_epochs.len() + 1 {
                 bail!("--lr needs one more value than --lr-epochs");
             }
-            let bs = batch_size.unwrap_or(32);
-            let scen = data.scenarios.or(synthetic.then_some(512));
-            let train_src = source(&data.data, &data.maps, scen, data.seed)?;
-            if config.is_none() {
-                // Without a config file the horizons follow the data (AV2: 50 observed / 60 predicted).
-                let (o, p) = train_src.horizons();
-                cfg.model.obs_steps = o;
-                cfg.model.pred_steps = p;
-            }
-            let train_set = load(&train_src, limit, &cfg)?;
-            let val_spec = val.or_else(|| synthetic.then(|| "synthetic".to_string()));
-            let val_set = match val_spec {
-                Some(v) => {
-                    // A held-out synthetic world: another seed than training's.
-                    let vs = source(&v, &data.maps, Some(128), data.seed.wrapping_add(1_000_003))?;
-                    Some(load(&vs, None, &cfg)?)
-                }
-                None => None,
-            };
-            let opts = TrainOptions { epochs, batch_size: bs, seed: data.seed, out: out.clone(), resume, log_every, checkpoint_every, nan_policy: on_nan, max_skipped, progress: true, max_steps: None };
             let gpu = match device {
                 Device::Cpu => None,
                 Device::Gpu => match open_gpu(adapter.as_deref()) {
@@ -352,6 +332,31 @@ fn run() -> Result<()> {
                     }
                 },
             };
+            // The synthetic demo is sized to finish in minutes: 512 scenarios on a GPU, fewer on the CPU.
+            let on_cpu = gpu.is_none();
+            if synthetic && on_cpu && data.scenarios.is_none() && !data.data.contains(':') {
+                eprintln!("synthetic demo on the CPU backend: 192 scenarios, batch 16 (use --scenarios / --batch-size for more)");
+            }
+            let bs = batch_size.unwrap_or(if synthetic && on_cpu { 16 } else { 32 });
+            let scen = data.scenarios.or(synthetic.then_some(if on_cpu { 192 } else { 512 }));
+            let train_src = source(&data.data, &data.maps, scen, data.seed)?;
+            if config.is_none() {
+                // Without a config file the horizons follow the data (AV2: 50 observed / 60 predicted).
+                let (o, p) = train_src.horizons();
+                cfg.model.obs_steps = o;
+                cfg.model.pred_steps = p;
+            }
+            let train_set = load(&train_src, limit, &cfg)?;
+            let val_spec = val.or_else(|| synthetic.then(|| "synthetic".to_string()));
+            let val_set = match val_spec {
+                Some(v) => {
+                    // A held-out synthetic world: another seed than training's.
+                    let vs = source(&v, &data.maps, Some(if on_cpu { 64 } else { 128 }), data.seed.wrapping_add(1_000_003))?;
+                    Some(load(&vs, None, &cfg)?)
+                }
+                None => None,
+            };
+            let opts = TrainOptions { epochs, batch_size: bs, seed: data.seed, out: out.clone(), resume, log_every, checkpoint_every, nan_policy: on_nan, max_skipped, progress: true, max_steps: None };
             let summary = match gpu {
                 Some(mut g) => train_on(&mut g, &cfg, &opts, &train_set, val_set.as_deref())?,
                 None => train_on(&mut CpuBackend::<f32>::new(), &cfg, &opts, &train_set, val_set.as_deref())?,
