@@ -243,6 +243,18 @@ pub fn parse_scenario_parquet<R: ChunkReader + 'static>(source: R, what: &str) -
     let what = what.to_string();
     let reader =
         SerializedFileReader::new(source).with_context(|| format!("reading parquet {what}"))?;
+    // The parquet crate asserts (panics) on negative column offsets or sizes: reject them here.
+    for (g, rg) in reader.metadata().row_groups().iter().enumerate() {
+        for c in rg.columns() {
+            let start = c.dictionary_page_offset().unwrap_or(c.data_page_offset());
+            if start < 0 || c.data_page_offset() < 0 || c.compressed_size() < 0 {
+                bail!(
+                    "{what}: row group {g}, column {}: negative offset or size in the metadata (corrupt file)",
+                    c.column_path()
+                );
+            }
+        }
+    }
     let rows = reader
         .get_row_iter(None)
         .with_context(|| format!("reading rows of {what}"))?;
