@@ -235,3 +235,29 @@ fn pair_add(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg:
     let j = i % w;
     out[i] = x[i] + y[ia[p] * w + j] + z[ib[p] * w + j];
 }
+
+// The non-finite guard: out[p0] = 1 if x[0..n] holds a NaN or ±Inf, else 0. One workgroup per
+// tensor strides over it; the exponent bits are tested directly because WGSL may assume finite
+// math in float comparisons. Fixed-order tree reduction, no atomics.
+var<workgroup> nf_flags: array<u32, 256>;
+
+@compute @workgroup_size(256, 1, 1)
+fn non_finite_flag(@builtin(local_invocation_index) lid: u32) {
+    var f = 0u;
+    for (var i = lid; i < P.n; i += 256u) {
+        if (bitcast<u32>(x[i]) & 0x7f800000u) == 0x7f800000u {
+            f = 1u;
+        }
+    }
+    nf_flags[lid] = f;
+    workgroupBarrier();
+    for (var s = 128u; s > 0u; s >>= 1u) {
+        if lid < s {
+            nf_flags[lid] = max(nf_flags[lid], nf_flags[lid + s]);
+        }
+        workgroupBarrier();
+    }
+    if lid == 0u {
+        out[P.p0] = f32(nf_flags[0]);
+    }
+}

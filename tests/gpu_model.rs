@@ -212,3 +212,23 @@ fn training_step_is_bit_identical_and_allocation_free_when_repeated() {
         "the second step of the same batch created buffers"
     );
 }
+
+/// The non-finite guard on the GPU: the flag kernel finds the first tensor with a NaN or an
+/// Inf (and only reads back one flag per tensor).
+#[test]
+fn gpu_first_non_finite_finds_nan_and_inf() {
+    use lanegcn::backend::Backend;
+    let mut g = lanegcn::backend::gpu::GpuBackend::new().expect("a wgpu adapter (lavapipe: apt-get install mesa-vulkan-drivers)");
+    let ok: Vec<f32> = (0..1000).map(|i| i as f32 * 0.5 - 3.0).collect();
+    let a = g.upload(&ok, &[1000]);
+    let e = g.upload(&[], &[0]);
+    let mut bad = ok.clone();
+    bad[777] = f32::NAN;
+    let b = g.upload(&bad, &[1000]);
+    let mut inf = ok.clone();
+    inf[3] = f32::NEG_INFINITY;
+    let c = g.upload(&inf, &[1000]);
+    assert_eq!(g.first_non_finite(&[&a, &e, &a]), None);
+    assert_eq!(g.first_non_finite(&[&a, &e, &b, &c]), Some(2));
+    assert_eq!(g.first_non_finite(&[&a, &c]), Some(1));
+}

@@ -747,6 +747,24 @@ impl Backend for GpuBackend {
     type T = GpuTensor;
     type I = GpuIdx;
 
+    /// One single-workgroup flag kernel per tensor and one small read-back (a flag per
+    /// tensor), instead of downloading every gradient.
+    fn first_non_finite(&mut self, xs: &[&GpuTensor]) -> Option<usize> {
+        if xs.is_empty() {
+            return None;
+        }
+        // Zeroed, so the flags of empty tensors (no dispatch) read as finite.
+        let flags = self.zeros(&[xs.len()]);
+        for (i, x) in xs.iter().enumerate() {
+            if x.is_empty() {
+                continue;
+            }
+            let binds = [self.ro(1, x), self.rw(3, &flags)];
+            self.launch(Shader::Elementwise, "non_finite_flag", &[x.len() as u32, i as u32], &binds, grid1(256));
+        }
+        self.download(&flags).iter().position(|&f| f != 0.0)
+    }
+
     fn name(&self) -> String {
         format!(
             "gpu ({}, {:?}{})",
