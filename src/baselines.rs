@@ -94,7 +94,11 @@ pub fn lane_following(s: &Scenario, avg: usize, k: usize) -> AgentPred {
             let f = node(last).1;
             (f[0] * f[0] + f[1] * f[1]).sqrt()
         };
-        let nexts: Vec<usize> = succ[last].iter().copied().filter(|n| !path.contains(n)).collect();
+        let nexts: Vec<usize> = succ[last]
+            .iter()
+            .copied()
+            .filter(|n| !path.contains(n))
+            .collect();
         if len + seg >= need || nexts.is_empty() || path.len() > 4000 {
             paths.push(path);
             if paths.len() >= 4 * k {
@@ -137,7 +141,9 @@ pub fn lane_following(s: &Scenario, avg: usize, k: usize) -> AgentPred {
 }
 
 fn cos(a: [f64; 2], b: [f64; 2]) -> f64 {
-    let n = ((a[0] * a[0] + a[1] * a[1]) * (b[0] * b[0] + b[1] * b[1])).sqrt().max(1e-12);
+    let n = ((a[0] * a[0] + a[1] * a[1]) * (b[0] * b[0] + b[1] * b[1]))
+        .sqrt()
+        .max(1e-12);
     (a[0] * b[0] + a[1] * b[1]) / n
 }
 

@@ -43,14 +43,16 @@ pub fn forward_flops(cfg: &Config, b: &Batch) -> f64 {
         cin = w;
     }
     f += 2.0 * n * t * 2.0 * c * 3.0 * c; // output Res1d
-    // MapNet inputs, LaneConv blocks (MapNet and M2M), A2M meta.
+                                          // MapNet inputs, LaneConv blocks (MapNet and M2M), A2M meta.
     let rel = (2 * cfg.model.num_scales + 3) as f64;
     f += 2.0 * m * 2.0 * (2.0 * c + c * c);
     f += 2.0 * cfg.model.num_lane_blocks as f64 * 2.0 * m * (rel + 1.0) * c * c;
     f += 2.0 * m * (c + 4.0) * c;
     // Att blocks: per pair dist MLP + the d-part of the 384-wide linear; per target query, q-part,
     // W2, agt, linear; per context the z-part.
-    let att = |tg: f64, cx: f64, p: f64| 2.0 * (p * (2.0 * c + 2.0 * c * c) + tg * 5.0 * c * c + cx * c * c);
+    let att = |tg: f64, cx: f64, p: f64| {
+        2.0 * (p * (2.0 * c + 2.0 * c * c) + tg * 5.0 * c * c + cx * c * c)
+    };
     let k = cfg.model.num_att_blocks as f64;
     f += k * att(m, n, b.a2m.len() as f64);
     f += k * att(n, m, b.m2a.len() as f64);
@@ -65,7 +67,9 @@ pub fn forward_flops(cfg: &Config, b: &Batch) -> f64 {
 pub fn bench<B: Backend>(be: &mut B, batch_size: usize, steps: usize) -> BenchReport {
     let cfg = Config::default();
     // AV1-like sizes: ~30 actors and ~1,100 lane nodes per scenario.
-    let sc: Vec<_> = (0..batch_size).map(|i| toy_scenario(1000 + i as u64, 30, 55, 21, &cfg.model)).collect();
+    let sc: Vec<_> = (0..batch_size)
+        .map(|i| toy_scenario(1000 + i as u64, 30, 55, 21, &cfg.model))
+        .collect();
     let refs: Vec<_> = sc.iter().collect();
     let b = Batch::new(&refs, &cfg.model);
     let ps = ParamSet::init(&cfg.model, 0);

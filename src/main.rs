@@ -12,7 +12,11 @@ use lanegcn::train::{NanPolicy, TrainOptions};
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(name = "lanegcn", version, about = "LaneGCN motion forecasting: train and evaluate on any GPU (wgpu) or on the CPU")]
+#[command(
+    name = "lanegcn",
+    version,
+    about = "LaneGCN motion forecasting: train and evaluate on any GPU (wgpu) or on the CPU"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -212,12 +216,21 @@ enum Cmd {
 }
 
 fn load_config(path: Option<&PathBuf>) -> Result<Config> {
-    let Some(p) = path else { return Ok(Config::default()) };
-    let text = std::fs::read_to_string(p).with_context(|| format!("reading config {}", p.display()))?;
-    Config::from_text(&text, p.extension().is_some_and(|e| e == "json")).with_context(|| format!("{}: invalid config", p.display()))
+    let Some(p) = path else {
+        return Ok(Config::default());
+    };
+    let text =
+        std::fs::read_to_string(p).with_context(|| format!("reading config {}", p.display()))?;
+    Config::from_text(&text, p.extension().is_some_and(|e| e == "json"))
+        .with_context(|| format!("{}: invalid config", p.display()))
 }
 
-fn source(spec: &str, maps: &Option<PathBuf>, scenarios: Option<usize>, seed: u64) -> Result<DataSource> {
+fn source(
+    spec: &str,
+    maps: &Option<PathBuf>,
+    scenarios: Option<usize>,
+    seed: u64,
+) -> Result<DataSource> {
     let mut s: DataSource = spec.parse()?;
     match &mut s {
         DataSource::Av1 { maps: m, .. } => *m = maps.clone(),
@@ -237,12 +250,18 @@ fn source(spec: &str, maps: &Option<PathBuf>, scenarios: Option<usize>, seed: u6
 
 fn load(src: &DataSource, limit: Option<usize>, cfg: &Config) -> Result<Vec<Scenario>> {
     let t = std::time::Instant::now();
-    let (sc, rep) = src.load_scenarios(&LoadOptions { limit, num_scales: Some(cfg.model.num_scales) })?;
+    let (sc, rep) = src.load_scenarios(&LoadOptions {
+        limit,
+        num_scales: Some(cfg.model.num_scales),
+    })?;
     eprintln!("data {src}: {rep} ({:.1} s)", t.elapsed().as_secs_f64());
     if sc.is_empty() {
         bail!("data {src}: no scenario could be loaded");
     }
-    if let Some(s) = sc.iter().find(|s| s.obs_steps != cfg.model.obs_steps || s.pred_steps != cfg.model.pred_steps) {
+    if let Some(s) = sc
+        .iter()
+        .find(|s| s.obs_steps != cfg.model.obs_steps || s.pred_steps != cfg.model.pred_steps)
+    {
         bail!(
             "data {src}: scenario {} has {}/{} observed/predicted steps but the model expects {}/{} (set model.obs_steps / model.pred_steps)",
             s.id, s.obs_steps, s.pred_steps, cfg.model.obs_steps, cfg.model.pred_steps
@@ -272,18 +291,37 @@ fn run() -> Result<()> {
             print_adapters();
             Ok(())
         }
-        Cmd::ReferenceCheck { fixture, data, maps, device, adapter, json } => {
+        Cmd::ReferenceCheck {
+            fixture,
+            data,
+            maps,
+            device,
+            adapter,
+            json,
+        } => {
             let sc = lanegcn::data::fixture::load_fixture_scenarios(&fixture)?;
             let mut items = Vec::new();
             if let Some(d) = &data {
                 let DataSource::Av1 { dir, .. } = d.parse::<DataSource>()? else {
                     bail!("--data must be av1:CSV_DIR for reference-check");
                 };
-                items.extend(lanegcn::reference_check::check_preprocessing(&fixture, &dir, maps.as_deref())?);
+                items.extend(lanegcn::reference_check::check_preprocessing(
+                    &fixture,
+                    &dir,
+                    maps.as_deref(),
+                )?);
             }
             match device {
-                Device::Cpu => items.extend(lanegcn::reference_check::check_model(&mut CpuBackend::<f32>::new(), &fixture, &sc)?),
-                Device::Gpu => items.extend(lanegcn::reference_check::check_model(&mut open_gpu(adapter.as_deref())?, &fixture, &sc)?),
+                Device::Cpu => items.extend(lanegcn::reference_check::check_model(
+                    &mut CpuBackend::<f32>::new(),
+                    &fixture,
+                    &sc,
+                )?),
+                Device::Gpu => items.extend(lanegcn::reference_check::check_model(
+                    &mut open_gpu(adapter.as_deref())?,
+                    &fixture,
+                    &sc,
+                )?),
             }
             let ok = if json {
                 let pass = items.iter().all(|i| i.pass);
@@ -297,7 +335,24 @@ fn run() -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Train { data, val, epochs, batch_size, lr, lr_epochs, device, adapter, config, out, resume, checkpoint_every, log_every, on_nan, max_skipped, limit } => {
+        Cmd::Train {
+            data,
+            val,
+            epochs,
+            batch_size,
+            lr,
+            lr_epochs,
+            device,
+            adapter,
+            config,
+            out,
+            resume,
+            checkpoint_every,
+            log_every,
+            on_nan,
+            max_skipped,
+            limit,
+        } => {
             let mut cfg = load_config(config.as_ref())?;
             if let Some(lr) = lr {
                 cfg.optim.lr = lr;
@@ -308,7 +363,8 @@ fn run() -> Result<()> {
             let synthetic = data.data.starts_with("synthetic");
             // Defaults sized so the synthetic demo finishes in minutes.
             let epochs = epochs.unwrap_or(if synthetic { 4 } else { 36 });
-            if synthetic && cfg.optim.lr_epochs == lanegcn::config::OptimConfig::default().lr_epochs {
+            if synthetic && cfg.optim.lr_epochs == lanegcn::config::OptimConfig::default().lr_epochs
+            {
                 cfg.optim.lr_epochs = vec![(epochs as f32 * 0.8).ceil()];
             }
             if cfg.optim.lr.len() != cfg.optim.lr_epochs.len() + 1 {
@@ -318,7 +374,11 @@ fn run() -> Result<()> {
                 Device::Cpu => None,
                 Device::Gpu => match open_gpu(adapter.as_deref()) {
                     // A software adapter is slower than the CPU backend: use it only when asked by name.
-                    Ok(g) if g.context().is_software && adapter.is_none() && std::env::var_os("WGPU_ADAPTER_NAME").is_none() => {
+                    Ok(g)
+                        if g.context().is_software
+                            && adapter.is_none()
+                            && std::env::var_os("WGPU_ADAPTER_NAME").is_none() =>
+                    {
                         eprintln!(
                             "device: only a software adapter ({}) was found; training on the CPU backend instead (name it with --adapter to use it anyway)",
                             g.context().info.name
@@ -338,7 +398,9 @@ fn run() -> Result<()> {
                 eprintln!("synthetic demo on the CPU backend: 192 scenarios, batch 16 (use --scenarios / --batch-size for more)");
             }
             let bs = batch_size.unwrap_or(if synthetic && on_cpu { 16 } else { 32 });
-            let scen = data.scenarios.or(synthetic.then_some(if on_cpu { 192 } else { 512 }));
+            let scen = data
+                .scenarios
+                .or(synthetic.then_some(if on_cpu { 192 } else { 512 }));
             let train_src = source(&data.data, &data.maps, scen, data.seed)?;
             if config.is_none() {
                 // Without a config file the horizons follow the data (AV2: 50 observed / 60 predicted).
@@ -351,15 +413,38 @@ fn run() -> Result<()> {
             let val_set = match val_spec {
                 Some(v) => {
                     // A held-out synthetic world: another seed than training's.
-                    let vs = source(&v, &data.maps, Some(if on_cpu { 64 } else { 128 }), data.seed.wrapping_add(1_000_003))?;
+                    let vs = source(
+                        &v,
+                        &data.maps,
+                        Some(if on_cpu { 64 } else { 128 }),
+                        data.seed.wrapping_add(1_000_003),
+                    )?;
                     Some(load(&vs, None, &cfg)?)
                 }
                 None => None,
             };
-            let opts = TrainOptions { epochs, batch_size: bs, seed: data.seed, out: out.clone(), resume, log_every, checkpoint_every, nan_policy: on_nan, max_skipped, progress: true, max_steps: None };
+            let opts = TrainOptions {
+                epochs,
+                batch_size: bs,
+                seed: data.seed,
+                out: out.clone(),
+                resume,
+                log_every,
+                checkpoint_every,
+                nan_policy: on_nan,
+                max_skipped,
+                progress: true,
+                max_steps: None,
+            };
             let summary = match gpu {
                 Some(mut g) => train_on(&mut g, &cfg, &opts, &train_set, val_set.as_deref())?,
-                None => train_on(&mut CpuBackend::<f32>::new(), &cfg, &opts, &train_set, val_set.as_deref())?,
+                None => train_on(
+                    &mut CpuBackend::<f32>::new(),
+                    &cfg,
+                    &opts,
+                    &train_set,
+                    val_set.as_deref(),
+                )?,
             };
             eprintln!(
                 "done: {} steps, loss {:.4} -> {:.4}, {} batches skipped; run directory {}",
@@ -371,12 +456,24 @@ fn run() -> Result<()> {
             );
             Ok(())
         }
-        Cmd::Preprocess { data, out, shard_size } => {
+        Cmd::Preprocess {
+            data,
+            out,
+            shard_size,
+        } => {
             let cfg = Config::default();
             let src = source(&data.data, &data.maps, data.scenarios, data.seed)?;
             let t = std::time::Instant::now();
             let threads = rayon::current_num_threads();
-            let sum = lanegcn::data::cache::build_cache(&src, &out, shard_size, &LoadOptions { limit: None, num_scales: Some(cfg.model.num_scales) })?;
+            let sum = lanegcn::data::cache::build_cache(
+                &src,
+                &out,
+                shard_size,
+                &LoadOptions {
+                    limit: None,
+                    num_scales: Some(cfg.model.num_scales),
+                },
+            )?;
             let secs = t.elapsed().as_secs_f64();
             eprintln!("{}", sum.skipped);
             println!(
@@ -390,17 +487,39 @@ fn run() -> Result<()> {
             );
             Ok(())
         }
-        Cmd::Synth { out, scenarios, seed } => {
-            let world = lanegcn::data::synthetic::SyntheticWorld::new(&lanegcn::data::synthetic::SyntheticConfig::default(), seed);
+        Cmd::Synth {
+            out,
+            scenarios,
+            seed,
+        } => {
+            let world = lanegcn::data::synthetic::SyntheticWorld::new(
+                &lanegcn::data::synthetic::SyntheticConfig::default(),
+                seed,
+            );
             let idx: Vec<u64> = (0..scenarios as u64).collect();
             let files = lanegcn::data::synthetic::write_av1(&out, &world, &idx)?;
-            println!("wrote {} files to {} (read back with --data av1:{})", files.len(), out.display(), out.display());
+            println!(
+                "wrote {} files to {} (read back with --data av1:{})",
+                files.len(),
+                out.display(),
+                out.display()
+            );
             Ok(())
         }
-        Cmd::Bench { device, adapter, batch_size, steps, json } => {
+        Cmd::Bench {
+            device,
+            adapter,
+            batch_size,
+            steps,
+            json,
+        } => {
             let r = match device {
-                Device::Cpu => lanegcn::bench::bench(&mut CpuBackend::<f32>::new(), batch_size, steps),
-                Device::Gpu => lanegcn::bench::bench(&mut open_gpu(adapter.as_deref())?, batch_size, steps),
+                Device::Cpu => {
+                    lanegcn::bench::bench(&mut CpuBackend::<f32>::new(), batch_size, steps)
+                }
+                Device::Gpu => {
+                    lanegcn::bench::bench(&mut open_gpu(adapter.as_deref())?, batch_size, steps)
+                }
             };
             if json {
                 println!("{}", serde_json::to_string(&r)?);
@@ -409,15 +528,40 @@ fn run() -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Predict { checkpoint, data, device, adapter, batch_size, limit, out } => {
+        Cmd::Predict {
+            checkpoint,
+            data,
+            device,
+            adapter,
+            batch_size,
+            limit,
+            out,
+        } => {
             let ck = lanegcn::checkpoint::Checkpoint::load(&checkpoint, &Config::default())?;
             let cfg = ck.config.clone();
             // A bare `synthetic` predicts 100 scenarios; `synthetic:N` keeps its N.
-            let src = source(&data.data, &data.maps, data.scenarios.or((data.data == "synthetic").then_some(100)), data.seed)?;
+            let src = source(
+                &data.data,
+                &data.maps,
+                data.scenarios.or((data.data == "synthetic").then_some(100)),
+                data.seed,
+            )?;
             let set = load(&src, limit, &cfg)?;
             let preds = match device {
-                Device::Cpu => lanegcn::predict::predict_with_params(&mut CpuBackend::<f32>::new(), &cfg, &ck.params, &set, batch_size)?,
-                Device::Gpu => lanegcn::predict::predict_with_params(&mut open_gpu(adapter.as_deref())?, &cfg, &ck.params, &set, batch_size)?,
+                Device::Cpu => lanegcn::predict::predict_with_params(
+                    &mut CpuBackend::<f32>::new(),
+                    &cfg,
+                    &ck.params,
+                    &set,
+                    batch_size,
+                )?,
+                Device::Gpu => lanegcn::predict::predict_with_params(
+                    &mut open_gpu(adapter.as_deref())?,
+                    &cfg,
+                    &ck.params,
+                    &set,
+                    batch_size,
+                )?,
             };
             let av2 = set.iter().all(|s| s.obs_steps == 50);
             let kind = lanegcn::predict::write_predictions(&out, &cfg, &preds, av2)?;
@@ -432,17 +576,46 @@ fn run() -> Result<()> {
             );
             Ok(())
         }
-        Cmd::Plot { checkpoint, data, scenario, device, adapter, out } => {
-            let ck = checkpoint.as_ref().map(|c| lanegcn::checkpoint::Checkpoint::load(c, &Config::default())).transpose()?;
+        Cmd::Plot {
+            checkpoint,
+            data,
+            scenario,
+            device,
+            adapter,
+            out,
+        } => {
+            let ck = checkpoint
+                .as_ref()
+                .map(|c| lanegcn::checkpoint::Checkpoint::load(c, &Config::default()))
+                .transpose()?;
             let cfg = ck.as_ref().map(|c| c.config.clone()).unwrap_or_default();
             let src = source(&data.data, &data.maps, data.scenarios, data.seed)?;
-            let sc = lanegcn::plot::find_scenario(&src, &LoadOptions { limit: None, num_scales: Some(cfg.model.num_scales) }, &scenario)?;
+            let sc = lanegcn::plot::find_scenario(
+                &src,
+                &LoadOptions {
+                    limit: None,
+                    num_scales: Some(cfg.model.num_scales),
+                },
+                &scenario,
+            )?;
             let pred = match &ck {
                 Some(ck) => {
                     let one = std::slice::from_ref(&sc);
                     let p = match device {
-                        Device::Cpu => lanegcn::predict::predict_with_params(&mut CpuBackend::<f32>::new(), &cfg, &ck.params, one, 1)?,
-                        Device::Gpu => lanegcn::predict::predict_with_params(&mut open_gpu(adapter.as_deref())?, &cfg, &ck.params, one, 1)?,
+                        Device::Cpu => lanegcn::predict::predict_with_params(
+                            &mut CpuBackend::<f32>::new(),
+                            &cfg,
+                            &ck.params,
+                            one,
+                            1,
+                        )?,
+                        Device::Gpu => lanegcn::predict::predict_with_params(
+                            &mut open_gpu(adapter.as_deref())?,
+                            &cfg,
+                            &ck.params,
+                            one,
+                            1,
+                        )?,
                     };
                     p.into_iter().next()
                 }
@@ -462,17 +635,47 @@ fn run() -> Result<()> {
         }
         Cmd::PlotRun { run_dir, out } => {
             let rc = lanegcn::plot::plot_run(&run_dir, &out)?;
-            println!("plotted {} train and {} val points to {}", rc.train.len(), rc.val.len(), out.display());
+            println!(
+                "plotted {} train and {} val points to {}",
+                rc.train.len(),
+                rc.val.len(),
+                out.display()
+            );
             Ok(())
         }
-        Cmd::Eval { checkpoint, data, device, adapter, batch_size, limit, json } => {
+        Cmd::Eval {
+            checkpoint,
+            data,
+            device,
+            adapter,
+            batch_size,
+            limit,
+            json,
+        } => {
             let ck = lanegcn::checkpoint::Checkpoint::load(&checkpoint, &Config::default())?;
             let cfg = ck.config.clone();
-            let src = source(&data.data, &data.maps, data.scenarios.or(Some(512)), data.seed)?;
+            let src = source(
+                &data.data,
+                &data.maps,
+                data.scenarios.or(Some(512)),
+                data.seed,
+            )?;
             let set = load(&src, limit, &cfg)?;
             let report = match device {
-                Device::Cpu => lanegcn::eval::evaluate(&mut CpuBackend::<f32>::new(), &cfg, &ck.params, &set, batch_size),
-                Device::Gpu => lanegcn::eval::evaluate(&mut open_gpu(adapter.as_deref())?, &cfg, &ck.params, &set, batch_size),
+                Device::Cpu => lanegcn::eval::evaluate(
+                    &mut CpuBackend::<f32>::new(),
+                    &cfg,
+                    &ck.params,
+                    &set,
+                    batch_size,
+                ),
+                Device::Gpu => lanegcn::eval::evaluate(
+                    &mut open_gpu(adapter.as_deref())?,
+                    &cfg,
+                    &ck.params,
+                    &set,
+                    batch_size,
+                ),
             };
             if json {
                 println!("{}", serde_json::to_string(&report)?);
@@ -484,7 +687,13 @@ fn run() -> Result<()> {
     }
 }
 
-fn train_on<B: Backend>(be: &mut B, cfg: &Config, opts: &TrainOptions, train: &[Scenario], val: Option<&[Scenario]>) -> Result<lanegcn::train::TrainSummary> {
+fn train_on<B: Backend>(
+    be: &mut B,
+    cfg: &Config,
+    opts: &TrainOptions,
+    train: &[Scenario],
+    val: Option<&[Scenario]>,
+) -> Result<lanegcn::train::TrainSummary> {
     eprintln!("backend: {}", be.name());
     lanegcn::train::train(be, cfg, opts, train, val)
 }
@@ -498,7 +707,11 @@ fn open_gpu(adapter: Option<&str>) -> Result<GpuBackend> {
         c.info.name,
         c.info.backend,
         c.info.device_type,
-        if c.is_software { " — software adapter" } else { "" }
+        if c.is_software {
+            " — software adapter"
+        } else {
+            ""
+        }
     );
     Ok(g)
 }

@@ -45,7 +45,9 @@ impl MetricSums {
     /// Add one agent: `gt[t]` with validity `has[t]`. ADE averages the valid steps; FDE is the
     /// error at the last valid step. Agents without a valid future are not counted.
     pub fn add(&mut self, p: &AgentPred, gt: &[[f64; 2]], has: &[bool]) {
-        let Some(last) = has.iter().rposition(|&h| h) else { return };
+        let Some(last) = has.iter().rposition(|&h| h) else {
+            return;
+        };
         let err = |m: &Vec<[f64; 2]>| {
             let mut s = 0.0;
             let mut c = 0usize;
@@ -55,14 +57,17 @@ impl MetricSums {
                     c += 1;
                 }
             }
-            let f = ((m[last][0] - gt[last][0]).powi(2) + (m[last][1] - gt[last][1]).powi(2)).sqrt();
+            let f =
+                ((m[last][0] - gt[last][0]).powi(2) + (m[last][1] - gt[last][1]).powi(2)).sqrt();
             (s / c as f64, f)
         };
         let errs: Vec<(f64, f64)> = p.modes.iter().map(err).collect();
         let (a1, f1) = errs[0];
         // The K = 6 figures take the mode of minimum FDE (the reference's pred_metrics).
         let k = errs.len().min(6);
-        let best = (0..k).min_by(|&a, &b| errs[a].1.total_cmp(&errs[b].1)).unwrap_or(0);
+        let best = (0..k)
+            .min_by(|&a, &b| errs[a].1.total_cmp(&errs[b].1))
+            .unwrap_or(0);
         let (a6, f6) = errs[best];
         self.n += 1;
         self.ade1 += a1;

@@ -71,7 +71,9 @@ impl Fixture {
     }
     fn f64s(&self, name: &str) -> Result<Vec<f64>> {
         let st = self.st()?;
-        let t = st.tensor(name).map_err(|_| anyhow!("tensor `{name}` missing"))?;
+        let t = st
+            .tensor(name)
+            .map_err(|_| anyhow!("tensor `{name}` missing"))?;
         Ok(match t.dtype() {
             safetensors::Dtype::F32 => bytemuck::pod_collect_to_vec::<u8, f32>(t.data())
                 .into_iter()
@@ -121,14 +123,21 @@ pub fn check_model<B: Backend>(
     for (name, var) in &fw.stages {
         let got = be.download(fw.tape.val(*var));
         let c = mc.channels;
-        let got: Vec<f64> = if name.starts_with("map_net") || name.starts_with("a2m") || name.starts_with("m2m") {
-            rows.iter()
-                .flat_map(|&r| got[r * c..(r + 1) * c].iter().map(|&v| v as f64))
-                .collect()
-        } else {
-            got.iter().map(|&v| v as f64).collect()
-        };
-        items.push(Item::compare(name, &got, &out.f64s(name)?, 1e-4, "rel_max1"));
+        let got: Vec<f64> =
+            if name.starts_with("map_net") || name.starts_with("a2m") || name.starts_with("m2m") {
+                rows.iter()
+                    .flat_map(|&r| got[r * c..(r + 1) * c].iter().map(|&v| v as f64))
+                    .collect()
+            } else {
+                got.iter().map(|&v| v as f64).collect()
+            };
+        items.push(Item::compare(
+            name,
+            &got,
+            &out.f64s(name)?,
+            1e-4,
+            "rel_max1",
+        ));
     }
     // Outputs: sorted scores, sorted local trajectories (+ centre) and world trajectories.
     let k = mc.num_modes;
@@ -154,23 +163,75 @@ pub fn check_model<B: Backend>(
             }
         }
         a0 += s.num_actors;
-        items.push(Item::compare(&format!("s{si}.cls"), &c_got, &out.f64s(&format!("s{si}.cls"))?, 1e-4, "rel_max1"));
+        items.push(Item::compare(
+            &format!("s{si}.cls"),
+            &c_got,
+            &out.f64s(&format!("s{si}.cls"))?,
+            1e-4,
+            "rel_max1",
+        ));
         let want = out.f64s(&format!("s{si}.pred_net.reg_local"))?;
-        items.push(Item::compare(&format!("s{si}.reg_local"), &l_got, &want, 1e-4, "rel_max1"));
+        items.push(Item::compare(
+            &format!("s{si}.reg_local"),
+            &l_got,
+            &want,
+            1e-4,
+            "rel_max1",
+        ));
         let want = out.f64s(&format!("s{si}.reg"))?;
-        items.push(Item::compare(&format!("s{si}.reg"), &w_got, &want, 1e-3, "abs"));
+        items.push(Item::compare(
+            &format!("s{si}.reg"),
+            &w_got,
+            &want,
+            1e-3,
+            "abs",
+        ));
     }
     // Loss terms.
     let lj: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(dir.join("loss.json")).context("reading loss.json")?,
     )?;
     let t: Vec<f64> = be.download(&terms).iter().map(|&v| v as f64).collect();
-    let num = |k: &str| lj[k].as_f64().ok_or_else(|| anyhow!("loss.json: `{k}` missing"));
-    items.push(Item::compare("loss.cls_loss", &[t[0]], &[num("cls_loss")?], 1e-4, "rel"));
-    items.push(Item::compare("loss.num_cls", &[t[1]], &[num("num_cls")?], 0.0, "abs"));
-    items.push(Item::compare("loss.reg_loss", &[t[2]], &[num("reg_loss")?], 1e-5, "rel"));
-    items.push(Item::compare("loss.num_reg", &[t[3]], &[num("num_reg")?], 0.0, "abs"));
-    items.push(Item::compare("loss", &[loss_from_terms(&t)], &[num("loss")?], 1e-5, "rel"));
+    let num = |k: &str| {
+        lj[k]
+            .as_f64()
+            .ok_or_else(|| anyhow!("loss.json: `{k}` missing"))
+    };
+    items.push(Item::compare(
+        "loss.cls_loss",
+        &[t[0]],
+        &[num("cls_loss")?],
+        1e-4,
+        "rel",
+    ));
+    items.push(Item::compare(
+        "loss.num_cls",
+        &[t[1]],
+        &[num("num_cls")?],
+        0.0,
+        "abs",
+    ));
+    items.push(Item::compare(
+        "loss.reg_loss",
+        &[t[2]],
+        &[num("reg_loss")?],
+        1e-5,
+        "rel",
+    ));
+    items.push(Item::compare(
+        "loss.num_reg",
+        &[t[3]],
+        &[num("num_reg")?],
+        0.0,
+        "abs",
+    ));
+    items.push(Item::compare(
+        "loss",
+        &[loss_from_terms(&t)],
+        &[num("loss")?],
+        1e-5,
+        "rel",
+    ));
 
     // Gradients.
     let gf = Fixture::open(&dir.join("grads.safetensors"))?;
@@ -198,16 +259,25 @@ pub fn check_model<B: Backend>(
             eps: 1e-8,
             step: 1,
         };
-        let params = aj["params"].as_object().ok_or_else(|| anyhow!("adam.json: no params"))?;
+        let params = aj["params"]
+            .as_object()
+            .ok_or_else(|| anyhow!("adam.json: no params"))?;
         for (name, v) in params {
-            let i = model.names.iter().position(|n| n == name).ok_or_else(|| anyhow!("adam.json names unknown `{name}`"))?;
+            let i = model
+                .names
+                .iter()
+                .position(|n| n == name)
+                .ok_or_else(|| anyhow!("adam.json names unknown `{name}`"))?;
             let shape = be.shape(&model.params[i]).to_vec();
             let mut m = be.zeros(&shape);
             let mut vv = be.zeros(&shape);
             let mut p = model.params[i].clone();
             be.adam_step(&mut p, &grads[i], &mut m, &mut vv, &ap);
             model.params[i] = p;
-            let got: Vec<f64> = be.download(&model.params[i])[..8].iter().map(|&x| x as f64).collect();
+            let got: Vec<f64> = be.download(&model.params[i])[..8]
+                .iter()
+                .map(|&x| x as f64)
+                .collect();
             let want: Vec<f64> = v["after_first8"]
                 .as_array()
                 .ok_or_else(|| anyhow!("adam.json: {name}.after_first8"))?
@@ -216,7 +286,13 @@ pub fn check_model<B: Backend>(
                 .collect();
             // Adam's first step moves each value by ≈ lr·sign(g): compare to 1e-6 absolute
             // (1e-3 of the step), which an error in the update formula would exceed.
-            items.push(Item::compare(&format!("adam.{name}"), &got, &want, 1e-6, "abs"));
+            items.push(Item::compare(
+                &format!("adam.{name}"),
+                &got,
+                &want,
+                1e-6,
+                "abs",
+            ));
         }
     }
     Ok(items)
@@ -251,27 +327,62 @@ pub fn print_items(items: &[Item]) -> bool {
 /// with `preprocessed.safetensors` (actors/lanes in order, floats within 1e-5, edge sets equal).
 pub fn check_preprocessing(dir: &Path, csv_dir: &Path, maps: Option<&Path>) -> Result<Vec<Item>> {
     let fixture = crate::data::fixture::load_fixture_scenarios(dir)?;
-    let pj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("preprocessed.json")).context("reading preprocessed.json")?)?;
+    let pj: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("preprocessed.json"))
+            .context("reading preprocessed.json")?,
+    )?;
     let maps_dir = match maps {
         Some(m) => m.to_path_buf(),
         None => crate::data::source::av1_maps_dir(csv_dir)?,
     };
     let store = crate::data::map_av1::MapStore::new(maps_dir);
     let pc = crate::data::preprocess::PreprocessConfig::av1();
-    let samples = pj["samples"].as_array().ok_or_else(|| anyhow!("preprocessed.json: no samples"))?;
+    let samples = pj["samples"]
+        .as_array()
+        .ok_or_else(|| anyhow!("preprocessed.json: no samples"))?;
     let mut items = Vec::new();
     for (i, (sj, want)) in samples.iter().zip(&fixture).enumerate() {
-        let csv = sj["csv"].as_str().ok_or_else(|| anyhow!("preprocessed.json: samples[{i}].csv"))?;
-        let name = Path::new(csv).file_name().ok_or_else(|| anyhow!("bad csv name {csv}"))?;
+        let csv = sj["csv"]
+            .as_str()
+            .ok_or_else(|| anyhow!("preprocessed.json: samples[{i}].csv"))?;
+        let name = Path::new(csv)
+            .file_name()
+            .ok_or_else(|| anyhow!("bad csv name {csv}"))?;
         let path = [csv_dir.join(name), csv_dir.join("data").join(name)]
             .into_iter()
             .find(|p| p.exists())
-            .ok_or_else(|| anyhow!("{}: {csv} not found (nor in its data/ folder)", csv_dir.display()))?;
+            .ok_or_else(|| {
+                anyhow!(
+                    "{}: {csv} not found (nor in its data/ folder)",
+                    csv_dir.display()
+                )
+            })?;
         let got = crate::data::av1::load_scenario(&path, &store, &pc)?;
         let f = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
         let p = format!("s{i}.pre");
-        items.push(Item::compare(&format!("{p}.num_actors"), &[got.num_actors as f64], &[want.num_actors as f64], 0.0, "abs"));
-        items.push(Item::compare(&format!("{p}.lane_ids"), &got.graph.lane_ids.iter().map(|&x| x as f64).collect::<Vec<_>>(), &want.graph.lane_ids.iter().map(|&x| x as f64).collect::<Vec<_>>(), 0.0, "abs"));
+        items.push(Item::compare(
+            &format!("{p}.num_actors"),
+            &[got.num_actors as f64],
+            &[want.num_actors as f64],
+            0.0,
+            "abs",
+        ));
+        items.push(Item::compare(
+            &format!("{p}.lane_ids"),
+            &got.graph
+                .lane_ids
+                .iter()
+                .map(|&x| x as f64)
+                .collect::<Vec<_>>(),
+            &want
+                .graph
+                .lane_ids
+                .iter()
+                .map(|&x| x as f64)
+                .collect::<Vec<_>>(),
+            0.0,
+            "abs",
+        ));
         for (k, a, b) in [
             ("feats", &got.feats, &want.feats),
             ("ctrs", &got.ctrs, &want.ctrs),
@@ -280,13 +391,41 @@ pub fn check_preprocessing(dir: &Path, csv_dir: &Path, maps: Option<&Path>) -> R
             ("graph.feats", &got.graph.feats, &want.graph.feats),
             ("graph.turn", &got.graph.turn, &want.graph.turn),
             ("graph.control", &got.graph.control, &want.graph.control),
-            ("graph.intersect", &got.graph.intersect, &want.graph.intersect),
+            (
+                "graph.intersect",
+                &got.graph.intersect,
+                &want.graph.intersect,
+            ),
         ] {
-            items.push(Item::compare(&format!("{p}.{k}"), &f(a), &f(b), 1e-5, "abs"));
+            items.push(Item::compare(
+                &format!("{p}.{k}"),
+                &f(a),
+                &f(b),
+                1e-5,
+                "abs",
+            ));
         }
-        items.push(Item::compare(&format!("{p}.orig"), &f(&got.orig), &f(&want.orig), 1e-5, "abs"));
-        items.push(Item::compare(&format!("{p}.rot"), &f(&got.rot), &f(&want.rot), 1e-5, "abs"));
-        items.push(Item::compare(&format!("{p}.has_preds"), &got.has_preds.iter().map(|&x| x as f64).collect::<Vec<_>>(), &want.has_preds.iter().map(|&x| x as f64).collect::<Vec<_>>(), 0.0, "abs"));
+        items.push(Item::compare(
+            &format!("{p}.orig"),
+            &f(&got.orig),
+            &f(&want.orig),
+            1e-5,
+            "abs",
+        ));
+        items.push(Item::compare(
+            &format!("{p}.rot"),
+            &f(&got.rot),
+            &f(&want.rot),
+            1e-5,
+            "abs",
+        ));
+        items.push(Item::compare(
+            &format!("{p}.has_preds"),
+            &got.has_preds.iter().map(|&x| x as f64).collect::<Vec<_>>(),
+            &want.has_preds.iter().map(|&x| x as f64).collect::<Vec<_>>(),
+            0.0,
+            "abs",
+        ));
         for ((k, a), (_, b)) in relations(&got).into_iter().zip(relations(want)) {
             let set = |e: &crate::data::EdgeList| {
                 let mut s: Vec<(u32, u32)> = e.u.iter().copied().zip(e.v.iter().copied()).collect();

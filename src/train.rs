@@ -17,7 +17,9 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 /// What to do when a batch gives a non-finite loss or gradient.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
 pub enum NanPolicy {
     /// Skip the batch (parameters untouched), up to `max_skipped` batches in the run.
     Skip,
@@ -58,13 +60,21 @@ pub struct TrainSummary {
 /// makes a resumed run identical to an uninterrupted one.
 pub fn epoch_order(n: usize, seed: u64, epoch: usize) -> Vec<usize> {
     let mut idx: Vec<usize> = (0..n).collect();
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+        seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+    );
     idx.shuffle(&mut rng);
     idx
 }
 
 /// Agent predictions (modes sorted by score, world frame) of a forward pass.
-pub fn agent_predictions(off: &[f32], cls: &[f32], scenarios: &[&Scenario], k: usize, t: usize) -> Vec<AgentPred> {
+pub fn agent_predictions(
+    off: &[f32],
+    cls: &[f32],
+    scenarios: &[&Scenario],
+    k: usize,
+    t: usize,
+) -> Vec<AgentPred> {
     let per = 2 * t;
     let mut out = Vec::new();
     let mut a = 0;
@@ -82,13 +92,19 @@ pub fn agent_predictions(off: &[f32], cls: &[f32], scenarios: &[&Scenario], k: u
                         let b = a * k * per + m * per + 2 * st;
                         let lx = (off[b] + cx) as f64;
                         let ly = (off[b + 1] + cy) as f64;
-                        [lx * r[0] + ly * r[2] + s.orig[0] as f64, lx * r[1] + ly * r[3] + s.orig[1] as f64]
+                        [
+                            lx * r[0] + ly * r[2] + s.orig[0] as f64,
+                            lx * r[1] + ly * r[3] + s.orig[1] as f64,
+                        ]
                     })
                     .collect()
             })
             .collect();
         let scores: Vec<f64> = order.iter().map(|&m| sc[m] as f64).collect();
-        out.push(AgentPred { modes, probs: Some(softmax(&scores)) });
+        out.push(AgentPred {
+            modes,
+            probs: Some(softmax(&scores)),
+        });
         a += s.num_actors;
     }
     out
@@ -97,7 +113,9 @@ pub fn agent_predictions(off: &[f32], cls: &[f32], scenarios: &[&Scenario], k: u
 /// Agent ground truth of a scenario: (positions, validity).
 pub fn agent_truth(s: &Scenario) -> (Vec<[f64; 2]>, Vec<bool>) {
     let t = s.pred_steps;
-    let gt = (0..t).map(|i| [s.gt_preds[2 * i] as f64, s.gt_preds[2 * i + 1] as f64]).collect();
+    let gt = (0..t)
+        .map(|i| [s.gt_preds[2 * i] as f64, s.gt_preds[2 * i + 1] as f64])
+        .collect();
     let has = s.has_preds[..t].iter().map(|&h| h > 0).collect();
     (gt, has)
 }
@@ -125,7 +143,13 @@ pub fn predict<B: Backend>(
         nb += 1;
         let off = be.download(fw.tape.val(fw.off));
         let cls = be.download(fw.tape.val(fw.cls));
-        preds.extend(agent_predictions(&off, &cls, &refs, mc.num_modes, mc.pred_steps));
+        preds.extend(agent_predictions(
+            &off,
+            &cls,
+            &refs,
+            mc.num_modes,
+            mc.pred_steps,
+        ));
     }
     (preds, loss_sum / nb.max(1) as f64)
 }
@@ -162,10 +186,17 @@ pub fn train<B: Backend>(
     let mc = &cfg.model;
     let bs = opts.batch_size.max(1);
     if train.len() < bs {
-        bail!("{} training scenarios are fewer than one batch of {bs}", train.len());
+        bail!(
+            "{} training scenarios are fewer than one batch of {bs}",
+            train.len()
+        );
     }
-    std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
-    crate::checkpoint::write_atomic(&opts.out.join("config.json"), serde_json::to_string_pretty(cfg)?.as_bytes())?;
+    std::fs::create_dir_all(&opts.out)
+        .with_context(|| format!("creating {}", opts.out.display()))?;
+    crate::checkpoint::write_atomic(
+        &opts.out.join("config.json"),
+        serde_json::to_string_pretty(cfg)?.as_bytes(),
+    )?;
     let mut log = Log {
         f: std::fs::OpenOptions::new()
             .create(true)
@@ -179,11 +210,22 @@ pub fn train<B: Backend>(
         Some(p) => {
             let ck = Checkpoint::load(p, cfg)?;
             if ck.config.model != cfg.model {
-                bail!("{}: the checkpoint's model config differs from this run's", p.display());
+                bail!(
+                    "{}: the checkpoint's model config differs from this run's",
+                    p.display()
+                );
             }
             (ck.params, ck.m, ck.v, ck.progress)
         }
-        None => (ParamSet::init(mc, opts.seed), Vec::new(), Vec::new(), Progress { seed: opts.seed, ..Default::default() }),
+        None => (
+            ParamSet::init(mc, opts.seed),
+            Vec::new(),
+            Vec::new(),
+            Progress {
+                seed: opts.seed,
+                ..Default::default()
+            },
+        ),
     };
     let seed = prog.seed;
     let mut model = LaneGcn::new(be, mc, &params);
@@ -191,13 +233,34 @@ pub fn train<B: Backend>(
         m_host = params.values.iter().map(|v| vec![0.0; v.len()]).collect();
         v_host = m_host.clone();
     }
-    let mut m: Vec<B::T> = m_host.iter().zip(&params.shapes).map(|(d, s)| be.upload(d, s)).collect();
-    let mut v: Vec<B::T> = v_host.iter().zip(&params.shapes).map(|(d, s)| be.upload(d, s)).collect();
+    let mut m: Vec<B::T> = m_host
+        .iter()
+        .zip(&params.shapes)
+        .map(|(d, s)| be.upload(d, s))
+        .collect();
+    let mut v: Vec<B::T> = v_host
+        .iter()
+        .zip(&params.shapes)
+        .map(|(d, s)| be.upload(d, s))
+        .collect();
     drop((m_host, v_host));
 
     let nb = train.len() / bs;
-    let mut summary = TrainSummary { steps: 0, first_loss: None, last_loss: None, val: Vec::new(), skipped_batches: prog.skipped_batches, params: params.clone() };
-    let save = |be: &mut B, model: &LaneGcn<B>, m: &[B::T], v: &[B::T], prog: &Progress, name: &str| -> Result<()> {
+    let mut summary = TrainSummary {
+        steps: 0,
+        first_loss: None,
+        last_loss: None,
+        val: Vec::new(),
+        skipped_batches: prog.skipped_batches,
+        params: params.clone(),
+    };
+    let save = |be: &mut B,
+                model: &LaneGcn<B>,
+                m: &[B::T],
+                v: &[B::T],
+                prog: &Progress,
+                name: &str|
+     -> Result<()> {
         let ck = Checkpoint {
             params: model.to_param_set(be, &params),
             m: m.iter().map(|t| be.download(t)).collect(),
@@ -214,9 +277,11 @@ pub fn train<B: Backend>(
         let bar = if opts.progress {
             let b = indicatif::ProgressBar::new(nb as u64);
             b.set_style(
-                indicatif::ProgressStyle::with_template("epoch {prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed}<{eta})")
-                    .unwrap()
-                    .progress_chars("=> "),
+                indicatif::ProgressStyle::with_template(
+                    "epoch {prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed}<{eta})",
+                )
+                .unwrap()
+                .progress_chars("=> "),
             );
             b.set_prefix(format!("{}/{}", epoch + 1, opts.epochs));
             b.set_position(prog.batch as u64);
@@ -231,7 +296,10 @@ pub fn train<B: Backend>(
                 break 'epochs;
             }
             let bi = prog.batch;
-            let refs: Vec<&Scenario> = order[bi * bs..(bi + 1) * bs].iter().map(|&i| &train[i]).collect();
+            let refs: Vec<&Scenario> = order[bi * bs..(bi + 1) * bs]
+                .iter()
+                .map(|&i| &train[i])
+                .collect();
             let batch = Batch::new(&refs, mc);
             let bt = DevBatch::upload(be, &batch, mc);
             let (terms, grads, fw) = model.loss_and_grads(be, &bt, &cfg.loss);
@@ -243,7 +311,8 @@ pub fn train<B: Backend>(
                 Some("loss".to_string())
             } else {
                 let refs: Vec<&B::T> = grads.iter().collect();
-                be.first_non_finite(&refs).map(|i| format!("gradient of `{}`", model.names[i]))
+                be.first_non_finite(&refs)
+                    .map(|i| format!("gradient of `{}`", model.names[i]))
             };
             prog.batch += 1;
             if let Some(what) = bad {
@@ -264,7 +333,13 @@ pub fn train<B: Backend>(
             let epoch_f = epoch as f32 + prog.batch as f32 / nb as f32;
             let lr = cfg.optim.lr_at(epoch_f);
             prog.step += 1;
-            let ap = AdamParams { lr, beta1: cfg.optim.beta1, beta2: cfg.optim.beta2, eps: cfg.optim.eps, step: prog.step as u32 };
+            let ap = AdamParams {
+                lr,
+                beta1: cfg.optim.beta1,
+                beta2: cfg.optim.beta2,
+                eps: cfg.optim.eps,
+                step: prog.step as u32,
+            };
             for i in 0..model.params.len() {
                 be.adam_step(&mut model.params[i], &grads[i], &mut m[i], &mut v[i], &ap);
             }

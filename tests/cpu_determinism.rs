@@ -9,10 +9,15 @@ use lanegcn::data::toy::toy_scenario;
 use lanegcn::model::{DevBatch, LaneGcn, ParamSet};
 
 fn grads_with_threads(threads: usize) -> Vec<Vec<f32>> {
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap();
     pool.install(|| {
         let cfg = Config::default();
-        let sc: Vec<_> = (0..2).map(|i| toy_scenario(40 + i, 12, 20, 15, &cfg.model)).collect();
+        let sc: Vec<_> = (0..2)
+            .map(|i| toy_scenario(40 + i, 12, 20, 15, &cfg.model))
+            .collect();
         let refs: Vec<_> = sc.iter().collect();
         let b = Batch::new(&refs, &cfg.model);
         let mut be = CpuBackend::<f32>::new();

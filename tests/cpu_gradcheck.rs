@@ -524,7 +524,10 @@ fn whole_model_gradients_tiny_config() {
 #[test]
 fn whole_model_gradients_with_empty_att_stages() {
     let cfg = ModelConfig::tiny();
-    let lc = LossConfig { cls_th: 1e3, ..Default::default() };
+    let lc = LossConfig {
+        cls_th: 1e3,
+        ..Default::default()
+    };
     let ps = ParamSet::init(&cfg, 4);
     let mut s = toy_scenario(21, 3, 2, 3, &cfg);
     for (i, c) in s.graph.ctrs.iter_mut().enumerate() {
@@ -543,7 +546,10 @@ fn whole_model_gradients_with_empty_att_stages() {
     let h = 1e-5;
     let mut worst = 0.0f64;
     for (pi, name) in model.names.iter().enumerate() {
-        if !(name.starts_with("a2m") || name.starts_with("m2a") || name.starts_with("map_net.input")) {
+        if !(name.starts_with("a2m")
+            || name.starts_with("m2a")
+            || name.starts_with("map_net.input"))
+        {
             continue;
         }
         let ga = &grads[pi];
@@ -555,7 +561,8 @@ fn whole_model_gradients_with_empty_att_stages() {
                 mp.params = model.params.clone();
                 mp.params[pi].data_mut()[i] += sign * h;
                 let fw = mp.forward_with_dest(&mut be, &bt, Some(&dest));
-                let (t, _, _) = be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
+                let (t, _, _) =
+                    be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
                 lv[j] = cpu::loss_from_terms(&t.data);
             }
             let num = (lv[0] - lv[1]) / (2.0 * h);
@@ -564,7 +571,11 @@ fn whole_model_gradients_with_empty_att_stages() {
     }
     assert!(worst < 1e-6, "worst relative gradient error {worst:e}");
     // The context parts of the empty Att blocks get exactly zero gradient.
-    let i = model.names.iter().position(|n| n == "m2a.att.0.ctx.1.weight").unwrap();
+    let i = model
+        .names
+        .iter()
+        .position(|n| n == "m2a.att.0.ctx.1.weight")
+        .unwrap();
     assert!(grads[i].data.iter().all(|&g| g == 0.0));
 }
 
@@ -572,8 +583,15 @@ fn whole_model_gradients_with_empty_att_stages() {
 /// level (50 → 25 → 13); the model runs and its gradients stay exact.
 #[test]
 fn av2_horizons_run_and_differentiate() {
-    let cfg = ModelConfig { obs_steps: 50, pred_steps: 12, ..ModelConfig::tiny() };
-    let lc = LossConfig { cls_th: 1e3, ..Default::default() };
+    let cfg = ModelConfig {
+        obs_steps: 50,
+        pred_steps: 12,
+        ..ModelConfig::tiny()
+    };
+    let lc = LossConfig {
+        cls_th: 1e3,
+        ..Default::default()
+    };
     let ps = ParamSet::init(&cfg, 6);
     let s = toy_scenario(31, 4, 3, 4, &cfg);
     let batch = Batch::new(&[&s], &cfg);
@@ -584,7 +602,12 @@ fn av2_horizons_run_and_differentiate() {
     let dest = be.dest_offsets(fw.tape.val(fw.off), &bt.actor_ctrs, cfg.num_modes);
     let lp = lanegcn::model::lanegcn::loss_params(&cfg, &lc);
     let (h, mut worst) = (1e-5, 0.0f64);
-    for (pi, name) in model.names.iter().enumerate().filter(|(_, n)| n.starts_with("actor_net")) {
+    for (pi, name) in model
+        .names
+        .iter()
+        .enumerate()
+        .filter(|(_, n)| n.starts_with("actor_net"))
+    {
         let ga = &grads[pi];
         let gscale = ga.data.iter().fold(1e-3f64, |m, v| m.max(v.abs()));
         for i in [0, ga.len() - 1] {
@@ -594,7 +617,8 @@ fn av2_horizons_run_and_differentiate() {
                 mp.params = model.params.clone();
                 mp.params[pi].data_mut()[i] += sign * h;
                 let fw = mp.forward_with_dest(&mut be, &bt, Some(&dest));
-                let (t, _, _) = be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
+                let (t, _, _) =
+                    be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
                 lv[j] = cpu::loss_from_terms(&t.data);
             }
             let num = (lv[0] - lv[1]) / (2.0 * h);

@@ -53,7 +53,10 @@ fn trains_on_synthetic_and_beats_constant_velocity() {
         .collect();
     let first: f64 = losses[..12].iter().sum::<f64>() / 12.0;
     let last: f64 = losses[losses.len() - 12..].iter().sum::<f64>() / 12.0;
-    assert!(last < 0.6 * first, "mean loss of the first 12 steps {first:.3} vs last 12 {last:.3}");
+    assert!(
+        last < 0.6 * first,
+        "mean loss of the first 12 steps {first:.3} vs last 12 {last:.3}"
+    );
 
     let best = lanegcn::checkpoint::Checkpoint::load(&out.join("best.safetensors"), &cfg).unwrap();
     let r = evaluate(&mut be, &cfg, &best.params, &va, 32);

@@ -17,5 +17,8 @@ fn official_fixture_model_matches_on_cpu() {
     let sc = load_fixture_scenarios(&dir).expect("fixture scenarios");
     let mut be = CpuBackend::<f32>::new();
     let items = check_model(&mut be, &dir, &sc).expect("model check");
-    assert!(print_items(&items), "reference check failed (see the lines above)");
+    assert!(
+        print_items(&items),
+        "reference check failed (see the lines above)"
+    );
 }

@@ -218,7 +218,8 @@ fn training_step_is_bit_identical_and_allocation_free_when_repeated() {
 #[test]
 fn gpu_first_non_finite_finds_nan_and_inf() {
     use lanegcn::backend::Backend;
-    let mut g = lanegcn::backend::gpu::GpuBackend::new().expect("a wgpu adapter (lavapipe: apt-get install mesa-vulkan-drivers)");
+    let mut g = lanegcn::backend::gpu::GpuBackend::new()
+        .expect("a wgpu adapter (lavapipe: apt-get install mesa-vulkan-drivers)");
     let ok: Vec<f32> = (0..1000).map(|i| i as f32 * 0.5 - 3.0).collect();
     let a = g.upload(&ok, &[1000]);
     let e = g.upload(&[], &[0]);

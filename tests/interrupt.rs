@@ -20,14 +20,33 @@ num_att_blocks = 1
 
 fn train_cmd(dir: &Path, cfg: &Path, resume: bool) -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_lanegcn"));
-    c.args(["train", "--device", "cpu", "--data", "synthetic", "--scenarios", "24", "--val", "synthetic:8:5"])
-        .args(["--epochs", "3", "--batch-size", "4", "--checkpoint-every", "1", "--seed", "3"])
-        .arg("--config")
-        .arg(cfg)
-        .arg("--out")
-        .arg(dir)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null());
+    c.args([
+        "train",
+        "--device",
+        "cpu",
+        "--data",
+        "synthetic",
+        "--scenarios",
+        "24",
+        "--val",
+        "synthetic:8:5",
+    ])
+    .args([
+        "--epochs",
+        "3",
+        "--batch-size",
+        "4",
+        "--checkpoint-every",
+        "1",
+        "--seed",
+        "3",
+    ])
+    .arg("--config")
+    .arg(cfg)
+    .arg("--out")
+    .arg(dir)
+    .stdout(std::process::Stdio::null())
+    .stderr(std::process::Stdio::null());
     if resume {
         c.arg("--resume").arg(dir.join("last.safetensors"));
     }
@@ -88,16 +107,24 @@ fn killed_and_resumed_run_equals_an_uninterrupted_one() {
         }
         // Whatever checkpoint is on disk must be readable.
         if dir.join("last.safetensors").exists() {
-            Checkpoint::load(&dir.join("last.safetensors"), &Config::default())
-                .unwrap_or_else(|e| panic!("attempt {attempt}: unreadable checkpoint after a kill: {e:#}"));
+            Checkpoint::load(&dir.join("last.safetensors"), &Config::default()).unwrap_or_else(
+                |e| panic!("attempt {attempt}: unreadable checkpoint after a kill: {e:#}"),
+            );
         }
     }
-    assert!(kills >= 2, "the run should have been interrupted a few times ({kills})");
+    assert!(
+        kills >= 2,
+        "the run should have been interrupted a few times ({kills})"
+    );
     let a = Checkpoint::load(&full.join("last.safetensors"), &Config::default()).unwrap();
     let b = Checkpoint::load(&dir.join("last.safetensors"), &Config::default()).unwrap();
     assert_eq!(a.progress.step, b.progress.step);
     for (i, (x, y)) in a.params.values.iter().zip(&b.params.values).enumerate() {
-        assert!(x == y, "parameter {} differs after {kills} interruptions", a.params.names[i]);
+        assert!(
+            x == y,
+            "parameter {} differs after {kills} interruptions",
+            a.params.names[i]
+        );
     }
     for d in [base, full, dir] {
         let _ = std::fs::remove_dir_all(d);
@@ -117,7 +144,11 @@ fn atomic_write_keeps_the_old_file_when_the_write_fails() {
     std::fs::remove_dir_all(&tmp_path).unwrap();
     lanegcn::checkpoint::write_atomic(&p, b"new").unwrap();
     assert_eq!(std::fs::read(&p).unwrap(), b"new");
-    let leftovers: Vec<_> = std::fs::read_dir(&d).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains(".tmp")).collect();
+    let leftovers: Vec<_> = std::fs::read_dir(&d)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().contains(".tmp"))
+        .collect();
     assert!(leftovers.is_empty(), "no temp file is left behind");
     let _ = std::fs::remove_dir_all(d);
 }

@@ -17,7 +17,9 @@ fn tiny_config() -> Config {
 }
 
 fn toy_set(n: usize, cfg: &ModelConfig) -> Vec<Scenario> {
-    (0..n).map(|i| toy_scenario(100 + i as u64, 3 + i % 4, 3, 4, cfg)).collect()
+    (0..n)
+        .map(|i| toy_scenario(100 + i as u64, 3 + i % 4, 3, 4, cfg))
+        .collect()
 }
 
 fn opts(out: PathBuf, epochs: usize, bs: usize) -> TrainOptions {
@@ -63,12 +65,27 @@ fn adam_three_steps_match_a_hand_computation() {
     let mut mt = Tensor::<f64>::zeros(&[2]);
     let mut vt = Tensor::<f64>::zeros(&[2]);
     for (t, g) in grads.iter().enumerate() {
-        let ap = AdamParams { lr: 0.1, beta1: 0.9, beta2: 0.999, eps: 1e-8, step: t as u32 + 1 };
-        cpu::adam_step(&mut pt, &Tensor::new(g.to_vec(), &[2]), &mut mt, &mut vt, &ap);
+        let ap = AdamParams {
+            lr: 0.1,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            step: t as u32 + 1,
+        };
+        cpu::adam_step(
+            &mut pt,
+            &Tensor::new(g.to_vec(), &[2]),
+            &mut mt,
+            &mut vt,
+            &ap,
+        );
     }
     for (got, want) in pt.data.iter().zip(p) {
         // lr and betas are f32 in AdamParams: agreement to 1e-7 relative.
-        assert!((got - want).abs() < 1e-7 * want.abs().max(1.0), "{got} vs {want}");
+        assert!(
+            (got - want).abs() < 1e-7 * want.abs().max(1.0),
+            "{got} vs {want}"
+        );
     }
     // After 3 steps the second parameter moved by about lr per step with consistent sign.
     assert!((p[0] - 1.0).abs() > 0.05);
@@ -85,7 +102,10 @@ fn overfits_a_fixed_batch_by_ten_times() {
     let s = train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap();
     let (a, b) = (s.first_loss.unwrap(), s.last_loss.unwrap());
     assert_eq!(s.steps, 300);
-    assert!(b * 10.0 <= a, "loss {a} -> {b}: fell less than 10x in 300 steps");
+    assert!(
+        b * 10.0 <= a,
+        "loss {a} -> {b}: fell less than 10x in 300 steps"
+    );
     let _ = std::fs::remove_dir_all(out);
 }
 
@@ -94,8 +114,18 @@ fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
     let cfg = tiny_config();
     let set = toy_set(10, &cfg.model);
     let full_dir = tmp("full");
-    let full = train(&mut CpuBackend::<f32>::new(), &cfg, &opts(full_dir.clone(), 3, 3), &set, None).unwrap();
-    assert_eq!(full.steps, 9, "10 scenarios, batch 3: 3 batches per epoch, last dropped");
+    let full = train(
+        &mut CpuBackend::<f32>::new(),
+        &cfg,
+        &opts(full_dir.clone(), 3, 3),
+        &set,
+        None,
+    )
+    .unwrap();
+    assert_eq!(
+        full.steps, 9,
+        "10 scenarios, batch 3: 3 batches per epoch, last dropped"
+    );
 
     // Interrupt after 4 steps (mid-epoch), resume, interrupt again after 2, resume to the end.
     let dir = tmp("resumed");
@@ -107,8 +137,18 @@ fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
     train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap();
     o.max_steps = None;
     let resumed = train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap();
-    for (i, (a, b)) in full.params.values.iter().zip(&resumed.params.values).enumerate() {
-        assert!(a == b, "parameter {} differs after resume", full.params.names[i]);
+    for (i, (a, b)) in full
+        .params
+        .values
+        .iter()
+        .zip(&resumed.params.values)
+        .enumerate()
+    {
+        assert!(
+            a == b,
+            "parameter {} differs after resume",
+            full.params.names[i]
+        );
     }
     let _ = std::fs::remove_dir_all(full_dir);
     let _ = std::fs::remove_dir_all(dir);
@@ -123,9 +163,16 @@ fn non_finite_batches_are_skipped_or_stop_the_run_with_the_checkpoint_intact() {
     let dir = tmp("nan");
     let mut o = opts(dir.clone(), 2, 2);
     let s = train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap();
-    assert_eq!(s.skipped_batches, 2, "the NaN batch is skipped once per epoch");
+    assert_eq!(
+        s.skipped_batches, 2,
+        "the NaN batch is skipped once per epoch"
+    );
     assert_eq!(s.steps, 4);
-    assert!(s.params.values.iter().all(|v| v.iter().all(|x| x.is_finite())));
+    assert!(s
+        .params
+        .values
+        .iter()
+        .all(|v| v.iter().all(|x| x.is_finite())));
     let log = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
     assert!(log.contains("\"non_finite\""));
 

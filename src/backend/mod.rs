@@ -244,7 +244,8 @@ pub trait Backend {
     /// Index of the first tensor holding a NaN or ±Inf, if any (the non-finite guard).
     /// The default downloads; a backend may override it with a reduction kernel.
     fn first_non_finite(&mut self, xs: &[&Self::T]) -> Option<usize> {
-        xs.iter().position(|x| self.download(x).iter().any(|v| !v.is_finite()))
+        xs.iter()
+            .position(|x| self.download(x).iter().any(|v| !v.is_finite()))
     }
 
     /// One Adam step in place on (param, m, v) with gradient g.

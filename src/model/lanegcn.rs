@@ -295,7 +295,12 @@ impl<B: Backend> LaneGcn<B> {
     /// Forward pass with the AttDest input `e` [N·K, 2] given instead of computed from this
     /// pass's endpoints. The endpoints are detached, so this is how a finite-difference check
     /// holds them fixed.
-    pub fn forward_with_dest(&self, be: &mut B, bt: &DevBatch<B>, dest: Option<&B::T>) -> Forward<B> {
+    pub fn forward_with_dest(
+        &self,
+        be: &mut B,
+        bt: &DevBatch<B>,
+        dest: Option<&B::T>,
+    ) -> Forward<B> {
         let mut t = Tape::new();
         let tt = &mut t;
         let cfg = &self.cfg;
@@ -391,10 +396,12 @@ impl<B: Backend> LaneGcn<B> {
         let grads = g
             .into_iter()
             .zip(&self.params)
-            .map(|(g, p)| g.unwrap_or_else(|| {
-                let s = be.shape(p).to_vec();
-                be.zeros(&s)
-            }))
+            .map(|(g, p)| {
+                g.unwrap_or_else(|| {
+                    let s = be.shape(p).to_vec();
+                    be.zeros(&s)
+                })
+            })
             .collect();
         (terms, grads, fw)
     }

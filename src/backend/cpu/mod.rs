@@ -15,7 +15,13 @@ use std::sync::Arc;
 /// Floating-point element of the CPU backend.
 pub trait Real:
     num_traits::Float
-    + std::ops::MulAssign + Default + Send + Sync + std::fmt::Debug + std::iter::Sum + 'static
+    + std::ops::MulAssign
+    + Default
+    + Send
+    + Sync
+    + std::fmt::Debug
+    + std::iter::Sum
+    + 'static
 {
     /// C = alpha·A·B + beta·C with arbitrary row/column strides (rs = row stride, cs = column stride).
     #[allow(clippy::too_many_arguments)]
@@ -72,9 +78,18 @@ macro_rules! impl_real {
                 let last = |r: usize, c: usize, rs: isize, cs: isize| {
                     (r - 1) as isize * rs + (c - 1) as isize * cs
                 };
-                assert!((last(m, k, rsa, csa) as usize) < a.len(), "gemm: A too short");
-                assert!((last(k, n, rsb, csb) as usize) < b.len(), "gemm: B too short");
-                assert!((last(m, n, rsc, csc) as usize) < c.len(), "gemm: C too short");
+                assert!(
+                    (last(m, k, rsa, csa) as usize) < a.len(),
+                    "gemm: A too short"
+                );
+                assert!(
+                    (last(k, n, rsb, csb) as usize) < b.len(),
+                    "gemm: B too short"
+                );
+                assert!(
+                    (last(m, n, rsc, csc) as usize) < c.len(),
+                    "gemm: C too short"
+                );
                 // Threads only pay off on large products. The gemm crate splits the output
                 // (never k) between threads, so results do not depend on the thread count.
                 let par = if m * n * k >= 1 << 18 {

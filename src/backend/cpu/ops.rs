@@ -583,11 +583,7 @@ pub fn dest_offsets<R: Real>(off: &Tensor<R>, ctrs: &Tensor<R>, k: usize) -> Ten
 }
 
 /// y[M, C] = x·ws[0]ᵀ + Σ_r gather(rels[r], x)·ws[r+1]ᵀ.
-pub fn lane_conv_forward<R: Real>(
-    x: &Tensor<R>,
-    ws: &[&Tensor<R>],
-    rels: &[CsrIdx],
-) -> Tensor<R> {
+pub fn lane_conv_forward<R: Real>(x: &Tensor<R>, ws: &[&Tensor<R>], rels: &[CsrIdx]) -> Tensor<R> {
     let (m, c) = (x.rows(), x.cols());
     let o = ws[0].shape[0];
     let mut y = vec![R::zero(); m * o];

@@ -760,7 +760,13 @@ impl Backend for GpuBackend {
                 continue;
             }
             let binds = [self.ro(1, x), self.rw(3, &flags)];
-            self.launch(Shader::Elementwise, "non_finite_flag", &[x.len() as u32, i as u32], &binds, grid1(256));
+            self.launch(
+                Shader::Elementwise,
+                "non_finite_flag",
+                &[x.len() as u32, i as u32],
+                &binds,
+                grid1(256),
+            );
         }
         self.download(&flags).iter().position(|&f| f != 0.0)
     }
