@@ -441,6 +441,37 @@ fn pred_loss_with_no_valid_actor_is_zero() {
         .all(|&v| v == 0.0));
 }
 
+type Cpu64 = CpuBackend<f64>;
+
+/// Central difference (h = 1e-5, which balances O(h²) truncation against f64 round-off) of the
+/// loss in element `i` of parameter `pi`, with the AttDest input `dest` held fixed (the
+/// endpoints are detached in the model).
+#[allow(clippy::too_many_arguments)]
+fn numeric_param_grad(
+    model: &LaneGcn<Cpu64>,
+    cfg: &ModelConfig,
+    lc: &LossConfig,
+    ps: &ParamSet,
+    bt: &DevBatch<Cpu64>,
+    dest: &T,
+    pi: usize,
+    i: usize,
+) -> f64 {
+    let h = 1e-5;
+    let mut be = Cpu64::new();
+    let lp = lanegcn::model::lanegcn::loss_params(cfg, lc);
+    let mut lv = [0.0; 2];
+    for (j, sign) in [1.0, -1.0].iter().enumerate() {
+        let mut mp = LaneGcn::new(&mut be, cfg, ps);
+        mp.params = model.params.clone();
+        mp.params[pi].data_mut()[i] += sign * h;
+        let fw = mp.forward_with_dest(&mut be, bt, Some(dest));
+        let (t, _, _) = be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
+        lv[j] = cpu::loss_from_terms(&t.data);
+    }
+    (lv[0] - lv[1]) / (2.0 * h)
+}
+
 /// Whole-model check on the tiny config: every parameter tensor's gradient (6 sampled
 /// elements each, always including the largest analytic entry) against central differences,
 /// error relative to max(1e-3, max |gradient of that tensor|) below 1e-6.
@@ -467,15 +498,6 @@ fn whole_model_gradients_tiny_config() {
         "both loss terms active"
     );
 
-    let loss_of = |model: &LaneGcn<CpuBackend<f64>>| {
-        let mut be = CpuBackend::<f64>::new();
-        let fw = model.forward_with_dest(&mut be, &bt, Some(&dest));
-        let lp = lanegcn::model::lanegcn::loss_params(&cfg, &lc);
-        let (t, _, _) = be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
-        cpu::loss_from_terms(&t.data)
-    };
-    // h = 1e-5 balances truncation (O(h²)) against f64 round-off (~1e-16·L/h).
-    let h = 1e-5;
     let mut worst = (0.0f64, String::new());
     for (pi, name) in model.names.iter().enumerate() {
         let ga = &grads[pi];
@@ -488,13 +510,7 @@ fn whole_model_gradients_tiny_config() {
         picks.extend((0..5).map(|_| g.gen_range(0..n)));
         let gscale = ga.data.iter().fold(1e-3f64, |m, v| m.max(v.abs()));
         for &i in &picks {
-            let mut mp = LaneGcn::new(&mut be, &cfg, &ps);
-            mp.params = model.params.clone();
-            mp.params[pi].data_mut()[i] += h;
-            let lp = loss_of(&mp);
-            mp.params[pi].data_mut()[i] -= 2.0 * h;
-            let lm = loss_of(&mp);
-            let num = (lp - lm) / (2.0 * h);
+            let num = numeric_param_grad(&model, &cfg, &lc, &ps, &bt, &dest, pi, i);
             let rel = (num - ga.data[i]).abs() / gscale;
             if rel > worst.0 {
                 worst = (
@@ -505,7 +521,7 @@ fn whole_model_gradients_tiny_config() {
         }
     }
     assert!(
-        worst.0 < 1e-5,
+        worst.0 < 1e-6,
         "worst relative gradient error {:e} at {}",
         worst.0,
         worst.1
@@ -542,8 +558,6 @@ fn whole_model_gradients_with_empty_att_stages() {
     let model = LaneGcn::new(&mut be, &cfg, &ps);
     let (_, grads, fw) = model.loss_and_grads(&mut be, &bt, &lc);
     let dest = be.dest_offsets(fw.tape.val(fw.off), &bt.actor_ctrs, cfg.num_modes);
-    let lp = lanegcn::model::lanegcn::loss_params(&cfg, &lc);
-    let h = 1e-5;
     let mut worst = 0.0f64;
     for (pi, name) in model.names.iter().enumerate() {
         if !(name.starts_with("a2m")
@@ -555,17 +569,7 @@ fn whole_model_gradients_with_empty_att_stages() {
         let ga = &grads[pi];
         let gscale = ga.data.iter().fold(1e-3f64, |m, v| m.max(v.abs()));
         for i in [0, ga.len() / 2, ga.len() - 1] {
-            let mut lv = [0.0; 2];
-            for (j, sign) in [1.0, -1.0].iter().enumerate() {
-                let mut mp = LaneGcn::new(&mut be, &cfg, &ps);
-                mp.params = model.params.clone();
-                mp.params[pi].data_mut()[i] += sign * h;
-                let fw = mp.forward_with_dest(&mut be, &bt, Some(&dest));
-                let (t, _, _) =
-                    be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
-                lv[j] = cpu::loss_from_terms(&t.data);
-            }
-            let num = (lv[0] - lv[1]) / (2.0 * h);
+            let num = numeric_param_grad(&model, &cfg, &lc, &ps, &bt, &dest, pi, i);
             worst = worst.max((num - ga.data[i]).abs() / gscale);
         }
     }
@@ -600,8 +604,7 @@ fn av2_horizons_run_and_differentiate() {
     let model = LaneGcn::new(&mut be, &cfg, &ps);
     let (_, grads, fw) = model.loss_and_grads(&mut be, &bt, &lc);
     let dest = be.dest_offsets(fw.tape.val(fw.off), &bt.actor_ctrs, cfg.num_modes);
-    let lp = lanegcn::model::lanegcn::loss_params(&cfg, &lc);
-    let (h, mut worst) = (1e-5, 0.0f64);
+    let mut worst = 0.0f64;
     for (pi, name) in model
         .names
         .iter()
@@ -611,17 +614,7 @@ fn av2_horizons_run_and_differentiate() {
         let ga = &grads[pi];
         let gscale = ga.data.iter().fold(1e-3f64, |m, v| m.max(v.abs()));
         for i in [0, ga.len() - 1] {
-            let mut lv = [0.0; 2];
-            for (j, sign) in [1.0, -1.0].iter().enumerate() {
-                let mut mp = LaneGcn::new(&mut be, &cfg, &ps);
-                mp.params = model.params.clone();
-                mp.params[pi].data_mut()[i] += sign * h;
-                let fw = mp.forward_with_dest(&mut be, &bt, Some(&dest));
-                let (t, _, _) =
-                    be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
-                lv[j] = cpu::loss_from_terms(&t.data);
-            }
-            let num = (lv[0] - lv[1]) / (2.0 * h);
+            let num = numeric_param_grad(&model, &cfg, &lc, &ps, &bt, &dest, pi, i);
             let e = (num - ga.data[i]).abs() / gscale;
             assert!(e < 1e-6, "{name}[{i}]: relative error {e:e}");
             worst = worst.max(e);
