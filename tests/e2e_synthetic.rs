@@ -1,6 +1,6 @@
 //! End to end on the synthetic world: a narrow LaneGCN trained for a few epochs on the CPU
-//! lowers its loss and beats the constant-velocity baseline on held-out scenarios (another
-//! seed of the world), and `eval` reports all three predictors.
+//! lowers its loss and beats both baselines (constant velocity, lane following) in minFDE6 on
+//! held-out scenarios (another seed of the world); `eval` reports all three predictors.
 
 use lanegcn::backend::cpu::CpuBackend;
 use lanegcn::config::{Config, ModelConfig};
@@ -9,7 +9,7 @@ use lanegcn::eval::evaluate;
 use lanegcn::train::{train, NanPolicy, TrainOptions};
 
 #[test]
-fn trains_on_synthetic_and_beats_constant_velocity() {
+fn trains_on_synthetic_and_beats_both_baselines() {
     let mut cfg = Config {
         model: ModelConfig {
             channels: 32,
@@ -18,19 +18,19 @@ fn trains_on_synthetic_and_beats_constant_velocity() {
         },
         ..Default::default()
     };
-    cfg.optim.lr = vec![2e-3, 5e-4];
-    cfg.optim.lr_epochs = vec![6.0];
+    cfg.optim.lr = vec![3e-3, 1e-3];
+    cfg.optim.lr_epochs = vec![10.0];
     let load = |n, seed| {
         DataSource::Synthetic { n, seed }
             .load_scenarios(&LoadOptions::default())
             .unwrap()
             .0
     };
-    let tr = load(192, 0);
+    let tr = load(256, 0);
     let va = load(64, 99);
     let out = std::env::temp_dir().join(format!("lanegcn-e2e-{}", std::process::id()));
     let opts = TrainOptions {
-        epochs: 8,
+        epochs: 12,
         batch_size: 16,
         seed: 0,
         out: out.clone(),
@@ -62,12 +62,17 @@ fn trains_on_synthetic_and_beats_constant_velocity() {
     let r = evaluate(&mut be, &cfg, &best.params, &va, 32);
     eprintln!("{}", r.table());
     assert_eq!(r.scenarios, 64);
-    assert!(
-        r.lanegcn.minFDE6 < r.constant_velocity.minFDE6,
-        "LaneGCN minFDE6 {:.3} should beat constant velocity {:.3}",
-        r.lanegcn.minFDE6,
-        r.constant_velocity.minFDE6
-    );
-    assert!(s.val.len() == 8);
+    for (name, b) in [
+        ("constant velocity", &r.constant_velocity),
+        ("lane following", &r.lane_following),
+    ] {
+        assert!(
+            r.lanegcn.minFDE6 < b.minFDE6,
+            "LaneGCN minFDE6 {:.3} should beat {name} {:.3}",
+            r.lanegcn.minFDE6,
+            b.minFDE6
+        );
+    }
+    assert!(s.val.len() == 12);
     let _ = std::fs::remove_dir_all(out);
 }
