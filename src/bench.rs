@@ -1,24 +1,234 @@
-//! `lanegcn bench`: training and forward throughput on reproducible AV1-sized scenarios, the
-//! analytic FLOPs per scenario, and a per-stage breakdown of the forward pass.
+//! `lanegcn bench`: training and forward throughput on reproducible AV1-sized scenarios (or on
+//! the official fixture batch), the analytic FLOPs per scenario, peak memory, and a per-stage
+//! breakdown of one training step.
 
-use crate::backend::Backend;
+use crate::backend::{AdamParams, Backend};
 use crate::config::Config;
 use crate::data::batch::Batch;
 use crate::data::toy::toy_scenario;
-use crate::model::{DevBatch, LaneGcn, ParamSet};
+use crate::model::{loss_params, DevBatch, LaneGcn, ParamSet};
+use anyhow::Result;
 use serde::Serialize;
+use std::path::PathBuf;
 use std::time::Instant;
 
 #[derive(Clone, Debug, Serialize)]
 pub struct BenchReport {
     pub device: String,
+    /// "synthetic" (reproducible AV1-sized toy scenarios) or "fixture" (the official batch).
+    pub batch_source: String,
     pub batch_size: usize,
     pub actors_per_scenario: f64,
     pub nodes_per_scenario: f64,
+    /// Att pairs in the batch: A2M, M2A, A2A.
+    pub pairs: [usize; 3],
+    /// Median seconds of a training step: forward, loss, backward and Adam on every parameter.
+    pub train_step_ms: f64,
+    /// Median seconds of a forward pass alone.
+    pub forward_ms: f64,
     pub train_scenarios_per_s: f64,
     pub forward_scenarios_per_s: f64,
+    /// Analytic GEMM FLOPs of a training step per scenario (3× the forward).
     pub gflop_per_scenario: f64,
     pub train_gflop_per_s: f64,
+    /// Peak memory: the GPU buffer pool's bytes, or on the CPU the process's peak resident set.
+    pub peak_memory_bytes: Option<u64>,
+    pub peak_memory_kind: String,
+    /// One profiled training step (the backend synced at each boundary), milliseconds per stage.
+    pub stages_ms: Vec<(String, f64)>,
+}
+
+pub struct BenchOptions {
+    pub batch_size: usize,
+    /// Timed steps after warm-up; the figures are medians.
+    pub steps: usize,
+    /// Use the 4-scenario batch of the official fixture (and its weights) instead of toy scenes.
+    pub fixture: Option<PathBuf>,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let n = v.len();
+    if n == 0 {
+        return f64::NAN;
+    }
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// Peak resident set of this process (Linux `VmHWM`), in bytes.
+pub fn peak_rss_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> {
+    let cfg = Config::default();
+    let (scenarios, ps, source) = match &opt.fixture {
+        Some(dir) => {
+            let sc = crate::data::fixture::load_fixture_scenarios(dir)?;
+            let mut ps = ParamSet::init(&cfg.model, 0);
+            ps.load_safetensors(&dir.join("weights.safetensors"))?;
+            (sc, ps, "fixture")
+        }
+        None => {
+            // AV1-like sizes: ~30 actors and ~1,100 lane nodes per scenario.
+            let sc = (0..opt.batch_size)
+                .map(|i| toy_scenario(1000 + i as u64, 30, 55, 21, &cfg.model))
+                .collect();
+            (sc, ParamSet::init(&cfg.model, 0), "synthetic")
+        }
+    };
+    let batch_size = scenarios.len();
+    let refs: Vec<_> = scenarios.iter().collect();
+    let b = Batch::new(&refs, &cfg.model);
+    let mut model = LaneGcn::new(be, &cfg.model, &ps);
+    let bt = DevBatch::upload(be, &b, &cfg.model);
+    let mut m: Vec<B::T> = model
+        .params
+        .iter()
+        .map(|p| {
+            let s = be.shape(p).to_vec();
+            be.zeros(&s)
+        })
+        .collect();
+    let mut v: Vec<B::T> = m.clone();
+    let mut step = 0u32;
+    let lp = loss_params(&cfg.model, &cfg.loss);
+    let n_params = model.params.len();
+
+    // One training step as `train` runs it, optionally timing its stages.
+    let mut train_step =
+        |be: &mut B, model: &mut LaneGcn<B>, stages: Option<&mut Vec<(String, f64)>>| {
+            step += 1;
+            // Tiny learning rate: the weights stay those of the start (the fixture's) while timing.
+            let ap = AdamParams {
+                lr: 1e-9,
+                beta1: 0.9,
+                beta2: 0.999,
+                eps: 1e-8,
+                step,
+            };
+            match stages {
+                None => {
+                    let (terms, grads, _) = model.loss_and_grads(be, &bt, &cfg.loss);
+                    for i in 0..n_params {
+                        be.adam_step(&mut model.params[i], &grads[i], &mut m[i], &mut v[i], &ap);
+                    }
+                    be.download(&terms);
+                }
+                Some(out) => {
+                    let (fw, st) = model.forward_profiled(be, &bt);
+                    out.extend(st.into_iter().map(|(n, s)| (n.to_string(), s * 1e3)));
+                    let t = Instant::now();
+                    let (terms, d_off, d_cls) =
+                        be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
+                    be.sync();
+                    out.push(("loss".into(), t.elapsed().as_secs_f64() * 1e3));
+                    let t = Instant::now();
+                    let g = fw
+                        .tape
+                        .backward(be, vec![(fw.off, d_off), (fw.cls, d_cls)], n_params);
+                    be.sync();
+                    out.push(("backward".into(), t.elapsed().as_secs_f64() * 1e3));
+                    let t = Instant::now();
+                    for (i, g) in g.iter().enumerate() {
+                        if let Some(g) = g {
+                            be.adam_step(&mut model.params[i], g, &mut m[i], &mut v[i], &ap);
+                        }
+                    }
+                    be.download(&terms);
+                    out.push(("adam".into(), t.elapsed().as_secs_f64() * 1e3));
+                }
+            }
+        };
+    // Warm-up: pipelines, pools, caches.
+    train_step(be, &mut model, None);
+    train_step(be, &mut model, None);
+    let mut train = Vec::new();
+    for _ in 0..opt.steps.max(1) {
+        let t = Instant::now();
+        train_step(be, &mut model, None);
+        train.push(t.elapsed().as_secs_f64());
+    }
+    let mut stages = Vec::new();
+    train_step(be, &mut model, Some(&mut stages));
+    let mut fwd = Vec::new();
+    for _ in 0..opt.steps.max(1) {
+        let t = Instant::now();
+        let fw = model.forward(be, &bt);
+        be.download(fw.tape.val(fw.cls));
+        fwd.push(t.elapsed().as_secs_f64());
+    }
+    let train_s = median(train);
+    let fwd_s = median(fwd);
+    let flops = forward_flops(&cfg, &b) / batch_size as f64;
+    let (peak, kind) = match be.device_bytes() {
+        Some(x) => (Some(x), "device buffer pool"),
+        None => (peak_rss_bytes(), "process peak resident set"),
+    };
+    Ok(BenchReport {
+        device: be.name(),
+        batch_source: source.into(),
+        batch_size,
+        actors_per_scenario: b.num_actors() as f64 / batch_size as f64,
+        nodes_per_scenario: b.num_nodes() as f64 / batch_size as f64,
+        pairs: [b.a2m.len(), b.m2a.len(), b.a2a.len()],
+        train_step_ms: train_s * 1e3,
+        forward_ms: fwd_s * 1e3,
+        train_scenarios_per_s: batch_size as f64 / train_s,
+        forward_scenarios_per_s: batch_size as f64 / fwd_s,
+        gflop_per_scenario: 3.0 * flops / 1e9,
+        train_gflop_per_s: 3.0 * flops * batch_size as f64 / train_s / 1e9,
+        peak_memory_bytes: peak,
+        peak_memory_kind: kind.into(),
+        stages_ms: stages,
+    })
+}
+
+impl BenchReport {
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "device: {}\nbatch: {} {} scenarios ({:.0} actors, {:.0} lane nodes each; pairs A2M {}, M2A {}, A2A {})\n\
+             train:   {:.1} ms/step, {:.2} scenarios/s ({:.1} GFLOP/s, {:.2} GFLOP per scenario; forward+loss+backward+Adam, median)\n\
+             forward: {:.1} ms, {:.2} scenarios/s (median)\n",
+            self.device,
+            self.batch_size,
+            self.batch_source,
+            self.actors_per_scenario,
+            self.nodes_per_scenario,
+            self.pairs[0],
+            self.pairs[1],
+            self.pairs[2],
+            self.train_step_ms,
+            self.train_scenarios_per_s,
+            self.train_gflop_per_s,
+            self.gflop_per_scenario,
+            self.forward_ms,
+            self.forward_scenarios_per_s
+        );
+        if let Some(b) = self.peak_memory_bytes {
+            s += &format!(
+                "peak memory: {:.1} MiB ({})\n",
+                b as f64 / 1048576.0,
+                self.peak_memory_kind
+            );
+        }
+        let total: f64 = self.stages_ms.iter().map(|x| x.1).sum();
+        s += &format!("one profiled step ({total:.1} ms, synced at each stage):\n");
+        for (n, ms) in &self.stages_ms {
+            s += &format!(
+                "  {n:<10} {ms:8.1} ms {:5.1}%\n",
+                100.0 * ms / total.max(1e-12)
+            );
+        }
+        s
+    }
 }
 
 /// Forward GEMM FLOPs of a batch, counted from the shapes: 2·rows·in·out per linear, conv and
@@ -62,60 +272,4 @@ pub fn forward_flops(cfg: &Config, b: &Batch) -> f64 {
     f += km * 2.0 * n * (2.0 * c * c + c * 2.0 * cfg.model.pred_steps as f64);
     f += 2.0 * n * km * (2.0 * c + c * c + 2.0 * c * c + 2.0 * c * c + c);
     f
-}
-
-pub fn bench<B: Backend>(be: &mut B, batch_size: usize, steps: usize) -> BenchReport {
-    let cfg = Config::default();
-    // AV1-like sizes: ~30 actors and ~1,100 lane nodes per scenario.
-    let sc: Vec<_> = (0..batch_size)
-        .map(|i| toy_scenario(1000 + i as u64, 30, 55, 21, &cfg.model))
-        .collect();
-    let refs: Vec<_> = sc.iter().collect();
-    let b = Batch::new(&refs, &cfg.model);
-    let ps = ParamSet::init(&cfg.model, 0);
-    let model = LaneGcn::new(be, &cfg.model, &ps);
-    let bt = DevBatch::upload(be, &b, &cfg.model);
-    let run_train = |be: &mut B| {
-        let (terms, _g, _) = model.loss_and_grads(be, &bt, &cfg.loss);
-        be.download(&terms);
-    };
-    run_train(be);
-    let t = Instant::now();
-    for _ in 0..steps {
-        run_train(be);
-    }
-    let train_s = t.elapsed().as_secs_f64() / steps.max(1) as f64;
-    let t = Instant::now();
-    for _ in 0..steps {
-        let fw = model.forward(be, &bt);
-        be.download(fw.tape.val(fw.cls));
-    }
-    let fwd_s = t.elapsed().as_secs_f64() / steps.max(1) as f64;
-    let flops = forward_flops(&cfg, &b) / batch_size as f64;
-    BenchReport {
-        device: be.name(),
-        batch_size,
-        actors_per_scenario: b.num_actors() as f64 / batch_size as f64,
-        nodes_per_scenario: b.num_nodes() as f64 / batch_size as f64,
-        train_scenarios_per_s: batch_size as f64 / train_s,
-        forward_scenarios_per_s: batch_size as f64 / fwd_s,
-        gflop_per_scenario: 3.0 * flops / 1e9,
-        train_gflop_per_s: 3.0 * flops * batch_size as f64 / train_s / 1e9,
-    }
-}
-
-impl BenchReport {
-    pub fn table(&self) -> String {
-        format!(
-            "device: {}\nbatch: {} scenarios ({:.0} actors, {:.0} lane nodes each)\ntrain:   {:.2} scenarios/s ({:.1} GFLOP/s, {:.2} GFLOP per scenario, forward+backward)\nforward: {:.2} scenarios/s\n",
-            self.device,
-            self.batch_size,
-            self.actors_per_scenario,
-            self.nodes_per_scenario,
-            self.train_scenarios_per_s,
-            self.train_gflop_per_s,
-            self.gflop_per_scenario,
-            self.forward_scenarios_per_s
-        )
-    }
 }

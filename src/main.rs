@@ -1,5 +1,11 @@
 //! `lanegcn`: a thin CLI over the library.
 
+/// mimalloc keeps freed large blocks for reuse: the CPU backend allocates tens of MB per op, and
+/// the system allocator's mmap/munmap of each one cost ~15% of a training step in page faults
+/// and TLB shootdowns (measured with perf on the fixture batch).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use lanegcn::backend::cpu::CpuBackend;
@@ -153,9 +159,13 @@ enum Cmd {
         adapter: Option<String>,
         #[arg(long, default_value_t = 4)]
         batch_size: usize,
-        /// Timed steps after one warm-up step.
-        #[arg(long, default_value_t = 3)]
+        /// Timed steps after two warm-up steps (the figures are medians).
+        #[arg(long, default_value_t = 5)]
         steps: usize,
+        /// Time the official fixture's 4-scenario batch with its weights instead of synthetic
+        /// AV1-sized scenarios (e.g. ../shared/fixtures/official_lanegcn).
+        #[arg(long)]
+        fixture: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -511,15 +521,17 @@ fn run() -> Result<()> {
             adapter,
             batch_size,
             steps,
+            fixture,
             json,
         } => {
+            let opt = lanegcn::bench::BenchOptions {
+                batch_size,
+                steps,
+                fixture,
+            };
             let r = match device {
-                Device::Cpu => {
-                    lanegcn::bench::bench(&mut CpuBackend::<f32>::new(), batch_size, steps)
-                }
-                Device::Gpu => {
-                    lanegcn::bench::bench(&mut open_gpu(adapter.as_deref())?, batch_size, steps)
-                }
+                Device::Cpu => lanegcn::bench::bench(&mut CpuBackend::<f32>::new(), &opt)?,
+                Device::Gpu => lanegcn::bench::bench(&mut open_gpu(adapter.as_deref())?, &opt)?,
             };
             if json {
                 println!("{}", serde_json::to_string(&r)?);

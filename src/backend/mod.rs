@@ -243,6 +243,15 @@ pub trait Backend {
 
     /// Index of the first tensor holding a NaN or ±Inf, if any (the non-finite guard).
     /// The default downloads; a backend may override it with a reduction kernel.
+    /// Wait until all submitted work is finished (a no-op on synchronous backends). Only
+    /// profiling needs it: downloads already wait.
+    fn sync(&mut self) {}
+
+    /// Bytes of device memory the backend holds for tensors, where it knows (the GPU pool).
+    fn device_bytes(&self) -> Option<u64> {
+        None
+    }
+
     fn first_non_finite(&mut self, xs: &[&Self::T]) -> Option<usize> {
         xs.iter()
             .position(|x| self.download(x).iter().any(|v| !v.is_finite()))

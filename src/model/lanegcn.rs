@@ -7,18 +7,29 @@ use crate::backend::{Backend, Csr, LossInputs, LossParams};
 use crate::config::{LossConfig, ModelConfig};
 use crate::data::batch::{Batch, Pairs};
 
-/// Att pairs on the device.
+/// Att pairs on the device, over the *active* targets and contexts only (those in at least
+/// one pair): the per-target query, the q- and z-parts of the 384-wide linear and W₂ are
+/// computed for active rows alone, which for A2M (most lane nodes have no actor within the
+/// radius) and M2A (most nodes are no actor's context) removes most of the block's GEMM work.
 pub struct DevPairs<B: Backend> {
     pub num: usize,
     /// [P, 2] target − context centres.
     pub dist: B::T,
+    /// Pair p's target and context as positions among the active targets / contexts.
     pub tgt: B::I,
     pub ctx: B::I,
-    /// Per-target sum of pair rows (rows = targets).
+    /// Active targets: row k gathers target `active_tgt[k]`; and its transpose (row t of all
+    /// targets holds k where t is active, nothing otherwise).
+    pub sel_tgt: DevCsr<B>,
+    pub sel_tgt_t: DevCsr<B>,
+    /// Active contexts, the same way.
+    pub sel_ctx: DevCsr<B>,
+    pub sel_ctx_t: DevCsr<B>,
+    /// Per-active-target sum of pair rows (rows = active targets, pair ids in list order).
     pub sum_by_tgt: DevCsr<B>,
-    /// Per-context sum of pair rows (rows = contexts).
+    /// Per-active-context sum of pair rows.
     pub sum_by_ctx: DevCsr<B>,
-    /// Pair p gathers target row tgt[p] (the transpose of `sum_by_tgt`).
+    /// Pair p gathers active target row tgt[p] (the transpose of `sum_by_tgt`).
     pub gather_tgt: DevCsr<B>,
 }
 
@@ -43,20 +54,60 @@ fn dev_csr<B: Backend>(be: &mut B, c: &Csr) -> DevCsr<B> {
     (be.upload_idx(&c.offsets), be.upload_idx(&c.idx), c.rows)
 }
 
+/// The rows of `by` (a CSR over all targets or contexts) that hold at least one pair: their
+/// ids, the selection CSR (row k → [id k]), its transpose over all `by.rows`, the CSR
+/// restricted to those rows, and each original row's position among them.
+fn compact(by: &Csr) -> (Csr, Csr, Csr, Vec<u32>) {
+    let active: Vec<u32> = (0..by.rows as u32)
+        .filter(|&r| by.offsets[r as usize + 1] > by.offsets[r as usize])
+        .collect();
+    let mut pos = vec![u32::MAX; by.rows];
+    for (k, &r) in active.iter().enumerate() {
+        pos[r as usize] = k as u32;
+    }
+    let sel = Csr {
+        rows: active.len(),
+        offsets: (0..=active.len() as u32).collect(),
+        idx: active.clone(),
+    };
+    let sel_t = sel.transpose(by.rows);
+    let mut offsets = vec![0u32];
+    let mut idx = Vec::with_capacity(by.idx.len());
+    for &r in &active {
+        let r = r as usize;
+        idx.extend_from_slice(&by.idx[by.offsets[r] as usize..by.offsets[r + 1] as usize]);
+        offsets.push(idx.len() as u32);
+    }
+    let restricted = Csr {
+        rows: active.len(),
+        offsets,
+        idx,
+    };
+    (sel, sel_t, restricted, pos)
+}
+
 fn dev_pairs<B: Backend>(be: &mut B, p: &Pairs) -> DevPairs<B> {
     let n = p.len();
+    let (sel_tgt, sel_tgt_t, by_tgt, tpos) = compact(&p.by_tgt);
+    let (sel_ctx, sel_ctx_t, by_ctx, cpos) = compact(&p.by_ctx);
+    let tgt: Vec<u32> = p.tgt.iter().map(|&t| tpos[t as usize]).collect();
+    let ctx: Vec<u32> = p.ctx.iter().map(|&c| cpos[c as usize]).collect();
     let gather = Csr {
         rows: n,
         offsets: (0..=n as u32).collect(),
-        idx: p.tgt.clone(),
+        idx: tgt.clone(),
     };
     DevPairs {
         num: n,
         dist: be.upload(&p.dist, &[n, 2]),
-        tgt: be.upload_idx(&p.tgt),
-        ctx: be.upload_idx(&p.ctx),
-        sum_by_tgt: dev_csr(be, &p.by_tgt),
-        sum_by_ctx: dev_csr(be, &p.by_ctx),
+        tgt: be.upload_idx(&tgt),
+        ctx: be.upload_idx(&ctx),
+        sel_tgt: dev_csr(be, &sel_tgt),
+        sel_tgt_t: dev_csr(be, &sel_tgt_t),
+        sel_ctx: dev_csr(be, &sel_ctx),
+        sel_ctx_t: dev_csr(be, &sel_ctx_t),
+        sum_by_tgt: dev_csr(be, &by_tgt),
+        sum_by_ctx: dev_csr(be, &by_ctx),
         gather_tgt: dev_csr(be, &gather),
     }
 }
@@ -259,13 +310,16 @@ impl<B: Backend> LaneGcn<B> {
         let d = self.linear(be, t, &format!("{p}.dist.0"), dist, true);
         let d = t.relu(be, d);
         let d = self.lin(be, t, &format!("{p}.dist.2"), d, true);
-        let q = self.lin(be, t, &format!("{p}.query"), x, true);
+        // Query and the q/z parts for the active targets / contexts only (see DevPairs).
+        let xa = t.gather(be, x, &pr.sel_tgt, &pr.sel_tgt_t);
+        let za = t.gather(be, z, &pr.sel_ctx, &pr.sel_ctx_t);
+        let q = self.lin(be, t, &format!("{p}.query"), xa, true);
         // The 384-wide linear on [d; q; z], with its q and z parts applied per node.
         let w = self.p(t, &format!("{p}.ctx.0.linear.weight"));
         let ws = t.split(be, w, &[c, c, c]);
         let dd = t.linear(be, d, ws[0], None);
         let qq = t.linear(be, q, ws[1], None);
-        let zz = t.linear(be, z, ws[2], None);
+        let zz = t.linear(be, za, ws[2], None);
         let h = t.pair_add(
             be,
             dd,
@@ -273,13 +327,14 @@ impl<B: Backend> LaneGcn<B> {
             &pr.tgt,
             zz,
             &pr.ctx,
-            &pr.gather_tgt_sum(),
+            &pr.sum_by_tgt,
             &pr.sum_by_ctx,
         );
         let h = self.gn(be, t, &format!("{p}.ctx.0.norm"), h, true);
         // W₂ is linear, so it is applied once per target after the per-target sum.
         let s = t.gather(be, h, &pr.sum_by_tgt, &pr.gather_tgt);
         let msg = self.linear(be, t, &format!("{p}.ctx.1"), s, false);
+        let msg = t.gather(be, msg, &pr.sel_tgt_t, &pr.sel_tgt);
         let a = self.linear(be, t, &format!("{p}.agt"), x, false);
         let a = t.add(be, a, msg, false);
         let y = self.gn(be, t, &format!("{p}.norm"), a, true);
@@ -301,6 +356,40 @@ impl<B: Backend> LaneGcn<B> {
         bt: &DevBatch<B>,
         dest: Option<&B::T>,
     ) -> Forward<B> {
+        self.forward_impl(be, bt, dest, None)
+    }
+
+    /// Forward pass that also times each stage (ActorNet, MapNet, A2M, M2M, M2A, A2A, header),
+    /// syncing the backend at every stage boundary: seconds per stage, in order.
+    pub fn forward_profiled(
+        &self,
+        be: &mut B,
+        bt: &DevBatch<B>,
+    ) -> (Forward<B>, Vec<(&'static str, f64)>) {
+        let mut marks = vec![("start", std::time::Instant::now())];
+        be.sync();
+        marks[0].1 = std::time::Instant::now();
+        let fw = self.forward_impl(be, bt, None, Some(&mut marks));
+        let times = marks
+            .windows(2)
+            .map(|w| (w[1].0, (w[1].1 - w[0].1).as_secs_f64()))
+            .collect();
+        (fw, times)
+    }
+
+    fn forward_impl(
+        &self,
+        be: &mut B,
+        bt: &DevBatch<B>,
+        dest: Option<&B::T>,
+        mut marks: Option<&mut Vec<(&'static str, std::time::Instant)>>,
+    ) -> Forward<B> {
+        let mut mark = |be: &mut B, name: &'static str| {
+            if let Some(m) = marks.as_mut() {
+                be.sync();
+                m.push((name, std::time::Instant::now()));
+            }
+        };
         let mut t = Tape::new();
         let tt = &mut t;
         let cfg = &self.cfg;
@@ -310,6 +399,7 @@ impl<B: Backend> LaneGcn<B> {
         let feats = tt.input(bt.actor_feats.clone());
         let actors = self.actor_net(be, tt, feats);
         stages.push(("actor_net.out", actors));
+        mark(be, "actor_net");
 
         // MapNet.
         let ctrs = tt.input(bt.node_ctrs.clone());
@@ -323,6 +413,7 @@ impl<B: Backend> LaneGcn<B> {
         let x = tt.add(be, a, s, true);
         let nodes = self.lane_blocks(be, tt, "map_net.fuse", x, bt);
         stages.push(("map_net.out", nodes));
+        mark(be, "map_net");
 
         // A2M.
         let meta = tt.input(bt.node_meta.clone());
@@ -332,20 +423,24 @@ impl<B: Backend> LaneGcn<B> {
             nodes = self.att(be, tt, &format!("a2m.att.{j}"), nodes, actors, &bt.a2m);
         }
         stages.push(("a2m.out", nodes));
+        mark(be, "a2m");
         // M2M.
         let nodes = self.lane_blocks(be, tt, "m2m.fuse", nodes, bt);
         stages.push(("m2m.out", nodes));
+        mark(be, "m2m");
         // M2A.
         let mut actors = actors;
         for j in 0..cfg.num_att_blocks {
             actors = self.att(be, tt, &format!("m2a.att.{j}"), actors, nodes, &bt.m2a);
         }
         stages.push(("m2a.out", actors));
+        mark(be, "m2a");
         // A2A.
         for j in 0..cfg.num_att_blocks {
             actors = self.att(be, tt, &format!("a2a.att.{j}"), actors, actors, &bt.a2a);
         }
         stages.push(("a2a.out", actors));
+        mark(be, "a2a");
 
         // PredNet: K regression heads, then AttDest scores on the detached endpoints.
         let k = cfg.num_modes;
@@ -369,6 +464,7 @@ impl<B: Backend> LaneGcn<B> {
         let c = self.linear_res(be, tt, "pred_net.cls.0", f);
         let c = self.linear(be, tt, "pred_net.cls.1", c, true);
         let cls = tt.reshape(be, c, &[bt.num_actors, k]);
+        mark(be, "header");
         Forward {
             tape: t,
             off,
@@ -404,13 +500,6 @@ impl<B: Backend> LaneGcn<B> {
             })
             .collect();
         (terms, grads, fw)
-    }
-}
-
-impl<B: Backend> DevPairs<B> {
-    /// Per-target sum of pair rows, used for the q-part gradient of `pair_add`.
-    fn gather_tgt_sum(&self) -> DevCsr<B> {
-        self.sum_by_tgt.clone()
     }
 }
 

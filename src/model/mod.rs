@@ -5,5 +5,5 @@ pub mod lanegcn;
 pub mod params;
 pub mod tape;
 
-pub use lanegcn::{DevBatch, Forward, LaneGcn};
+pub use lanegcn::{loss_params, DevBatch, Forward, LaneGcn};
 pub use params::{param_specs, ParamSet};

@@ -10,6 +10,7 @@ pub use loss::{loss_from_terms, pred_loss_cpu};
 pub use ops::*;
 
 use super::{AdamParams, Backend, LossInputs, LossParams};
+use rayon::prelude::*;
 use std::sync::Arc;
 
 /// Floating-point element of the CPU backend.
@@ -41,10 +42,173 @@ pub trait Real:
         rsc: isize,
         csc: isize,
     );
+    /// `gemm` on the calling thread only (for callers that already split work across threads).
+    #[allow(clippy::too_many_arguments)]
+    fn gemm_seq(
+        m: usize,
+        k: usize,
+        n: usize,
+        alpha: Self,
+        a: &[Self],
+        rsa: isize,
+        csa: isize,
+        b: &[Self],
+        rsb: isize,
+        csb: isize,
+        beta: Self,
+        c: &mut [Self],
+        rsc: isize,
+        csc: isize,
+    );
     /// Convert from f64 (a constant).
     fn c(x: f64) -> Self;
     /// Convert to f64.
     fn f64(self) -> f64;
+}
+
+/// The body of `Real::gemm`/`gemm_seq`; `threads` allows the gemm crate's rayon split.
+#[allow(clippy::too_many_arguments)]
+fn gemm_with<T: Real>(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: T,
+    a: &[T],
+    rsa: isize,
+    csa: isize,
+    b: &[T],
+    rsb: isize,
+    csb: isize,
+    beta: T,
+    c: &mut [T],
+    rsc: isize,
+    csc: isize,
+    threads: bool,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        c.iter_mut().for_each(|v| *v *= beta);
+        return;
+    }
+    // Bounds are checked here once so the unsafe call below only touches the slices.
+    let last =
+        |r: usize, c: usize, rs: isize, cs: isize| (r - 1) as isize * rs + (c - 1) as isize * cs;
+    assert!(
+        (last(m, k, rsa, csa) as usize) < a.len(),
+        "gemm: A too short"
+    );
+    assert!(
+        (last(k, n, rsb, csb) as usize) < b.len(),
+        "gemm: B too short"
+    );
+    assert!(
+        (last(m, n, rsc, csc) as usize) < c.len(),
+        "gemm: C too short"
+    );
+    let nt = rayon::current_num_threads();
+    if threads && nt > 1 && m * n * k >= 1 << 20 {
+        // Split across threads ourselves: the gemm crate's own split scales poorly for the
+        // thin shapes that dominate here (N×128 by 128×128; 128×N by N×128). The split is a
+        // function of the shape only, never of the thread count, so results are the same
+        // on any machine.
+        if m >= 512 && csc == 1 && rsc >= n as isize {
+            // Rows of C (and A) in up to 8 contiguous bands.
+            let rows = m.div_ceil(8).max(64);
+            c.par_chunks_mut(rows * rsc as usize)
+                .enumerate()
+                .for_each(|(i, cb)| {
+                    let r0 = i * rows;
+                    if r0 >= m {
+                        return;
+                    }
+                    let mr = rows.min(m - r0);
+                    let a = &a[r0 * rsa as usize..];
+                    gemm_with(
+                        mr, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, cb, rsc, csc, false,
+                    );
+                });
+            return;
+        }
+        if k >= 2048 {
+            // Long inner dimension (weight gradients): up to 8 partial products over bands of
+            // k, added in band order.
+            let groups = (k / 1024).min(8);
+            let parts: Vec<Vec<T>> = (0..groups)
+                .into_par_iter()
+                .map(|g| {
+                    let (k0, k1) = (g * k / groups, (g + 1) * k / groups);
+                    let mut p = vec![T::zero(); m * n];
+                    let a = &a[k0 * csa as usize..];
+                    let b = &b[k0 * rsb as usize..];
+                    gemm_with(
+                        m,
+                        k1 - k0,
+                        n,
+                        T::one(),
+                        a,
+                        rsa,
+                        csa,
+                        b,
+                        rsb,
+                        csb,
+                        T::zero(),
+                        &mut p,
+                        n as isize,
+                        1,
+                        false,
+                    );
+                    p
+                })
+                .collect();
+            for i in 0..m {
+                for j in 0..n {
+                    let mut acc = parts[0][i * n + j];
+                    for p in &parts[1..] {
+                        acc = acc + p[i * n + j];
+                    }
+                    let d = &mut c[i * rsc as usize + j * csc as usize];
+                    *d = if beta == T::zero() {
+                        alpha * acc
+                    } else {
+                        beta * *d + alpha * acc
+                    };
+                }
+            }
+            return;
+        }
+    }
+    let par = if threads && m * n * k >= 1 << 18 {
+        gemm::Parallelism::Rayon(nt)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: strides are non-negative and the largest offsets were checked above.
+    // gemm computes dst = alpha_g·dst + beta_g·lhs·rhs.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            csc,
+            rsc,
+            beta != T::zero(),
+            a.as_ptr(),
+            csa,
+            rsa,
+            b.as_ptr(),
+            csb,
+            rsb,
+            beta,
+            alpha,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
 }
 
 macro_rules! impl_real {
@@ -67,61 +231,30 @@ macro_rules! impl_real {
                 rsc: isize,
                 csc: isize,
             ) {
-                if m == 0 || n == 0 {
-                    return;
-                }
-                if k == 0 {
-                    c.iter_mut().for_each(|v| *v *= beta);
-                    return;
-                }
-                // Bounds are checked here once so the unsafe call below only touches the slices.
-                let last = |r: usize, c: usize, rs: isize, cs: isize| {
-                    (r - 1) as isize * rs + (c - 1) as isize * cs
-                };
-                assert!(
-                    (last(m, k, rsa, csa) as usize) < a.len(),
-                    "gemm: A too short"
-                );
-                assert!(
-                    (last(k, n, rsb, csb) as usize) < b.len(),
-                    "gemm: B too short"
-                );
-                assert!(
-                    (last(m, n, rsc, csc) as usize) < c.len(),
-                    "gemm: C too short"
-                );
-                // Threads only pay off on large products. The gemm crate splits the output
-                // (never k) between threads, so results do not depend on the thread count.
-                let par = if m * n * k >= 1 << 18 {
-                    gemm::Parallelism::Rayon(rayon::current_num_threads())
-                } else {
-                    gemm::Parallelism::None
-                };
-                // SAFETY: strides are non-negative and the largest offsets were checked above.
-                // gemm computes dst = alpha_g·dst + beta_g·lhs·rhs.
-                unsafe {
-                    gemm::gemm(
-                        m,
-                        n,
-                        k,
-                        c.as_mut_ptr(),
-                        csc,
-                        rsc,
-                        beta != 0.0,
-                        a.as_ptr(),
-                        csa,
-                        rsa,
-                        b.as_ptr(),
-                        csb,
-                        rsb,
-                        beta,
-                        alpha,
-                        false,
-                        false,
-                        false,
-                        par,
-                    )
-                }
+                gemm_with::<$t>(
+                    m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc, true,
+                )
+            }
+            #[allow(clippy::too_many_arguments)]
+            fn gemm_seq(
+                m: usize,
+                k: usize,
+                n: usize,
+                alpha: Self,
+                a: &[Self],
+                rsa: isize,
+                csa: isize,
+                b: &[Self],
+                rsb: isize,
+                csb: isize,
+                beta: Self,
+                c: &mut [Self],
+                rsc: isize,
+                csc: isize,
+            ) {
+                gemm_with::<$t>(
+                    m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc, false,
+                )
             }
             fn c(x: f64) -> Self {
                 x as $t

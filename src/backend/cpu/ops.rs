@@ -13,6 +13,23 @@ fn row_chunk(cols: usize) -> usize {
     (16384 / cols.max(1)).max(1)
 }
 
+/// Σ f(x) in 8 interleaved partial sums (vectorisable, and a fixed order: deterministic).
+fn lane_sum<R: Real>(xs: &[R], f: impl Fn(usize, R) -> R) -> R {
+    let mut acc = [R::zero(); 8];
+    let mut it = xs.chunks_exact(8);
+    let mut base = 0;
+    for ch in &mut it {
+        for k in 0..8 {
+            acc[k] = acc[k] + f(base + k, ch[k]);
+        }
+        base += 8;
+    }
+    for (k, &v) in it.remainder().iter().enumerate() {
+        acc[k] = acc[k] + f(base + k, v);
+    }
+    ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
+}
+
 /// y[N, O] = x[N, I] · w[O, I]ᵀ (+ b[O]).
 pub fn linear_forward<R: Real>(x: &Tensor<R>, w: &Tensor<R>, b: Option<&Tensor<R>>) -> Tensor<R> {
     let (n, i) = (x.rows(), x.cols());
@@ -253,21 +270,31 @@ pub fn group_norm_forward<R: Real>(
     let nf = R::c(f as f64);
     let mut y = vec![R::zero(); n * f];
     let mut stats = vec![R::zero(); n * 2];
-    y.par_chunks_mut(f)
-        .zip(stats.par_chunks_mut(2))
+    let rows = row_chunk(f);
+    y.par_chunks_mut(f * rows)
+        .zip(stats.par_chunks_mut(2 * rows))
         .enumerate()
-        .for_each(|(r, (yr, st))| {
-            let xr = &x.data[r * f..(r + 1) * f];
-            let mean = xr.iter().copied().sum::<R>() / nf;
-            let var = xr.iter().map(|&v| (v - mean) * (v - mean)).sum::<R>() / nf;
-            let rstd = R::one() / (var + eps).sqrt();
-            for (j, (o, &v)) in yr.iter_mut().zip(xr).enumerate() {
-                let ch = j % c;
-                let h = (v - mean) * rstd * gamma.data[ch] + beta.data[ch];
-                *o = if relu { h.max(R::zero()) } else { h };
+        .for_each(|(blk, (yb, sb))| {
+            for (i, (yr, st)) in yb.chunks_mut(f).zip(sb.chunks_mut(2)).enumerate() {
+                let r = blk * rows + i;
+                let xr = &x.data[r * f..(r + 1) * f];
+                let mean = xr.iter().copied().sum::<R>() / nf;
+                let var = xr.iter().map(|&v| (v - mean) * (v - mean)).sum::<R>() / nf;
+                let rstd = R::one() / (var + eps).sqrt();
+                for (yc, xc) in yr.chunks_mut(c).zip(xr.chunks(c)) {
+                    for (((o, &v), &g), &b) in yc
+                        .iter_mut()
+                        .zip(xc)
+                        .zip(&gamma.data[..])
+                        .zip(&beta.data[..])
+                    {
+                        let h = (v - mean) * rstd * g + b;
+                        *o = if relu { h.max(R::zero()) } else { h };
+                    }
+                }
+                st[0] = mean;
+                st[1] = rstd;
             }
-            st[0] = mean;
-            st[1] = rstd;
         });
     (Tensor::new(y, &x.shape), Tensor::new(stats, &[n, 2]))
 }
@@ -286,37 +313,47 @@ pub fn group_norm_backward<R: Real>(
     let c = gamma.len();
     let nf = R::c(f as f64);
     let mut dx = vec![R::zero(); n * f];
-    // Per-row partial dγ/dβ, reduced afterwards in row order (deterministic).
-    let mut part = vec![R::zero(); n * 2 * c];
-    dx.par_chunks_mut(f)
+    // Partial dγ/dβ per fixed block of rows, reduced afterwards in block order: the result does
+    // not depend on the thread count.
+    let rows = row_chunk(f);
+    let nblk = n.div_ceil(rows);
+    let mut part = vec![R::zero(); nblk * 2 * c];
+    dx.par_chunks_mut(f * rows)
         .zip(part.par_chunks_mut(2 * c))
         .enumerate()
-        .for_each(|(r, (dxr, pr))| {
-            let xr = &x.data[r * f..(r + 1) * f];
-            let yr = &y.data[r * f..(r + 1) * f];
-            let dyr = &dy.data[r * f..(r + 1) * f];
-            let (mean, rstd) = (stats.data[2 * r], stats.data[2 * r + 1]);
-            let mut sg = R::zero();
-            let mut sgx = R::zero();
-            for j in 0..f {
-                let d = if relu && yr[j] <= R::zero() {
-                    R::zero()
-                } else {
-                    dyr[j]
-                };
-                let xh = (xr[j] - mean) * rstd;
-                let ch = j % c;
-                pr[ch] = pr[ch] + d * xh;
-                pr[c + ch] = pr[c + ch] + d;
-                let g = d * gamma.data[ch];
-                sg = sg + g;
-                sgx = sgx + g * xh;
-                dxr[j] = g;
-            }
-            let (mg, mgx) = (sg / nf, sgx / nf);
-            for j in 0..f {
-                let xh = (xr[j] - mean) * rstd;
-                dxr[j] = rstd * (dxr[j] - mg - xh * mgx);
+        .for_each(|(blk, (dxb, pr))| {
+            let (pg, pb) = pr.split_at_mut(c);
+            for (i, dxr) in dxb.chunks_mut(f).enumerate() {
+                let r = blk * rows + i;
+                let xr = &x.data[r * f..(r + 1) * f];
+                let yr = &y.data[r * f..(r + 1) * f];
+                let dyr = &dy.data[r * f..(r + 1) * f];
+                let (mean, rstd) = (stats.data[2 * r], stats.data[2 * r + 1]);
+                for (((dxc, xc), yc), dyc) in dxr
+                    .chunks_mut(c)
+                    .zip(xr.chunks(c))
+                    .zip(yr.chunks(c))
+                    .zip(dyr.chunks(c))
+                {
+                    for ch in 0..c {
+                        let d = if relu && yc[ch] <= R::zero() {
+                            R::zero()
+                        } else {
+                            dyc[ch]
+                        };
+                        let xh = (xc[ch] - mean) * rstd;
+                        pg[ch] = pg[ch] + d * xh;
+                        pb[ch] = pb[ch] + d;
+                        dxc[ch] = d * gamma.data[ch];
+                    }
+                }
+                // dxr holds g = dy·γ here.
+                let mg = lane_sum(dxr, |_, g| g) / nf;
+                let mgx = lane_sum(dxr, |j, g| g * ((xr[j] - mean) * rstd)) / nf;
+                for (d, &xv) in dxr.iter_mut().zip(xr) {
+                    let xh = (xv - mean) * rstd;
+                    *d = rstd * (*d - mg - xh * mgx);
+                }
             }
         });
     let mut dg = vec![R::zero(); c];
@@ -334,8 +371,18 @@ pub fn group_norm_backward<R: Real>(
     )
 }
 
+/// Elements per rayon task in element-wise ops (smaller tasks cost more to schedule than to run).
+const ELEMS_PER_TASK: usize = 1 << 15;
+
 fn map<R: Real>(x: &Tensor<R>, f: impl Fn(R) -> R + Sync) -> Tensor<R> {
-    Tensor::new(x.data.par_iter().map(|&v| f(v)).collect(), &x.shape)
+    Tensor::new(
+        x.data
+            .par_iter()
+            .with_min_len(ELEMS_PER_TASK)
+            .map(|&v| f(v))
+            .collect(),
+        &x.shape,
+    )
 }
 
 /// y = max(x, 0).
@@ -350,6 +397,7 @@ pub fn relu_backward<R: Real>(y: &Tensor<R>, dy: &Tensor<R>) -> Tensor<R> {
         y.data
             .par_iter()
             .zip(dy.data.par_iter())
+            .with_min_len(ELEMS_PER_TASK)
             .map(|(&a, &d)| if a > R::zero() { d } else { R::zero() })
             .collect(),
         &y.shape,
@@ -363,6 +411,7 @@ pub fn add_forward<R: Real>(a: &Tensor<R>, b: &Tensor<R>, relu: bool) -> Tensor<
         a.data
             .par_iter()
             .zip(b.data.par_iter())
+            .with_min_len(ELEMS_PER_TASK)
             .map(|(&x, &y)| {
                 let s = x + y;
                 if relu {
@@ -383,6 +432,7 @@ pub fn add_n<R: Real>(xs: &[&Tensor<R>]) -> Tensor<R> {
         assert_eq!(x.len(), out.len(), "add_n shapes");
         out.par_iter_mut()
             .zip(x.data.par_iter())
+            .with_min_len(ELEMS_PER_TASK)
             .for_each(|(o, &v)| *o = *o + v);
     }
     Tensor::new(out, &xs[0].shape)
@@ -494,14 +544,17 @@ pub fn pair_add<R: Real>(
 ) -> Tensor<R> {
     let (p, w) = (a.rows(), a.cols());
     let mut y = vec![R::zero(); p * w];
-    y.par_chunks_mut(w).enumerate().for_each(|(i, yr)| {
-        let ar = &a.data[i * w..(i + 1) * w];
-        let br = &b.data[ib[i] as usize * w..(ib[i] as usize + 1) * w];
-        let cr = &c.data[ic[i] as usize * w..(ic[i] as usize + 1) * w];
-        for j in 0..w {
-            yr[j] = ar[j] + br[j] + cr[j];
-        }
-    });
+    y.par_chunks_mut(w)
+        .enumerate()
+        .with_min_len(row_chunk(w))
+        .for_each(|(i, yr)| {
+            let ar = &a.data[i * w..(i + 1) * w];
+            let br = &b.data[ib[i] as usize * w..(ib[i] as usize + 1) * w];
+            let cr = &c.data[ic[i] as usize * w..(ic[i] as usize + 1) * w];
+            for j in 0..w {
+                yr[j] = ar[j] + br[j] + cr[j];
+            }
+        });
     Tensor::new(y, &a.shape)
 }
 
@@ -582,53 +635,146 @@ pub fn dest_offsets<R: Real>(off: &Tensor<R>, ctrs: &Tensor<R>, k: usize) -> Ten
     Tensor::new(e, &[n * k, 2])
 }
 
-/// y[M, C] = x·ws[0]ᵀ + Σ_r gather(rels[r], x)·ws[r+1]ᵀ.
+/// Rows per LaneConv block: about an eighth of the nodes (one block per task, enough tasks to
+/// balance the threads), at most 1,024 (a block's stack, rows × R·C values, is a task's scratch
+/// memory). A function of M only, so the results do not depend on the thread count.
+fn lc_rows(m: usize) -> usize {
+    m.div_ceil(8).clamp(128, 1024)
+}
+
+/// Rows [r0, r1) of the LaneConv input stack of x[M, C]: [x | A₁x | … | A_{R−1}x], where block r
+/// of row i sums, in list order, the rows of x that relation r sends to i. Returned as a fresh
+/// buffer of (r1 − r0)·R·C values, each written exactly once or accumulated after its first
+/// write: the stacks are the largest buffers of a step, and zero-filling them first cost ~10%
+/// of the forward (perf).
+fn lane_stack_rows<R: Real>(x: &[R], c: usize, rels: &[CsrIdx], r0: usize, r1: usize) -> Vec<R> {
+    use std::mem::MaybeUninit;
+    let w = (rels.len() + 1) * c;
+    let len = (r1 - r0) * w;
+    let mut g: Vec<MaybeUninit<R>> = Vec::with_capacity(len);
+    // SAFETY: MaybeUninit needs no initialisation.
+    unsafe { g.set_len(len) };
+    let put = |dst: &mut [MaybeUninit<R>], src: &[R]| {
+        for (d, &v) in dst.iter_mut().zip(src) {
+            d.write(v);
+        }
+    };
+    for (i, gr) in (r0..r1).zip(g.chunks_mut(w)) {
+        put(&mut gr[..c], &x[i * c..(i + 1) * c]);
+        for (r, (off, idx)) in rels.iter().enumerate() {
+            let out = &mut gr[(r + 1) * c..(r + 2) * c];
+            let senders = &idx[off[i] as usize..off[i + 1] as usize];
+            let Some((&s0, rest)) = senders.split_first() else {
+                out.iter_mut().for_each(|d| {
+                    d.write(R::zero());
+                });
+                continue;
+            };
+            put(out, &x[s0 as usize * c..(s0 as usize + 1) * c]);
+            // SAFETY: every element of `out` was written just above.
+            let out: &mut [R] = unsafe { &mut *(out as *mut [MaybeUninit<R>] as *mut [R]) };
+            for &s in rest {
+                for (o, &v) in out.iter_mut().zip(&x[s as usize * c..(s as usize + 1) * c]) {
+                    *o = *o + v;
+                }
+            }
+        }
+    }
+    // SAFETY: all `len` elements are initialised (each row writes blocks 0..R in full), and
+    // MaybeUninit<R> has R's layout.
+    let mut g = std::mem::ManuallyDrop::new(g);
+    unsafe { Vec::from_raw_parts(g.as_mut_ptr() as *mut R, g.len(), g.capacity()) }
+}
+
+/// y[M, O] = x·W₀ᵀ + Σ_r (A_r x)·W_rᵀ, per block of rows (one block per task, the block's y
+/// cache-resident): y_b = x_b·W₀ᵀ, then y_b += (A_r x)_b·W_rᵀ relation by relation. That is the
+/// reference's order of accumulation (ctr first, then each relation added in turn), which keeps
+/// our f32 rounding close to its own; a single stacked GEMM over all relations is no faster
+/// here and rounds differently enough to flip a few ReLU masks downstream.
+/// `ws` = [W_ctr, W_rel…] (each [O, C]), `rels` the CSRs (receiver rows, senders) of `ws[1..]`.
 pub fn lane_conv_forward<R: Real>(x: &Tensor<R>, ws: &[&Tensor<R>], rels: &[CsrIdx]) -> Tensor<R> {
+    assert_eq!(ws.len(), rels.len() + 1, "lane_conv: weights vs relations");
     let (m, c) = (x.rows(), x.cols());
     let o = ws[0].shape[0];
     let mut y = vec![R::zero(); m * o];
-    R::gemm(
-        m,
-        c,
-        o,
-        R::one(),
-        &x.data,
-        c as isize,
-        1,
-        &ws[0].data,
-        1,
-        c as isize,
-        R::zero(),
-        &mut y,
-        o as isize,
-        1,
-    );
-    for ((off, idx), w) in rels.iter().zip(&ws[1..]) {
-        if idx.is_empty() {
-            continue;
-        }
-        let g = csr_gather_sum(off, idx, m, x);
-        R::gemm(
-            m,
+    let rows = lc_rows(m);
+    y.par_chunks_mut(rows * o).enumerate().for_each(|(b, yb)| {
+        let (r0, r1) = (b * rows, (b * rows + rows).min(m));
+        let n = r1 - r0;
+        let xb = &x.data[r0 * c..r1 * c];
+        R::gemm_seq(
+            n,
             c,
             o,
             R::one(),
-            &g.data,
+            xb,
             c as isize,
             1,
-            &w.data,
+            &ws[0].data,
             1,
             c as isize,
-            R::one(),
-            &mut y,
+            R::zero(),
+            yb,
             o as isize,
             1,
         );
-    }
+        let mut g = vec![R::zero(); n * c];
+        let mut p = vec![R::zero(); n * o];
+        let mut act = Vec::with_capacity(n);
+        for ((off, idx), w) in rels.iter().zip(&ws[1..]) {
+            // Only receivers with at least one sender get a product (at the larger dilations
+            // many nodes have none): gather those rows compactly, multiply, add them back.
+            act.clear();
+            act.extend((r0..r1).filter(|&i| off[i + 1] > off[i]));
+            if act.is_empty() {
+                continue;
+            }
+            let k = act.len();
+            for (&i, out) in act.iter().zip(g.chunks_mut(c)) {
+                let senders = &idx[off[i] as usize..off[i + 1] as usize];
+                out.copy_from_slice(
+                    &x.data[senders[0] as usize * c..(senders[0] as usize + 1) * c],
+                );
+                for &s in &senders[1..] {
+                    for (o, &v) in out
+                        .iter_mut()
+                        .zip(&x.data[s as usize * c..(s as usize + 1) * c])
+                    {
+                        *o = *o + v;
+                    }
+                }
+            }
+            R::gemm_seq(
+                k,
+                c,
+                o,
+                R::one(),
+                &g,
+                c as isize,
+                1,
+                &w.data,
+                1,
+                c as isize,
+                R::zero(),
+                &mut p,
+                o as isize,
+                1,
+            );
+            for (&i, pr) in act.iter().zip(p.chunks(o)) {
+                for (yv, &v) in yb[(i - r0) * o..(i - r0 + 1) * o].iter_mut().zip(pr) {
+                    *yv = *yv + v;
+                }
+            }
+        }
+    });
     Tensor::new(y, &[m, o])
 }
 
-/// Backward of `lane_conv_forward`: dx = dy·W₀ + Σ_r A_rᵀ (dy·W_r), dW₀ = dyᵀx, dW_r = dyᵀ(A_r x).
+/// Backward of `lane_conv_forward`.
+/// - dx = Σ_r A_rᵀ (dy·W_r) = Σ_r (A_rᵀ dy)·W_r: the same block-stack GEMM as the forward, on dy
+///   with the transposed relations and the weights one under another [R·O, C].
+/// - dW[O, R·C] = dyᵀ·g: one partial per row block (the blocks are a function of M only),
+///   added in block order, so the sum is the same for any thread count.
 pub fn lane_conv_backward<R: Real>(
     x: &Tensor<R>,
     ws: &[&Tensor<R>],
@@ -637,28 +783,85 @@ pub fn lane_conv_backward<R: Real>(
     dy: &Tensor<R>,
     need_dx: bool,
 ) -> (Option<Tensor<R>>, Vec<Tensor<R>>) {
-    let m = x.rows();
-    let (dx0, dw0, _) = linear_backward(x, ws[0], dy, need_dx, false);
-    let mut dws = vec![dw0];
-    let mut dx = dx0.map(|t| (*t.data).clone());
-    for (r, w) in ws[1..].iter().enumerate() {
-        let (off, idx) = &rels[r];
-        if idx.is_empty() {
-            dws.push(Tensor::zeros(&w.shape));
-            continue;
-        }
-        let g = csr_gather_sum(off, idx, m, x);
-        let (dg, dw, _) = linear_backward(&g, w, dy, need_dx, false);
-        dws.push(dw);
-        if let (Some(dx), Some(dg)) = (dx.as_mut(), dg) {
-            let (toff, tidx) = &rels_t[r];
-            let back = csr_gather_sum(toff, tidx, m, &dg);
-            dx.par_iter_mut()
-                .zip(back.data.par_iter())
-                .for_each(|(a, &b)| *a = *a + b);
+    let (m, c) = (x.rows(), x.cols());
+    let (o, nr) = (ws[0].shape[0], ws.len());
+    let w = nr * c;
+    assert_eq!(
+        dy.len(),
+        m * o,
+        "lane_conv_backward: dy shape {:?}",
+        dy.shape
+    );
+    let rows = lc_rows(m);
+    let dx = need_dx.then(|| {
+        // W_r [O, C] one under another is exactly the concatenation of their data.
+        let wv: Vec<R> = ws.iter().flat_map(|t| t.data.iter().copied()).collect();
+        let wo = nr * o;
+        let mut dx = vec![R::zero(); m * c];
+        dx.par_chunks_mut(rows * c).enumerate().for_each(|(b, db)| {
+            let (r0, r1) = (b * rows, (b * rows + rows).min(m));
+            let h = lane_stack_rows(&dy.data, o, rels_t, r0, r1);
+            R::gemm_seq(
+                r1 - r0,
+                wo,
+                c,
+                R::one(),
+                &h,
+                wo as isize,
+                1,
+                &wv,
+                c as isize,
+                1,
+                R::zero(),
+                db,
+                c as isize,
+                1,
+            );
+        });
+        Tensor::new(dx, &x.shape)
+    });
+    let nblk = m.div_ceil(rows);
+    let mut parts = vec![R::zero(); nblk * o * w];
+    parts
+        .par_chunks_mut(o * w)
+        .enumerate()
+        .for_each(|(b, part)| {
+            let (r0, r1) = (b * rows, (b * rows + rows).min(m));
+            let g = lane_stack_rows(&x.data, c, rels, r0, r1);
+            // part[O, R·C] = dy[r0..r1]ᵀ · g
+            R::gemm_seq(
+                o,
+                r1 - r0,
+                w,
+                R::one(),
+                &dy.data[r0 * o..],
+                1,
+                o as isize,
+                &g,
+                w as isize,
+                1,
+                R::zero(),
+                part,
+                w as isize,
+                1,
+            );
+        });
+    let mut dw = parts[..o * w].to_vec();
+    for p in parts.chunks(o * w).skip(1) {
+        for (a, &b) in dw.iter_mut().zip(p) {
+            *a = *a + b;
         }
     }
-    (dx.map(|d| Tensor::new(d, &x.shape)), dws)
+    let dws = (0..nr)
+        .map(|r| {
+            let mut d = vec![R::zero(); o * c];
+            for (row, dr) in d.chunks_mut(c).enumerate() {
+                dr.copy_from_slice(&dw[row * w + r * c..row * w + (r + 1) * c]);
+            }
+            Tensor::new(d, &ws[r].shape)
+        })
+        .collect();
+    (dx, dws)
 }
 
 /// One Adam step, in the exact arithmetic of torch.optim.Adam (no weight decay, no amsgrad):
@@ -686,10 +889,160 @@ pub fn adam_step<R: Real>(
         .zip(mm.par_iter_mut())
         .zip(vm.par_iter_mut())
         .zip(g.par_iter())
+        .with_min_len(ELEMS_PER_TASK)
         .for_each(|(((pp, mi), vi), &gi)| {
             *mi = b1 * *mi + (one - b1) * gi;
             *vi = b2 * *vi + (one - b2) * gi * gi;
             let denom = vi.sqrt() / bc2_sqrt + eps;
             *pp = *pp - step_size * (*mi / denom);
         });
+}
+
+#[cfg(test)]
+mod tests {
+    //! The blocked and thread-split paths (LaneConv row blocks, GEMM row bands and k bands)
+    //! only start above sizes the finite-difference checks use: here they are checked against
+    //! plain loops in f64 at sizes that take every path.
+    use super::*;
+    use crate::backend::cpu::Real;
+    use std::sync::Arc;
+
+    fn rnd(seed: &mut u64) -> f64 {
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (*seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+    }
+    fn tensor(seed: &mut u64, shape: &[usize]) -> Tensor<f64> {
+        let n = shape.iter().product();
+        Tensor::new((0..n).map(|_| rnd(seed)).collect(), shape)
+    }
+    fn close(a: &[f64], b: &[f64], what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}: lengths");
+        let scale = b.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!((x - y).abs() <= 1e-12 * scale, "{what}[{i}]: {x} vs {y}");
+        }
+    }
+    /// Random CSR over `m` rows: some rows empty, some with several senders.
+    fn csr(seed: &mut u64, m: usize) -> CsrIdx {
+        let mut off = vec![0u32];
+        let mut idx = Vec::new();
+        for _ in 0..m {
+            let k = ((rnd(seed) + 0.5) * 4.0) as usize; // 0..=3
+            for _ in 0..k {
+                idx.push((((rnd(seed) + 0.5) * m as f64) as usize).min(m - 1) as u32);
+            }
+            off.push(idx.len() as u32);
+        }
+        (Arc::new(off), Arc::new(idx))
+    }
+    fn transpose(r: &CsrIdx, m: usize) -> CsrIdx {
+        let c = crate::backend::Csr {
+            rows: m,
+            offsets: (*r.0).clone(),
+            idx: (*r.1).clone(),
+        }
+        .transpose(m);
+        (Arc::new(c.offsets), Arc::new(c.idx))
+    }
+
+    #[test]
+    fn lane_conv_blocks_match_plain_loops() {
+        let mut s = 7;
+        let (m, c, o) = (1100, 8, 6); // 8 row blocks of 138
+        let x = tensor(&mut s, &[m, c]);
+        let ws: Vec<Tensor<f64>> = (0..4).map(|_| tensor(&mut s, &[o, c])).collect();
+        let wr: Vec<&Tensor<f64>> = ws.iter().collect();
+        let rels: Vec<CsrIdx> = (0..3).map(|_| csr(&mut s, m)).collect();
+        let rels_t: Vec<CsrIdx> = rels.iter().map(|r| transpose(r, m)).collect();
+        // Plain: g_r = A_r x, y = Σ_r g_r W_rᵀ.
+        let gather = |r: Option<&CsrIdx>, src: &[f64], w: usize| -> Vec<f64> {
+            let mut g = vec![0.0; m * w];
+            for i in 0..m {
+                match r {
+                    None => g[i * w..(i + 1) * w].copy_from_slice(&src[i * w..(i + 1) * w]),
+                    Some((off, idx)) => {
+                        for &j in &idx[off[i] as usize..off[i + 1] as usize] {
+                            for k in 0..w {
+                                g[i * w + k] += src[j as usize * w + k];
+                            }
+                        }
+                    }
+                }
+            }
+            g
+        };
+        let mut y = vec![0.0; m * o];
+        let gs: Vec<Vec<f64>> = std::iter::once(None)
+            .chain(rels.iter().map(Some))
+            .map(|r| gather(r, &x.data, c))
+            .collect();
+        for (g, w) in gs.iter().zip(&ws) {
+            for i in 0..m {
+                for a in 0..o {
+                    y[i * o + a] += (0..c)
+                        .map(|k| g[i * c + k] * w.data[a * c + k])
+                        .sum::<f64>();
+                }
+            }
+        }
+        close(&lane_conv_forward(&x, &wr, &rels).data, &y, "y");
+        let dy = tensor(&mut s, &[m, o]);
+        let (dx, dws) = lane_conv_backward(&x, &wr, &rels, &rels_t, &dy, true);
+        for (r, (g, dw)) in gs.iter().zip(&dws).enumerate() {
+            let mut want = vec![0.0; o * c];
+            for a in 0..o {
+                for k in 0..c {
+                    want[a * c + k] = (0..m).map(|i| dy.data[i * o + a] * g[i * c + k]).sum();
+                }
+            }
+            close(&dw.data, &want, &format!("dW{r}"));
+        }
+        // dx = Σ_r A_rᵀ (dy W_r).
+        let mut want = vec![0.0; m * c];
+        for (r, w) in ws.iter().enumerate() {
+            let mut p = vec![0.0; m * c];
+            for i in 0..m {
+                for k in 0..c {
+                    p[i * c + k] = (0..o).map(|a| dy.data[i * o + a] * w.data[a * c + k]).sum();
+                }
+            }
+            let back = if r == 0 {
+                p
+            } else {
+                gather(Some(&rels_t[r - 1]), &p, c)
+            };
+            for (a, b) in want.iter_mut().zip(back) {
+                *a += b;
+            }
+        }
+        close(&dx.unwrap().data, &want, "dx");
+    }
+
+    #[test]
+    fn gemm_row_and_k_bands_match_plain_loops() {
+        let mut s = 3;
+        // (m, k, n): rows split into bands; k split into bands (m < 512); neither.
+        for &(m, k, n) in &[(1500, 40, 24), (24, 5000, 20), (30, 30, 30)] {
+            let a = tensor(&mut s, &[m, k]);
+            let b = tensor(&mut s, &[k, n]);
+            let c0 = tensor(&mut s, &[m, n]);
+            for beta in [0.0, 0.5] {
+                let mut c = (*c0.data).clone();
+                f64::gemm(
+                    m, k, n, 2.0, &a.data, k as isize, 1, &b.data, n as isize, 1, beta, &mut c,
+                    n as isize, 1,
+                );
+                let mut want = vec![0.0; m * n];
+                for i in 0..m {
+                    for j in 0..n {
+                        let p: f64 = (0..k).map(|t| a.data[i * k + t] * b.data[t * n + j]).sum();
+                        want[i * n + j] = beta * c0.data[i * n + j] + 2.0 * p;
+                    }
+                }
+                close(&c, &want, &format!("gemm {m}x{k}x{n} beta {beta}"));
+            }
+        }
+    }
 }

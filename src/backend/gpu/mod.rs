@@ -771,6 +771,14 @@ impl Backend for GpuBackend {
         self.download(&flags).iter().position(|&f| f != 0.0)
     }
 
+    fn sync(&mut self) {
+        GpuBackend::sync(self)
+    }
+
+    fn device_bytes(&self) -> Option<u64> {
+        Some(self.pool_stats().bytes_created)
+    }
+
     fn name(&self) -> String {
         format!(
             "gpu ({}, {:?}{})",
