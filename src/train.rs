@@ -56,6 +56,35 @@ pub struct TrainSummary {
     pub params: ParamSet,
 }
 
+/// Run `f`, turning a panic (a GPU backend refusing an oversized tensor, a lost device, a
+/// shader the driver rejects) into an error carrying its message and location. The default
+/// panic report is silenced meanwhile: the error says it all, once.
+pub fn guarded<T>(f: impl FnOnce() -> T) -> std::result::Result<T, String> {
+    use std::sync::{Arc, Mutex};
+    let loc: Arc<Mutex<Option<String>>> = Arc::default();
+    let l2 = loc.clone();
+    let prev = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        if let Some(l) = info.location() {
+            *l2.lock().unwrap_or_else(|e| e.into_inner()) =
+                Some(format!("{}:{}", l.file(), l.line()));
+        }
+    }));
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    std::panic::set_hook(prev);
+    r.map_err(|p| {
+        let msg = p
+            .downcast_ref::<String>()
+            .cloned()
+            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_else(|| "unknown panic".into());
+        match loc.lock().unwrap_or_else(|e| e.into_inner()).take() {
+            Some(l) => format!("{msg} (at {l})"),
+            None => msg,
+        }
+    })
+}
+
 /// The shuffled scenario order of an epoch: a function of (seed, epoch) only, which is what
 /// makes a resumed run identical to an uninterrupted one.
 pub fn epoch_order(n: usize, seed: u64, epoch: usize) -> Vec<usize> {
@@ -246,6 +275,31 @@ pub fn train<B: Backend>(
     drop((m_host, v_host));
 
     let nb = train.len() / bs;
+    // Pre-flight: one forward + backward on the batch of the `bs` scenarios with the most lane
+    // nodes (the largest tensors scale with the nodes), so a device too small for this batch
+    // size fails now, with advice, and not hours into the run.
+    {
+        let mut by_size: Vec<usize> = (0..train.len()).collect();
+        by_size.sort_by_key(|&i| std::cmp::Reverse(train[i].graph.num_nodes));
+        let refs: Vec<&Scenario> = by_size[..bs].iter().map(|&i| &train[i]).collect();
+        guarded(|| {
+            let batch = Batch::new(&refs, mc);
+            let bt = DevBatch::upload(be, &batch, mc);
+            let (terms, _, _) = model.loss_and_grads(be, &bt, &cfg.loss);
+            be.download(&terms);
+        })
+        .map_err(|e| {
+            anyhow::anyhow!(
+                "pre-flight step on the {bs} largest training scenarios failed on {}: {e}\n\
+                 Nothing was trained{}. Use a smaller --batch-size or another device.",
+                be.name(),
+                match &opts.resume {
+                    Some(p) => format!("; {} is untouched", p.display()),
+                    None => String::new(),
+                }
+            )
+        })?;
+    }
     let mut summary = TrainSummary {
         steps: 0,
         first_loss: None,
@@ -300,20 +354,36 @@ pub fn train<B: Backend>(
                 .iter()
                 .map(|&i| &train[i])
                 .collect();
-            let batch = Batch::new(&refs, mc);
-            let bt = DevBatch::upload(be, &batch, mc);
-            let (terms, grads, fw) = model.loss_and_grads(be, &bt, &cfg.loss);
-            drop(fw);
-            let terms: Vec<f64> = be.download(&terms).iter().map(|&x| x as f64).collect();
-            let loss = loss_from_terms(&terms);
-            // Guard: nothing non-finite reaches the parameters.
-            let bad = if !loss.is_finite() {
-                Some("loss".to_string())
-            } else {
-                let refs: Vec<&B::T> = grads.iter().collect();
-                be.first_non_finite(&refs)
-                    .map(|i| format!("gradient of `{}`", model.names[i]))
-            };
+            // A device fault inside the step becomes an error; the parameters are untouched
+            // (Adam has not run) and the checkpoints on disk are complete files.
+            let (terms, grads, loss, bad) = guarded(|| {
+                let batch = Batch::new(&refs, mc);
+                let bt = DevBatch::upload(be, &batch, mc);
+                let (terms, grads, fw) = model.loss_and_grads(be, &bt, &cfg.loss);
+                drop(fw);
+                let terms: Vec<f64> = be.download(&terms).iter().map(|&x| x as f64).collect();
+                let loss = loss_from_terms(&terms);
+                // Guard: nothing non-finite reaches the parameters.
+                let bad = if !loss.is_finite() {
+                    Some("loss".to_string())
+                } else {
+                    let refs: Vec<&B::T> = grads.iter().collect();
+                    be.first_non_finite(&refs)
+                        .map(|i| format!("gradient of `{}`", model.names[i]))
+                };
+                (terms, grads, loss, bad)
+            })
+            .map_err(|e| {
+                anyhow::anyhow!(
+                    "training step failed at epoch {} batch {bi} on {}: {e}\n\
+                     The checkpoints in {} are intact: resume with --resume {} (with a smaller \
+                     --batch-size, another --adapter or --device cpu, as the message suggests).",
+                    epoch + 1,
+                    be.name(),
+                    opts.out.display(),
+                    opts.out.join("last.safetensors").display()
+                )
+            })?;
             prog.batch += 1;
             if let Some(what) = bad {
                 log.write(serde_json::json!({"kind": "non_finite", "epoch": epoch, "batch": bi, "tensor": what}))?;
@@ -340,9 +410,21 @@ pub fn train<B: Backend>(
                 eps: cfg.optim.eps,
                 step: prog.step as u32,
             };
-            for i in 0..model.params.len() {
-                be.adam_step(&mut model.params[i], &grads[i], &mut m[i], &mut v[i], &ap);
-            }
+            guarded(|| {
+                for i in 0..model.params.len() {
+                    be.adam_step(&mut model.params[i], &grads[i], &mut m[i], &mut v[i], &ap);
+                }
+            })
+            .map_err(|e| {
+                anyhow::anyhow!(
+                    "Adam step failed at epoch {} batch {bi} on {}: {e}\nThe checkpoints in {} \
+                     are intact: resume with --resume {}.",
+                    epoch + 1,
+                    be.name(),
+                    opts.out.display(),
+                    opts.out.join("last.safetensors").display()
+                )
+            })?;
             drop(grads);
             steps_here += 1;
             summary.steps += 1;

@@ -160,6 +160,8 @@ pub struct GpuBackend {
     dummy: wgpu::Buffer,
     timing: bool,
     timings: HashMap<&'static str, (u64, f64)>,
+    /// A lower binding limit than the adapter's, if set (`set_binding_limit`).
+    binding_limit: Option<u64>,
 }
 
 fn f(x: f32) -> u32 {
@@ -221,7 +223,14 @@ impl GpuBackend {
             dummy,
             timing: false,
             timings: HashMap::new(),
+            binding_limit: None,
         }
+    }
+
+    /// Refuse tensors above `bytes` (instead of the adapter's max_storage_buffer_binding_size,
+    /// when lower): to rehearse a smaller GPU, or to keep headroom. `None` restores the limit.
+    pub fn set_binding_limit(&mut self, bytes: Option<u64>) {
+        self.binding_limit = bytes;
     }
 
     pub fn context(&self) -> &GpuContext {
@@ -267,11 +276,18 @@ impl GpuBackend {
         self.ctx
             .device
             .poll(wgpu::PollType::wait_indefinitely())
-            .expect("GPU device lost while waiting");
+            .unwrap_or_else(|e| {
+                panic!(
+                    "GPU device lost while waiting ({e}); the adapter {} stopped answering: \
+                     try another adapter (--adapter) or --device cpu",
+                    self.ctx.info.name
+                )
+            });
     }
 
     fn max_binding(&self) -> u64 {
-        self.ctx.limits.max_storage_buffer_binding_size
+        let lim = self.ctx.limits.max_storage_buffer_binding_size;
+        self.binding_limit.map_or(lim, |b| b.min(lim))
     }
 
     /// Clear error rather than silent truncation when a tensor passes the binding limit.
@@ -535,10 +551,20 @@ impl GpuBackend {
         self.ctx
             .device
             .poll(wgpu::PollType::wait_indefinitely())
-            .expect("GPU device lost while reading back");
-        rx.recv()
-            .expect("map callback")
-            .expect("mapping a readback buffer failed");
+            .unwrap_or_else(|e| {
+                panic!(
+                    "GPU device lost while reading back ({e}); the adapter {} stopped answering: \
+                     try another adapter (--adapter) or --device cpu",
+                    self.ctx.info.name
+                )
+            });
+        rx.recv().expect("map callback").unwrap_or_else(|e| {
+            panic!(
+                "GPU read-back failed ({e}) on {}: the device may be lost; try another \
+                     adapter (--adapter) or --device cpu",
+                self.ctx.info.name
+            )
+        });
         let out = slice
             .get_mapped_range()
             .expect("mapped readback range")

@@ -1,0 +1,122 @@
+//! GPU faults during training (on lavapipe in CI): a device whose limits are smaller than the
+//! batch needs, and a device lost mid-run. Each ends the run with an error that names the
+//! problem and what to change, and leaves the checkpoints on disk byte for byte as they were.
+
+use lanegcn::backend::gpu::GpuBackend;
+use lanegcn::config::{Config, ModelConfig};
+use lanegcn::data::toy::toy_scenario;
+use lanegcn::data::Scenario;
+use lanegcn::train::{train, NanPolicy, TrainOptions};
+use std::path::PathBuf;
+
+fn tiny() -> Config {
+    Config {
+        model: ModelConfig::tiny(),
+        ..Default::default()
+    }
+}
+
+fn toy_set(n: usize, cfg: &ModelConfig) -> Vec<Scenario> {
+    (0..n)
+        .map(|i| toy_scenario(300 + i as u64, 3 + i % 3, 3, 4, cfg))
+        .collect()
+}
+
+fn opts(out: PathBuf, resume: Option<PathBuf>) -> TrainOptions {
+    TrainOptions {
+        epochs: 1,
+        batch_size: 2,
+        seed: 5,
+        out,
+        resume,
+        log_every: 1,
+        checkpoint_every: 0,
+        nan_policy: NanPolicy::Stop,
+        max_skipped: 0,
+        progress: false,
+        max_steps: None,
+    }
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("lanegcn-gpufault-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn gpu() -> GpuBackend {
+    GpuBackend::new().expect("no wgpu adapter: install mesa-vulkan-drivers (lavapipe)")
+}
+
+#[test]
+fn limits_smaller_than_the_batch_fail_before_training_with_advice() {
+    let cfg = tiny();
+    let data = toy_set(6, &cfg.model);
+    let mut be = gpu();
+    // Good run first: its checkpoint must survive the failing resume below.
+    let dir = tmp("limit");
+    train(&mut be, &cfg, &opts(dir.clone(), None), &data, None).expect("normal run");
+    let ck = dir.join("last.safetensors");
+    let before = std::fs::read(&ck).unwrap();
+
+    // 4 KiB per binding: far less than the tiny model's node tensors.
+    be.set_binding_limit(Some(4096));
+    let err = train(
+        &mut be,
+        &cfg,
+        &opts(dir.clone(), Some(ck.clone())),
+        &data,
+        None,
+    )
+    .expect_err("a batch over the binding limit must be refused")
+    .to_string();
+    eprintln!("limit error:\n{err}");
+    for part in [
+        "pre-flight",
+        "max_storage_buffer_binding_size",
+        "smaller --batch-size",
+        "untouched",
+    ] {
+        assert!(err.contains(part), "error lacks `{part}`: {err}");
+    }
+    assert_eq!(std::fs::read(&ck).unwrap(), before, "checkpoint changed");
+
+    // The same backend, limit lifted, trains again (nothing was left half-done).
+    be.set_binding_limit(None);
+    train(&mut be, &cfg, &opts(dir.clone(), Some(ck)), &data, None)
+        .expect("resume after lifting the limit");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_lost_device_stops_the_run_with_checkpoints_intact() {
+    let cfg = tiny();
+    let data = toy_set(6, &cfg.model);
+    let mut be = gpu();
+    let dir = tmp("lost");
+    train(&mut be, &cfg, &opts(dir.clone(), None), &data, None).expect("normal run");
+    let ck = dir.join("last.safetensors");
+    let before = std::fs::read(&ck).unwrap();
+    let cfg_json = std::fs::read(dir.join("config.json")).unwrap();
+
+    be.context().device.destroy();
+    let err = train(
+        &mut be,
+        &cfg,
+        &opts(dir.clone(), Some(ck.clone())),
+        &data,
+        None,
+    )
+    .expect_err("training on a destroyed device must fail")
+    .to_string();
+    eprintln!("lost-device error:\n{err}");
+    assert!(
+        err.contains("failed") && (err.contains("--device cpu") || err.contains("another device")),
+        "error gives no advice: {err}"
+    );
+    assert_eq!(std::fs::read(&ck).unwrap(), before, "checkpoint changed");
+    assert_eq!(std::fs::read(dir.join("config.json")).unwrap(), cfg_json);
+    // And it still loads.
+    lanegcn::checkpoint::Checkpoint::load(&ck, &cfg).expect("checkpoint unreadable");
+    let _ = std::fs::remove_dir_all(&dir);
+}
