@@ -142,6 +142,42 @@ fn gidx(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
     return (wid.y * nwg.x + wid.x) * 256u + lid;
 }
 
+// The same product for thin shapes (min(M, N) ≤ 32: narrow models, the 2-wide inputs, their
+// weight gradients), one output element per invocation straight from global memory: no
+// workgroup memory and no barriers, which a 64×64 tile would mostly waste here (and which
+// software rasterisers such as lavapipe execute slowly). Same k order, same flags, same
+// split-K partials (grid z = split) as `gemm`.
+@compute @workgroup_size(256, 1, 1)
+fn gemm_small(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let i = (wid.y * nwg.x + wid.x) * 256u + lid;
+    if i >= P.m * P.n {
+        return;
+    }
+    let gm = i / P.n;
+    let gn = i % P.n;
+    let kbeg = wid.z * P.kchunk;
+    let kend = min(P.k, kbeg + P.kchunk);
+    var v = 0.0;
+    for (var k = kbeg; k < kend; k++) {
+        v = v + A[gm * P.rsa + k * P.csa] * B[k * P.rsb + gn * P.csb];
+    }
+    if (P.flags & 4u) != 0u {
+        C[(wid.z * P.m + gm) * P.n + gn] = v;
+        return;
+    }
+    if (P.flags & 2u) != 0u {
+        v = C[gm * P.n + gn] + v;
+    }
+    if (P.flags & 1u) != 0u {
+        v = v + bias[gn];
+    }
+    C[gm * P.n + gn] = v;
+}
+
 // Second stage of split-K: C = (C +) Σ_split part[split] (+ bias), splits in order.
 @compute @workgroup_size(256, 1, 1)
 fn gemm_reduce(

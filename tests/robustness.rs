@@ -672,3 +672,137 @@ fn write_fuzz_seeds() {
     std::fs::write(sh.join("record.bin"), encode(&one[0])).unwrap();
     std::fs::write(sh.join("three.lgshard"), toy_shard()).unwrap();
 }
+
+/// A small synthetic AV2 scenario table (2 tracks × 110 steps), written with the parquet crate.
+fn synthetic_scenario_parquet() -> Vec<u8> {
+    use parquet::data_type::{ByteArray, ByteArrayType, DoubleType, Int64Type};
+    use parquet::file::properties::WriterProperties;
+    use parquet::file::writer::SerializedFileWriter;
+    use std::sync::Arc;
+    let schema = Arc::new(
+        parquet::schema::parser::parse_message_type(
+            "message scenario {
+               REQUIRED BYTE_ARRAY track_id (UTF8);
+               REQUIRED BYTE_ARRAY object_type (UTF8);
+               REQUIRED INT64 timestep;
+               REQUIRED DOUBLE position_x;
+               REQUIRED DOUBLE position_y;
+               REQUIRED BYTE_ARRAY focal_track_id (UTF8);
+               REQUIRED BYTE_ARRAY city (UTF8);
+               REQUIRED BYTE_ARRAY scenario_id (UTF8);
+             }",
+        )
+        .unwrap(),
+    );
+    let rows: Vec<(&str, i64)> = ["A", "B"]
+        .iter()
+        .flat_map(|&t| (0..110).map(move |s| (t, s)))
+        .collect();
+    let mut buf = Vec::new();
+    {
+        let props = Arc::new(WriterProperties::builder().build());
+        let mut w = SerializedFileWriter::new(&mut buf, schema, props).unwrap();
+        let mut rg = w.next_row_group().unwrap();
+        let mut col = 0;
+        while let Some(mut c) = rg.next_column().unwrap() {
+            let text = |f: &dyn Fn(&(&str, i64)) -> String| -> Vec<ByteArray> {
+                rows.iter()
+                    .map(|r| ByteArray::from(f(r).as_str()))
+                    .collect()
+            };
+            match col {
+                0 => {
+                    c.typed::<ByteArrayType>()
+                        .write_batch(&text(&|r| r.0.to_string()), None, None)
+                }
+                1 => {
+                    c.typed::<ByteArrayType>()
+                        .write_batch(&text(&|_| "vehicle".into()), None, None)
+                }
+                2 => {
+                    let v: Vec<i64> = rows.iter().map(|r| r.1).collect();
+                    c.typed::<Int64Type>().write_batch(&v, None, None)
+                }
+                3 | 4 => {
+                    let v: Vec<f64> = rows
+                        .iter()
+                        .map(|r| {
+                            if col == 3 {
+                                r.1 as f64
+                            } else {
+                                (r.0 == "B") as i32 as f64 * 3.5
+                            }
+                        })
+                        .collect();
+                    c.typed::<DoubleType>().write_batch(&v, None, None)
+                }
+                5 => c
+                    .typed::<ByteArrayType>()
+                    .write_batch(&text(&|_| "A".into()), None, None),
+                6 => c
+                    .typed::<ByteArrayType>()
+                    .write_batch(&text(&|_| "PIT".into()), None, None),
+                _ => c.typed::<ByteArrayType>().write_batch(
+                    &text(&|_| "synthetic-0".into()),
+                    None,
+                    None,
+                ),
+            }
+            .unwrap();
+            c.close().unwrap();
+            col += 1;
+        }
+        rg.close().unwrap();
+        w.close().unwrap();
+    }
+    buf
+}
+
+/// The same file with its footer rewritten so that column `col` of row group 0 starts at a
+/// negative offset: what the fuzzer's crash input had (a mutated real file, not committed).
+fn with_negative_offset(file: &[u8], col: usize) -> Vec<u8> {
+    use parquet::file::metadata::ParquetMetaDataWriter;
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    let reader = SerializedFileReader::new(bytes_of(file)).unwrap();
+    let md = reader.metadata().clone();
+    let mut groups = md.row_groups().to_vec();
+    let mut cols = groups[0].columns().to_vec();
+    cols[col] = cols[col]
+        .clone()
+        .into_builder()
+        .set_data_page_offset(-5)
+        .set_dictionary_page_offset(None)
+        .build()
+        .unwrap();
+    groups[0] = groups[0]
+        .clone()
+        .into_builder()
+        .set_column_metadata(cols)
+        .build()
+        .unwrap();
+    let md = md.into_builder().set_row_groups(groups).build();
+    let footer_len = u32::from_le_bytes(file[file.len() - 8..file.len() - 4].try_into().unwrap());
+    let data_end = file.len() - 8 - footer_len as usize;
+    let mut out = file[..data_end].to_vec();
+    ParquetMetaDataWriter::new(&mut out, &md).finish().unwrap();
+    out
+}
+
+#[test]
+fn av2_parquet_negative_column_offset_is_an_error_not_a_panic() {
+    // Regression for the fuzzer's av2_parquet crash (parquet 60.2 asserts in
+    // ColumnChunkMetaData::byte_range on a negative offset), on a synthetic file.
+    let good = synthetic_scenario_parquet();
+    let seq = parse_scenario_parquet(bytes_of(&good), "synthetic.parquet").expect("valid file");
+    assert_eq!(
+        (seq.tracks.len(), seq.num_steps, seq.city.as_str()),
+        (2, 110, "PIT")
+    );
+    for col in [0, 2, 7] {
+        let bad = with_negative_offset(&good, col);
+        let e = within(Duration::from_secs(10), "negative offset", || {
+            err_of(parse_scenario_parquet(bytes_of(&bad), "bad.parquet"))
+        });
+        has(&e, &["bad.parquet", "row group 0", "negative offset"]);
+    }
+}

@@ -846,8 +846,9 @@ pub fn lane_conv_backward<R: Real>(
                 1,
             );
         });
-    let mut dw = parts[..o * w].to_vec();
-    for p in parts.chunks(o * w).skip(1) {
+    // (0 + the first partial is exact; with no rows at all dW is zero.)
+    let mut dw = vec![R::zero(); o * w];
+    for p in parts.chunks(o * w) {
         for (a, &b) in dw.iter_mut().zip(p) {
             *a = *a + b;
         }

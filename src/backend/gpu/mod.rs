@@ -678,15 +678,16 @@ impl GpuBackend {
                 splits as u32,
             ]
         };
+        // Thin products go to the barrier-free kernel (see matmul.wgsl).
+        let small = m.min(n) <= 32;
+        let (entry, grid) = if small {
+            ("gemm_small", grid1(m * n))
+        } else {
+            ("gemm", [tn as u32, tm as u32, 1])
+        };
         if splits == 1 {
             let binds = [self.ro(1, a), self.ro(2, b), self.rw(3, c), bias_bind];
-            self.launch(
-                Shader::Matmul,
-                "gemm",
-                &p(flags),
-                &binds,
-                [tn as u32, tm as u32, 1],
-            );
+            self.launch(Shader::Matmul, entry, &p(flags), &binds, grid);
         } else {
             let part = self.alloc(&[splits, m, n], "split-K partials");
             let binds = [
@@ -697,10 +698,10 @@ impl GpuBackend {
             ];
             self.launch(
                 Shader::Matmul,
-                "gemm",
+                entry,
                 &p(4),
                 &binds,
-                [tn as u32, tm as u32, splits as u32],
+                [grid[0], grid[1], splits as u32],
             );
             let binds = [self.rw(3, c), bias_bind, self.ro(5, &part)];
             self.launch(

@@ -1,0 +1,76 @@
+//! One training step on the GPU backend with per-kernel timestamps (and the per-stage
+//! forward breakdown): `cargo run --release --example gpu_step_profile -- [channels] [batch]`.
+//! Uses small synthetic scenes (4–8 actors, an 80 m crop) so it also runs on lavapipe.
+use lanegcn::backend::gpu::GpuBackend;
+use lanegcn::backend::Backend;
+use lanegcn::config::{Config, ModelConfig};
+use lanegcn::data::batch::Batch;
+use lanegcn::data::preprocess::PreprocessConfig;
+use lanegcn::data::synthetic::{SyntheticConfig, SyntheticWorld};
+use lanegcn::model::{DevBatch, LaneGcn, ParamSet};
+fn main() {
+    let arg = |i: usize, d: usize| {
+        std::env::args()
+            .nth(i)
+            .and_then(|a| a.parse().ok())
+            .unwrap_or(d)
+    };
+    let (ch, bs) = (arg(1, 16), arg(2, 8));
+    let cfg = Config {
+        model: ModelConfig {
+            channels: ch,
+            actor_widths: vec![ch / 2, ch, ch],
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let world = SyntheticWorld::new(
+        &SyntheticConfig {
+            actors: (4, 8),
+            ..Default::default()
+        },
+        0,
+    );
+    let pc = PreprocessConfig {
+        pred_range: [-40.0, 40.0, -40.0, 40.0],
+        ..PreprocessConfig::av1()
+    };
+    let sc: Vec<_> = (0..bs as u64)
+        .map(|i| world.scenario(i, &pc).unwrap())
+        .collect();
+    let refs: Vec<_> = sc.iter().collect();
+    let b = Batch::new(&refs, &cfg.model);
+    println!(
+        "batch {bs}: {} actors, {} nodes, pairs {} {} {}",
+        b.num_actors(),
+        b.num_nodes(),
+        b.a2m.len(),
+        b.m2a.len(),
+        b.a2a.len()
+    );
+    let mut be = GpuBackend::new().unwrap();
+    let ps = ParamSet::init(&cfg.model, 0);
+    let model = LaneGcn::new(&mut be, &cfg.model, &ps);
+    let bt = DevBatch::upload(&mut be, &b, &cfg.model);
+    for i in 0..3 {
+        if i == 2 {
+            be.set_timing(true);
+        }
+        let t = std::time::Instant::now();
+        let (terms, _g, _) = model.loss_and_grads(&mut be, &bt, &cfg.loss);
+        be.download(&terms);
+        println!("step {i}: {:.2} s", t.elapsed().as_secs_f64());
+    }
+    let k = be.kernel_timings();
+    let total: f64 = k.iter().map(|k| k.total_ms).sum();
+    println!(
+        "GPU time {total:.1} ms in {} kernels",
+        k.iter().map(|k| k.calls).sum::<u64>()
+    );
+    for k in k.iter().take(12) {
+        println!(
+            "  {:<28} {:5} calls {:9.2} ms",
+            k.kernel, k.calls, k.total_ms
+        );
+    }
+}

@@ -1,0 +1,120 @@
+//! End to end on the GPU backend (lavapipe in CI, so small): a 32-channel LaneGCN with 2 scales,
+//! 2 LaneConv blocks and 1 Att block per fusion stage, trained for 120 steps on small synthetic
+//! scenes, lowers its loss, beats constant velocity on held-out scenes (another seed of the
+//! world), and ends within 15% of the minFDE6 that the same run on the CPU backend reaches.
+//! (At this size lane following stays ahead, 3.26 against about 5: the small 80 m crops are
+//! nearly all lane-following traffic. `e2e_synthetic` shows LaneGCN beating both baselines at a
+//! size the CPU backend trains in two minutes.)
+
+use lanegcn::backend::gpu::GpuBackend;
+use lanegcn::config::{Config, ModelConfig};
+use lanegcn::data::preprocess::PreprocessConfig;
+use lanegcn::data::synthetic::{SyntheticConfig, SyntheticWorld};
+use lanegcn::data::Scenario;
+use lanegcn::eval::evaluate;
+use lanegcn::train::{train, NanPolicy, TrainOptions};
+
+#[test]
+fn trains_on_the_gpu_backend_like_the_cpu_backend() {
+    let mut cfg = Config {
+        model: ModelConfig {
+            channels: 32,
+            actor_widths: vec![16, 32, 32],
+            num_scales: 2,
+            num_lane_blocks: 2,
+            num_att_blocks: 1,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    cfg.optim.lr = vec![5e-3, 1e-3];
+    cfg.optim.lr_epochs = vec![8.0];
+    // Small scenes (4–8 actors, an 80 m map crop) keep a lavapipe step near a second.
+    let load = |n: u64, seed| -> Vec<Scenario> {
+        let world = SyntheticWorld::new(
+            &SyntheticConfig {
+                actors: (4, 8),
+                ..Default::default()
+            },
+            seed,
+        );
+        let pc = PreprocessConfig {
+            pred_range: [-40.0, 40.0, -40.0, 40.0],
+            ..PreprocessConfig::av1()
+        };
+        (0..n).map(|i| world.scenario(i, &pc).unwrap()).collect()
+    };
+    let tr = load(96, 0);
+    let va = load(32, 99);
+    let out = std::env::temp_dir().join(format!("lanegcn-e2e-gpu-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let opts = TrainOptions {
+        epochs: 10,
+        batch_size: 8,
+        seed: 0,
+        out: out.clone(),
+        resume: None,
+        log_every: 1,
+        checkpoint_every: 0,
+        nan_policy: NanPolicy::Stop,
+        max_skipped: 0,
+        progress: false,
+        max_steps: None,
+    };
+    let mut be =
+        GpuBackend::new().expect("no wgpu adapter: install mesa-vulkan-drivers (lavapipe)");
+    let t = std::time::Instant::now();
+    train(&mut be, &cfg, &opts, &tr, Some(&va)).unwrap();
+    eprintln!(
+        "trained on {} in {:.0} s",
+        lanegcn::backend::Backend::name(&be),
+        t.elapsed().as_secs_f64()
+    );
+    let log = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    let losses: Vec<f64> = log
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["kind"] == "train")
+        .map(|v| v["loss"].as_f64().unwrap())
+        .collect();
+    let first: f64 = losses[..12].iter().sum::<f64>() / 12.0;
+    let last: f64 = losses[losses.len() - 12..].iter().sum::<f64>() / 12.0;
+    assert!(
+        last < 0.6 * first,
+        "mean loss of the first 12 steps {first:.3} vs last 12 {last:.3}"
+    );
+    let best = lanegcn::checkpoint::Checkpoint::load(&out.join("best.safetensors"), &cfg).unwrap();
+    let gpu = evaluate(&mut be, &cfg, &best.params, &va, 16);
+    eprintln!("GPU-trained:\n{}", gpu.table());
+
+    // The same run on the CPU backend: GPU training must learn what CPU training learns.
+    let out_cpu = out.with_extension("cpu");
+    let _ = std::fs::remove_dir_all(&out_cpu);
+    let mut cpu_be = lanegcn::backend::cpu::CpuBackend::<f32>::new();
+    let opts_cpu = TrainOptions {
+        out: out_cpu.clone(),
+        ..opts
+    };
+    train(&mut cpu_be, &cfg, &opts_cpu, &tr, Some(&va)).unwrap();
+    let best_cpu =
+        lanegcn::checkpoint::Checkpoint::load(&out_cpu.join("best.safetensors"), &cfg).unwrap();
+    let cpu = evaluate(&mut cpu_be, &cfg, &best_cpu.params, &va, 16);
+    eprintln!("CPU-trained:\n{}", cpu.table());
+
+    assert!(
+        gpu.lanegcn.minFDE6 < gpu.constant_velocity.minFDE6,
+        "GPU-trained minFDE6 {:.3} should beat constant velocity {:.3}",
+        gpu.lanegcn.minFDE6,
+        gpu.constant_velocity.minFDE6
+    );
+    let rel = (gpu.lanegcn.minFDE6 - cpu.lanegcn.minFDE6).abs() / cpu.lanegcn.minFDE6;
+    assert!(
+        rel < 0.15,
+        "GPU-trained minFDE6 {:.3} vs CPU-trained {:.3}: {:.0}% apart",
+        gpu.lanegcn.minFDE6,
+        cpu.lanegcn.minFDE6,
+        rel * 100.0
+    );
+    let _ = std::fs::remove_dir_all(out_cpu);
+    let _ = std::fs::remove_dir_all(out);
+}
