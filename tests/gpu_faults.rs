@@ -120,3 +120,27 @@ fn a_lost_device_stops_the_run_with_checkpoints_intact() {
     lanegcn::checkpoint::Checkpoint::load(&ck, &cfg).expect("checkpoint unreadable");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_shader_the_driver_rejects_gives_a_clear_error() {
+    let be = gpu();
+    let err = be
+        .compile_wgsl(
+            "broken.wgsl",
+            "@compute @workgroup_size(1) fn main() { let x: f32 = undefined_thing; }",
+        )
+        .expect_err("invalid WGSL must be refused")
+        .to_string();
+    eprintln!("shader error:\n{err}");
+    for part in [
+        "broken.wgsl",
+        "failed to compile",
+        "--adapter",
+        "--device cpu",
+    ] {
+        assert!(err.contains(part), "error lacks `{part}`: {err}");
+    }
+    // And a valid one compiles on the same device afterwards.
+    be.compile_wgsl("ok.wgsl", "@compute @workgroup_size(1) fn main() {}")
+        .expect("valid WGSL");
+}

@@ -317,14 +317,36 @@ impl GpuBackend {
             return m.clone();
         }
         let m = self
-            .ctx
-            .device
-            .create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(sh.file()),
-                source: wgpu::ShaderSource::Wgsl(sh.source().into()),
-            });
+            .compile_wgsl(sh.file(), sh.source())
+            .unwrap_or_else(|e| panic!("{e:#}"));
         self.modules.insert(sh, m.clone());
         m
+    }
+
+    /// Compile WGSL on this device, with the driver's complaint turned into an error that names
+    /// the shader and the adapter and says what to try (the default would be a panic deep in
+    /// wgpu's error handler). Every shipped shader also passes naga validation in the tests, so
+    /// a failure here means this adapter's driver rejects valid WGSL.
+    pub fn compile_wgsl(&self, label: &str, src: &str) -> anyhow::Result<wgpu::ShaderModule> {
+        let dev = &self.ctx.device;
+        let scope = dev.push_error_scope(wgpu::ErrorFilter::Validation);
+        let m = dev.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(label),
+            source: wgpu::ShaderSource::Wgsl(src.into()),
+        });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            let e = match &e {
+                wgpu::Error::Validation { description, .. } => description.clone(),
+                other => other.to_string(),
+            };
+            anyhow::bail!(
+                "GPU backend: shader {label} failed to compile on {}: {e}\n\
+                 This adapter's driver rejects it: try another adapter (--adapter, see `lanegcn \
+                 info`) or --device cpu, and please report the adapter and driver version.",
+                self.ctx.info.name
+            );
+        }
+        Ok(m)
     }
 
     fn pipe(&mut self, sh: Shader, entry: &'static str, binds: &[Bind]) -> Arc<Pipe> {
