@@ -477,12 +477,39 @@ fn numeric_param_grad(
 /// error relative to max(1e-3, max |gradient of that tensor|) below 1e-6.
 #[test]
 fn whole_model_gradients_tiny_config() {
+    check_whole_model(&ParamSet::init(&ModelConfig::tiny(), 3));
+}
+
+/// The same away from the initialisation, where the official fixture and the check above
+/// cannot look: GroupNorm γ ≠ 1 and β ≠ 0 (exactly 1 and 0 at init), every other weight
+/// rescaled and shifted, as after some training.
+#[test]
+fn whole_model_gradients_away_from_init() {
+    let cfg = ModelConfig::tiny();
+    let mut ps = ParamSet::init(&cfg, 8);
+    let mut g = rng(99);
+    for (name, v) in ps.names.iter().zip(ps.values.iter_mut()) {
+        let norm = name.contains(".norm") || name.contains(".bn") || name.contains("downsample.1");
+        for x in v.iter_mut() {
+            *x = if norm && name.ends_with(".weight") {
+                1.0 + g.gen_range(-0.6f32..0.6)
+            } else if norm {
+                g.gen_range(-0.4f32..0.4)
+            } else {
+                *x * g.gen_range(0.5f32..2.0) + g.gen_range(-0.05f32..0.05)
+            };
+        }
+    }
+    check_whole_model(&ps);
+}
+
+fn check_whole_model(ps: &ParamSet) {
     let cfg = ModelConfig::tiny();
     let lc = LossConfig {
         cls_th: 1e3,
         ..Default::default()
     };
-    let ps = ParamSet::init(&cfg, 3);
+    let ps = ps.clone();
     // Two scenarios: one with a single actor (edge case), one with several.
     let s0 = toy_scenario(11, 1, 2, 3, &cfg);
     let s1 = toy_scenario(12, 5, 4, 5, &cfg);
