@@ -35,6 +35,23 @@ const TK: u32 = 16u;
 var<workgroup> As: array<vec4<f32>, 256>;
 var<workgroup> Bs: array<vec4<f32>, 256>;
 
+// Epilogue of both GEMM kernels for output (gm, gn) of split `split`: a split-K partial
+// (flags bit 2), or C (+)= v (+ bias).
+fn store(gm: u32, gn: u32, split: u32, v: f32) {
+    if (P.flags & 4u) != 0u {
+        C[(split * P.m + gm) * P.n + gn] = v;
+        return;
+    }
+    var o = v;
+    if (P.flags & 2u) != 0u {
+        o = C[gm * P.n + gn] + o;
+    }
+    if (P.flags & 1u) != 0u {
+        o = o + bias[gn];
+    }
+    C[gm * P.n + gn] = o;
+}
+
 // 64 threads (8×8), each computing an 8×8 block of the 64×64 output tile.
 @compute @workgroup_size(8, 8, 1)
 fn gemm(
@@ -122,18 +139,7 @@ fn gemm(
             if gn >= P.n {
                 continue;
             }
-            var v = acc[2u * i + j / 4u][j % 4u];
-            if (P.flags & 4u) != 0u {
-                C[(wid.z * P.m + gm) * P.n + gn] = v;
-                continue;
-            }
-            if (P.flags & 2u) != 0u {
-                v = C[gm * P.n + gn] + v;
-            }
-            if (P.flags & 1u) != 0u {
-                v = v + bias[gn];
-            }
-            C[gm * P.n + gn] = v;
+            store(gm, gn, wid.z, acc[2u * i + j / 4u][j % 4u]);
         }
     }
 }
@@ -165,17 +171,7 @@ fn gemm_small(
     for (var k = kbeg; k < kend; k++) {
         v = v + A[gm * P.rsa + k * P.csa] * B[k * P.rsb + gn * P.csb];
     }
-    if (P.flags & 4u) != 0u {
-        C[(wid.z * P.m + gm) * P.n + gn] = v;
-        return;
-    }
-    if (P.flags & 2u) != 0u {
-        v = C[gm * P.n + gn] + v;
-    }
-    if (P.flags & 1u) != 0u {
-        v = v + bias[gn];
-    }
-    C[gm * P.n + gn] = v;
+    store(gm, gn, wid.z, v);
 }
 
 // Second stage of split-K: C = (C +) Σ_split part[split] (+ bias), splits in order.

@@ -36,6 +36,32 @@ enum Device {
     Cpu,
 }
 
+/// `with_backend!(device, adapter, |be| body)`: evaluate `body` with `be` bound to the chosen
+/// backend (`&mut` CPU or GPU), inside `train::guarded`, so that a device fault (a tensor over
+/// the binding limit, a lost device, a shader the driver rejects) ends the command with an
+/// error that says what to change instead of a panic. Yields the body's value.
+macro_rules! with_backend {
+    ($device:expr, $adapter:expr, |$be:ident| $body:expr) => {{
+        let r = match $device {
+            Device::Cpu => {
+                let mut b = CpuBackend::<f32>::new();
+                lanegcn::train::guarded(|| {
+                    let $be = &mut b;
+                    $body
+                })
+            }
+            Device::Gpu => {
+                let mut b = open_gpu($adapter)?;
+                lanegcn::train::guarded(|| {
+                    let $be = &mut b;
+                    $body
+                })
+            }
+        };
+        r.map_err(|e| anyhow::anyhow!("{e}\nUse a smaller --batch-size or another device."))?
+    }};
+}
+
 #[derive(clap::Args, Clone)]
 struct DataArgs {
     /// Training data: synthetic[:N[:SEED]] | av1:DIR | av2:DIR | cache:DIR.
@@ -321,18 +347,9 @@ fn run() -> Result<()> {
                     maps.as_deref(),
                 )?);
             }
-            match device {
-                Device::Cpu => items.extend(lanegcn::reference_check::check_model(
-                    &mut CpuBackend::<f32>::new(),
-                    &fixture,
-                    &sc,
-                )?),
-                Device::Gpu => items.extend(lanegcn::reference_check::check_model(
-                    &mut open_gpu(adapter.as_deref())?,
-                    &fixture,
-                    &sc,
-                )?),
-            }
+            items.extend(with_backend!(device, adapter.as_deref(), |be| {
+                lanegcn::reference_check::check_model(be, &fixture, &sc)
+            })?);
             let ok = if json {
                 let pass = items.iter().all(|i| i.pass);
                 println!("{}", serde_json::json!({"items": items, "pass": pass}));
@@ -529,10 +546,9 @@ fn run() -> Result<()> {
                 steps,
                 fixture,
             };
-            let r = match device {
-                Device::Cpu => lanegcn::bench::bench(&mut CpuBackend::<f32>::new(), &opt)?,
-                Device::Gpu => lanegcn::bench::bench(&mut open_gpu(adapter.as_deref())?, &opt)?,
-            };
+            let r = with_backend!(device, adapter.as_deref(), |be| lanegcn::bench::bench(
+                be, &opt
+            ))?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
@@ -559,22 +575,9 @@ fn run() -> Result<()> {
                 data.seed,
             )?;
             let set = load(&src, limit, &cfg)?;
-            let preds = match device {
-                Device::Cpu => lanegcn::predict::predict_with_params(
-                    &mut CpuBackend::<f32>::new(),
-                    &cfg,
-                    &ck.params,
-                    &set,
-                    batch_size,
-                )?,
-                Device::Gpu => lanegcn::predict::predict_with_params(
-                    &mut open_gpu(adapter.as_deref())?,
-                    &cfg,
-                    &ck.params,
-                    &set,
-                    batch_size,
-                )?,
-            };
+            let preds = with_backend!(device, adapter.as_deref(), |be| {
+                lanegcn::predict::predict_with_params(be, &cfg, &ck.params, &set, batch_size)
+            })?;
             let av2 = set.iter().all(|s| s.obs_steps == 50);
             let kind = lanegcn::predict::write_predictions(&out, &cfg, &preds, av2)?;
             println!(
@@ -613,22 +616,9 @@ fn run() -> Result<()> {
             let pred = match &ck {
                 Some(ck) => {
                     let one = std::slice::from_ref(&sc);
-                    let p = match device {
-                        Device::Cpu => lanegcn::predict::predict_with_params(
-                            &mut CpuBackend::<f32>::new(),
-                            &cfg,
-                            &ck.params,
-                            one,
-                            1,
-                        )?,
-                        Device::Gpu => lanegcn::predict::predict_with_params(
-                            &mut open_gpu(adapter.as_deref())?,
-                            &cfg,
-                            &ck.params,
-                            one,
-                            1,
-                        )?,
-                    };
+                    let p = with_backend!(device, adapter.as_deref(), |be| {
+                        lanegcn::predict::predict_with_params(be, &cfg, &ck.params, one, 1)
+                    })?;
                     p.into_iter().next()
                 }
                 None => None,
@@ -673,22 +663,9 @@ fn run() -> Result<()> {
                 data.seed,
             )?;
             let set = load(&src, limit, &cfg)?;
-            let report = match device {
-                Device::Cpu => lanegcn::eval::evaluate(
-                    &mut CpuBackend::<f32>::new(),
-                    &cfg,
-                    &ck.params,
-                    &set,
-                    batch_size,
-                ),
-                Device::Gpu => lanegcn::eval::evaluate(
-                    &mut open_gpu(adapter.as_deref())?,
-                    &cfg,
-                    &ck.params,
-                    &set,
-                    batch_size,
-                ),
-            };
+            let report = with_backend!(device, adapter.as_deref(), |be| {
+                lanegcn::eval::evaluate(be, &cfg, &ck.params, &set, batch_size)
+            });
             if json {
                 println!("{}", serde_json::to_string(&report)?);
             } else {

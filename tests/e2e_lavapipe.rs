@@ -6,6 +6,8 @@
 //! nearly all lane-following traffic. `e2e_synthetic` shows LaneGCN beating both baselines at a
 //! size the CPU backend trains in two minutes.)
 
+mod common;
+
 use lanegcn::backend::gpu::GpuBackend;
 use lanegcn::config::{Config, ModelConfig};
 use lanegcn::data::preprocess::PreprocessConfig;
@@ -70,15 +72,7 @@ fn trains_on_the_gpu_backend_like_the_cpu_backend() {
         lanegcn::backend::Backend::name(&be),
         t.elapsed().as_secs_f64()
     );
-    let log = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
-    let losses: Vec<f64> = log
-        .lines()
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter(|v| v["kind"] == "train")
-        .map(|v| v["loss"].as_f64().unwrap())
-        .collect();
-    let first: f64 = losses[..12].iter().sum::<f64>() / 12.0;
-    let last: f64 = losses[losses.len() - 12..].iter().sum::<f64>() / 12.0;
+    let (first, last) = common::first_last_mean_loss(&out, 12);
     assert!(
         last < 0.6 * first,
         "mean loss of the first 12 steps {first:.3} vs last 12 {last:.3}"

@@ -2,6 +2,8 @@
 //! lowers its loss and beats both baselines (constant velocity, lane following) in minFDE6 on
 //! held-out scenarios (another seed of the world); `eval` reports all three predictors.
 
+mod common;
+
 use lanegcn::backend::cpu::CpuBackend;
 use lanegcn::config::{Config, ModelConfig};
 use lanegcn::data::source::{DataSource, LoadOptions};
@@ -44,15 +46,7 @@ fn trains_on_synthetic_and_beats_both_baselines() {
     };
     let mut be = CpuBackend::<f32>::new();
     let s = train(&mut be, &cfg, &opts, &tr, Some(&va)).unwrap();
-    let log = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
-    let losses: Vec<f64> = log
-        .lines()
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter(|v| v["kind"] == "train")
-        .map(|v| v["loss"].as_f64().unwrap())
-        .collect();
-    let first: f64 = losses[..12].iter().sum::<f64>() / 12.0;
-    let last: f64 = losses[losses.len() - 12..].iter().sum::<f64>() / 12.0;
+    let (first, last) = common::first_last_mean_loss(&out, 12);
     assert!(
         last < 0.6 * first,
         "mean loss of the first 12 steps {first:.3} vs last 12 {last:.3}"

@@ -48,16 +48,46 @@ fn gpu() -> GpuBackend {
     GpuBackend::new().expect("no wgpu adapter: install mesa-vulkan-drivers (lavapipe)")
 }
 
-#[test]
-fn limits_smaller_than_the_batch_fail_before_training_with_advice() {
+/// A finished one-epoch GPU run: its config, data, backend, directory, last checkpoint and
+/// that checkpoint's bytes.
+struct Run {
+    cfg: Config,
+    data: Vec<Scenario>,
+    be: GpuBackend,
+    dir: PathBuf,
+    ck: PathBuf,
+    before: Vec<u8>,
+}
+
+fn good_run(name: &str) -> Run {
     let cfg = tiny();
     let data = toy_set(6, &cfg.model);
     let mut be = gpu();
-    // Good run first: its checkpoint must survive the failing resume below.
-    let dir = tmp("limit");
+    let dir = tmp(name);
     train(&mut be, &cfg, &opts(dir.clone(), None), &data, None).expect("normal run");
     let ck = dir.join("last.safetensors");
     let before = std::fs::read(&ck).unwrap();
+    Run {
+        cfg,
+        data,
+        be,
+        dir,
+        ck,
+        before,
+    }
+}
+
+#[test]
+fn limits_smaller_than_the_batch_fail_before_training_with_advice() {
+    // Good run first: its checkpoint must survive the failing resume below.
+    let Run {
+        cfg,
+        data,
+        mut be,
+        dir,
+        ck,
+        before,
+    } = good_run("limit");
 
     // 4 KiB per binding: far less than the tiny model's node tensors.
     be.set_binding_limit(Some(4096));
@@ -90,13 +120,14 @@ fn limits_smaller_than_the_batch_fail_before_training_with_advice() {
 
 #[test]
 fn a_lost_device_stops_the_run_with_checkpoints_intact() {
-    let cfg = tiny();
-    let data = toy_set(6, &cfg.model);
-    let mut be = gpu();
-    let dir = tmp("lost");
-    train(&mut be, &cfg, &opts(dir.clone(), None), &data, None).expect("normal run");
-    let ck = dir.join("last.safetensors");
-    let before = std::fs::read(&ck).unwrap();
+    let Run {
+        cfg,
+        data,
+        mut be,
+        dir,
+        ck,
+        before,
+    } = good_run("lost");
     let cfg_json = std::fs::read(dir.join("config.json")).unwrap();
 
     be.context().device.destroy();

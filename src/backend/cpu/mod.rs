@@ -41,7 +41,11 @@ pub trait Real:
         c: &mut [Self],
         rsc: isize,
         csc: isize,
-    );
+    ) {
+        gemm_with(
+            m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc, true,
+        )
+    }
     /// `gemm` on the calling thread only (for callers that already split work across threads).
     #[allow(clippy::too_many_arguments)]
     fn gemm_seq(
@@ -59,14 +63,18 @@ pub trait Real:
         c: &mut [Self],
         rsc: isize,
         csc: isize,
-    );
+    ) {
+        gemm_with(
+            m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc, false,
+        )
+    }
     /// Convert from f64 (a constant).
     fn c(x: f64) -> Self;
     /// Convert to f64.
     fn f64(self) -> f64;
 }
 
-/// The body of `Real::gemm`/`gemm_seq`; `threads` allows the gemm crate's rayon split.
+/// The body of `Real::gemm`/`gemm_seq`; `threads` allows splitting across threads.
 #[allow(clippy::too_many_arguments)]
 fn gemm_with<T: Real>(
     m: usize,
@@ -214,48 +222,6 @@ fn gemm_with<T: Real>(
 macro_rules! impl_real {
     ($t:ty) => {
         impl Real for $t {
-            #[allow(clippy::too_many_arguments)]
-            fn gemm(
-                m: usize,
-                k: usize,
-                n: usize,
-                alpha: Self,
-                a: &[Self],
-                rsa: isize,
-                csa: isize,
-                b: &[Self],
-                rsb: isize,
-                csb: isize,
-                beta: Self,
-                c: &mut [Self],
-                rsc: isize,
-                csc: isize,
-            ) {
-                gemm_with::<$t>(
-                    m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc, true,
-                )
-            }
-            #[allow(clippy::too_many_arguments)]
-            fn gemm_seq(
-                m: usize,
-                k: usize,
-                n: usize,
-                alpha: Self,
-                a: &[Self],
-                rsa: isize,
-                csa: isize,
-                b: &[Self],
-                rsb: isize,
-                csb: isize,
-                beta: Self,
-                c: &mut [Self],
-                rsc: isize,
-                csc: isize,
-            ) {
-                gemm_with::<$t>(
-                    m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc, false,
-                )
-            }
             fn c(x: f64) -> Self {
                 x as $t
             }

@@ -645,8 +645,8 @@ fn lc_rows(m: usize) -> usize {
 /// Rows [r0, r1) of the LaneConv input stack of x[M, C]: [x | A₁x | … | A_{R−1}x], where block r
 /// of row i sums, in list order, the rows of x that relation r sends to i. Returned as a fresh
 /// buffer of (r1 − r0)·R·C values, each written exactly once or accumulated after its first
-/// write: the stacks are the largest buffers of a step, and zero-filling them first cost ~10%
-/// of the forward (perf).
+/// write: the stacks (used by the backward) are the largest buffers of a step, and when the
+/// forward still used them, zero-filling them first showed as ~10% of its time in perf.
 fn lane_stack_rows<R: Real>(x: &[R], c: usize, rels: &[CsrIdx], r0: usize, r1: usize) -> Vec<R> {
     use std::mem::MaybeUninit;
     let w = (rels.len() + 1) * c;
