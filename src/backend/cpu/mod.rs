@@ -97,7 +97,12 @@ fn gemm_with<T: Real>(
         return;
     }
     if k == 0 {
-        c.iter_mut().for_each(|v| *v *= beta);
+        // With beta = 0, C is write-only (callers may pass a buffer not yet initialised).
+        if beta == T::zero() {
+            c.iter_mut().for_each(|v| *v = T::zero());
+        } else {
+            c.iter_mut().for_each(|v| *v *= beta);
+        }
         return;
     }
     // Bounds are checked here once so the unsafe call below only touches the slices.
@@ -147,7 +152,12 @@ fn gemm_with<T: Real>(
                 .into_par_iter()
                 .map(|g| {
                     let (k0, k1) = (g * k / groups, (g + 1) * k / groups);
-                    let mut p = vec![T::zero(); m * n];
+                    let mut p = Vec::with_capacity(m * n);
+                    // SAFETY: written by the beta = 0 GEMM below before any read.
+                    #[allow(clippy::uninit_vec)]
+                    unsafe {
+                        p.set_len(m * n)
+                    };
                     let a = &a[k0 * csa as usize..];
                     let b = &b[k0 * rsb as usize..];
                     gemm_with(

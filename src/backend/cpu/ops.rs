@@ -4,6 +4,7 @@
 use super::{Real, Tensor};
 use crate::backend::AdamParams;
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// A CSR as the CPU backend's index tensors: (offsets, idx).
 pub type CsrIdx = (std::sync::Arc<Vec<u32>>, std::sync::Arc<Vec<u32>>);
@@ -11,6 +12,28 @@ pub type CsrIdx = (std::sync::Arc<Vec<u32>>, std::sync::Arc<Vec<u32>>);
 /// Rows per rayon task: enough work per task to beat the scheduling cost.
 fn row_chunk(cols: usize) -> usize {
     (16384 / cols.max(1)).max(1)
+}
+
+/// A vector of `n` values that `fill` writes, every one of them, without a zeroing pass first
+/// (the outputs of the big element-wise ops; zeroing them cost ~5% of a forward).
+fn vec_filled<R: Copy>(n: usize, fill: impl FnOnce(&mut [MaybeUninit<R>])) -> Vec<R> {
+    let mut v: Vec<R> = Vec::with_capacity(n);
+    fill(&mut v.spare_capacity_mut()[..n]);
+    // SAFETY: every caller writes all `n` elements inside `fill` (each op's loop covers its
+    // whole output), and `R` is a plain float type.
+    unsafe { v.set_len(n) };
+    v
+}
+
+/// A vector of `n` values that `f` writes, every one, before it reads any: the output C of a
+/// GEMM with beta = 0 (`gemm_with` then passes read_dst = false), or scratch rows filled
+/// before use. No zeroing pass first: zero-filled fresh buffers cost up to a third of a
+/// forward pass in page clearing and memset.
+fn vec_written<R: Real>(n: usize, f: impl FnOnce(&mut [R])) -> Vec<R> {
+    vec_filled(n, |c| {
+        // SAFETY: MaybeUninit<R> has R's layout and `f` only writes through the slice.
+        f(unsafe { &mut *(c as *mut [MaybeUninit<R>] as *mut [R]) })
+    })
 }
 
 /// Σ f(x) in 8 interleaved partial sums (vectorisable, and a fixed order: deterministic).
@@ -35,29 +58,32 @@ pub fn linear_forward<R: Real>(x: &Tensor<R>, w: &Tensor<R>, b: Option<&Tensor<R
     let (n, i) = (x.rows(), x.cols());
     let o = w.shape[0];
     assert_eq!(w.cols(), i, "linear: x has {i} columns, w is {:?}", w.shape);
-    let mut y = vec![R::zero(); n * o];
-    if let Some(b) = b {
-        for row in y.chunks_mut(o) {
-            row.copy_from_slice(&b.data);
+    let gemm = |y: &mut [R], beta: R| {
+        R::gemm(
+            n,
+            i,
+            o,
+            R::one(),
+            &x.data,
+            i as isize,
+            1,
+            &w.data,
+            1,
+            i as isize,
+            beta,
+            y,
+            o as isize,
+            1,
+        )
+    };
+    let y = match b {
+        Some(b) => {
+            let mut y = b.data.repeat(n);
+            gemm(&mut y, R::one());
+            y
         }
-    }
-    let beta = if b.is_some() { R::one() } else { R::zero() };
-    R::gemm(
-        n,
-        i,
-        o,
-        R::one(),
-        &x.data,
-        i as isize,
-        1,
-        &w.data,
-        1,
-        i as isize,
-        beta,
-        &mut y,
-        o as isize,
-        1,
-    );
+        None => vec_written(n * o, |y| gemm(y, R::zero())),
+    };
     Tensor::new(y, &[n, o])
 }
 
@@ -73,42 +99,44 @@ pub fn linear_backward<R: Real>(
     let o = w.shape[0];
     assert_eq!(dy.len(), n * o, "linear_backward: dy shape {:?}", dy.shape);
     let dx = need_dx.then(|| {
-        let mut dx = vec![R::zero(); n * i];
+        let dx = vec_written(n * i, |dx| {
+            R::gemm(
+                n,
+                o,
+                i,
+                R::one(),
+                &dy.data,
+                o as isize,
+                1,
+                &w.data,
+                i as isize,
+                1,
+                R::zero(),
+                dx,
+                i as isize,
+                1,
+            )
+        });
+        Tensor::new(dx, &x.shape)
+    });
+    let dw = vec_written(o * i, |dw| {
         R::gemm(
-            n,
             o,
+            n,
             i,
             R::one(),
             &dy.data,
-            o as isize,
             1,
-            &w.data,
+            o as isize,
+            &x.data,
             i as isize,
             1,
             R::zero(),
-            &mut dx,
+            dw,
             i as isize,
             1,
-        );
-        Tensor::new(dx, &x.shape)
+        )
     });
-    let mut dw = vec![R::zero(); o * i];
-    R::gemm(
-        o,
-        n,
-        i,
-        R::one(),
-        &dy.data,
-        1,
-        o as isize,
-        &x.data,
-        i as isize,
-        1,
-        R::zero(),
-        &mut dw,
-        i as isize,
-        1,
-    );
     let db = bias.then(|| Tensor::new(col_sums(&dy.data, o), &[o]));
     (dx, Tensor::new(dw, &w.shape), db)
 }
@@ -197,41 +225,43 @@ pub fn conv1d_backward<R: Real>(
     let (cols, to) = im2col(x, k, stride);
     let kk = ci * k;
     let m = n * to;
-    let mut dw = vec![R::zero(); co * kk];
-    R::gemm(
-        co,
-        m,
-        kk,
-        R::one(),
-        &dy.data,
-        1,
-        co as isize,
-        &cols,
-        kk as isize,
-        1,
-        R::zero(),
-        &mut dw,
-        kk as isize,
-        1,
-    );
-    let dx = need_dx.then(|| {
-        let mut dcols = vec![R::zero(); m * kk];
+    let dw = vec_written(co * kk, |dw| {
         R::gemm(
-            m,
             co,
+            m,
             kk,
             R::one(),
             &dy.data,
-            co as isize,
             1,
-            &w.data,
+            co as isize,
+            &cols,
             kk as isize,
             1,
             R::zero(),
-            &mut dcols,
+            dw,
             kk as isize,
             1,
-        );
+        )
+    });
+    let dx = need_dx.then(|| {
+        let dcols = vec_written(m * kk, |dcols| {
+            R::gemm(
+                m,
+                co,
+                kk,
+                R::one(),
+                &dy.data,
+                co as isize,
+                1,
+                &w.data,
+                kk as isize,
+                1,
+                R::zero(),
+                dcols,
+                kk as isize,
+                1,
+            )
+        });
         // col2im: scatter each column back to its input step (per sample, no races).
         let pad = (k - 1) / 2;
         let mut dx = vec![R::zero(); n * t * ci];
@@ -268,35 +298,77 @@ pub fn group_norm_forward<R: Real>(
     assert_eq!(f % c, 0, "group_norm: row of {f} values, {c} channels");
     let eps = R::c(1e-5);
     let nf = R::c(f as f64);
-    let mut y = vec![R::zero(); n * f];
     let mut stats = vec![R::zero(); n * 2];
     let rows = row_chunk(f);
-    y.par_chunks_mut(f * rows)
-        .zip(stats.par_chunks_mut(2 * rows))
-        .enumerate()
-        .for_each(|(blk, (yb, sb))| {
-            for (i, (yr, st)) in yb.chunks_mut(f).zip(sb.chunks_mut(2)).enumerate() {
-                let r = blk * rows + i;
-                let xr = &x.data[r * f..(r + 1) * f];
-                let mean = xr.iter().copied().sum::<R>() / nf;
-                let var = xr.iter().map(|&v| (v - mean) * (v - mean)).sum::<R>() / nf;
-                let rstd = R::one() / (var + eps).sqrt();
-                for (yc, xc) in yr.chunks_mut(c).zip(xr.chunks(c)) {
-                    for (((o, &v), &g), &b) in yc
-                        .iter_mut()
-                        .zip(xc)
-                        .zip(&gamma.data[..])
-                        .zip(&beta.data[..])
-                    {
-                        let h = (v - mean) * rstd * g + b;
-                        *o = if relu { h.max(R::zero()) } else { h };
+    let y = vec_filled(n * f, |y| {
+        y.par_chunks_mut(f * rows)
+            .zip(stats.par_chunks_mut(2 * rows))
+            .enumerate()
+            .for_each(|(blk, (yb, sb))| {
+                for (i, (yr, st)) in yb.chunks_mut(f).zip(sb.chunks_mut(2)).enumerate() {
+                    let r = blk * rows + i;
+                    let xr = &x.data[r * f..(r + 1) * f];
+                    // Two passes in 8 interleaved partial sums: vectorised, and closer to
+                    // the exact value than one running sum.
+                    let mean = lane_sum(xr, |_, v| v) / nf;
+                    let var = lane_sum(xr, |_, v| (v - mean) * (v - mean)) / nf;
+                    let rstd = R::one() / (var + eps).sqrt();
+                    for (yc, xc) in yr.chunks_mut(c).zip(xr.chunks(c)) {
+                        for (((o, &v), &g), &b) in yc
+                            .iter_mut()
+                            .zip(xc)
+                            .zip(&gamma.data[..])
+                            .zip(&beta.data[..])
+                        {
+                            let h = (v - mean) * rstd * g + b;
+                            o.write(if relu { h.max(R::zero()) } else { h });
+                        }
                     }
+                    st[0] = mean;
+                    st[1] = rstd;
                 }
-                st[0] = mean;
-                st[1] = rstd;
-            }
-        });
+            })
+    });
     (Tensor::new(y, &x.shape), Tensor::new(stats, &[n, 2]))
+}
+
+/// One channel chunk of a row in `group_norm_backward`: the ReLU mask, the dγ/dβ partials
+/// and g = dy·γ. A function of its own so that the slices are known not to alias and the
+/// loop vectorises (inline in the caller it ran scalar, ~12% of a training step).
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+fn gn_backward_chunk<R: Real>(
+    dxc: &mut [R],
+    pg: &mut [R],
+    pb: &mut [R],
+    xc: &[R],
+    yc: &[R],
+    dyc: &[R],
+    gamma: &[R],
+    mean: R,
+    rstd: R,
+    relu: bool,
+) {
+    let n = dxc.len();
+    let (pg, pb, xc, yc, dyc, gamma) = (
+        &mut pg[..n],
+        &mut pb[..n],
+        &xc[..n],
+        &yc[..n],
+        &dyc[..n],
+        &gamma[..n],
+    );
+    for i in 0..n {
+        let d = if relu && yc[i] <= R::zero() {
+            R::zero()
+        } else {
+            dyc[i]
+        };
+        let xh = (xc[i] - mean) * rstd;
+        pg[i] = pg[i] + d * xh;
+        pb[i] = pb[i] + d;
+        dxc[i] = d * gamma[i];
+    }
 }
 
 /// Backward of `group_norm_forward`: (dx, dγ, dβ). x̂ = (x − μ)·rstd, g = dy·γ (after the ReLU
@@ -312,50 +384,42 @@ pub fn group_norm_backward<R: Real>(
     let (n, f) = (x.rows(), x.cols());
     let c = gamma.len();
     let nf = R::c(f as f64);
-    let mut dx = vec![R::zero(); n * f];
     // Partial dγ/dβ per fixed block of rows, reduced afterwards in block order: the result does
     // not depend on the thread count.
     let rows = row_chunk(f);
     let nblk = n.div_ceil(rows);
     let mut part = vec![R::zero(); nblk * 2 * c];
-    dx.par_chunks_mut(f * rows)
-        .zip(part.par_chunks_mut(2 * c))
-        .enumerate()
-        .for_each(|(blk, (dxb, pr))| {
-            let (pg, pb) = pr.split_at_mut(c);
-            for (i, dxr) in dxb.chunks_mut(f).enumerate() {
-                let r = blk * rows + i;
-                let xr = &x.data[r * f..(r + 1) * f];
-                let yr = &y.data[r * f..(r + 1) * f];
-                let dyr = &dy.data[r * f..(r + 1) * f];
-                let (mean, rstd) = (stats.data[2 * r], stats.data[2 * r + 1]);
-                for (((dxc, xc), yc), dyc) in dxr
-                    .chunks_mut(c)
-                    .zip(xr.chunks(c))
-                    .zip(yr.chunks(c))
-                    .zip(dyr.chunks(c))
-                {
-                    for ch in 0..c {
-                        let d = if relu && yc[ch] <= R::zero() {
-                            R::zero()
-                        } else {
-                            dyc[ch]
-                        };
-                        let xh = (xc[ch] - mean) * rstd;
-                        pg[ch] = pg[ch] + d * xh;
-                        pb[ch] = pb[ch] + d;
-                        dxc[ch] = d * gamma.data[ch];
+    // dx is written (as g = dy·γ) before it is read.
+    let dx = vec_written(n * f, |dx| {
+        dx.par_chunks_mut(f * rows)
+            .zip(part.par_chunks_mut(2 * c))
+            .enumerate()
+            .for_each(|(blk, (dxb, pr))| {
+                let (pg, pb) = pr.split_at_mut(c);
+                for (i, dxr) in dxb.chunks_mut(f).enumerate() {
+                    let r = blk * rows + i;
+                    let xr = &x.data[r * f..(r + 1) * f];
+                    let yr = &y.data[r * f..(r + 1) * f];
+                    let dyr = &dy.data[r * f..(r + 1) * f];
+                    let (mean, rstd) = (stats.data[2 * r], stats.data[2 * r + 1]);
+                    for (((dxc, xc), yc), dyc) in dxr
+                        .chunks_mut(c)
+                        .zip(xr.chunks(c))
+                        .zip(yr.chunks(c))
+                        .zip(dyr.chunks(c))
+                    {
+                        gn_backward_chunk(dxc, pg, pb, xc, yc, dyc, &gamma.data, mean, rstd, relu);
+                    }
+                    // dxr holds g = dy·γ here.
+                    let mg = lane_sum(dxr, |_, g| g) / nf;
+                    let mgx = lane_sum(dxr, |j, g| g * ((xr[j] - mean) * rstd)) / nf;
+                    for (d, &xv) in dxr.iter_mut().zip(xr) {
+                        let xh = (xv - mean) * rstd;
+                        *d = rstd * (*d - mg - xh * mgx);
                     }
                 }
-                // dxr holds g = dy·γ here.
-                let mg = lane_sum(dxr, |_, g| g) / nf;
-                let mgx = lane_sum(dxr, |j, g| g * ((xr[j] - mean) * rstd)) / nf;
-                for (d, &xv) in dxr.iter_mut().zip(xr) {
-                    let xh = (xv - mean) * rstd;
-                    *d = rstd * (*d - mg - xh * mgx);
-                }
-            }
-        });
+            })
+    });
     let mut dg = vec![R::zero(); c];
     let mut db = vec![R::zero(); c];
     for pr in part.chunks(2 * c) {
@@ -375,14 +439,16 @@ pub fn group_norm_backward<R: Real>(
 const ELEMS_PER_TASK: usize = 1 << 15;
 
 fn map<R: Real>(x: &Tensor<R>, f: impl Fn(R) -> R + Sync) -> Tensor<R> {
-    Tensor::new(
-        x.data
-            .par_iter()
-            .with_min_len(ELEMS_PER_TASK)
-            .map(|&v| f(v))
-            .collect(),
-        &x.shape,
-    )
+    let y = vec_filled(x.len(), |y| {
+        y.par_chunks_mut(ELEMS_PER_TASK)
+            .zip(x.data.par_chunks(ELEMS_PER_TASK))
+            .for_each(|(yc, xc)| {
+                for (o, &v) in yc.iter_mut().zip(xc) {
+                    o.write(f(v));
+                }
+            })
+    });
+    Tensor::new(y, &x.shape)
 }
 
 /// y = max(x, 0).
@@ -407,22 +473,23 @@ pub fn relu_backward<R: Real>(y: &Tensor<R>, dy: &Tensor<R>) -> Tensor<R> {
 /// y = a + b, then ReLU if `relu` (the residual add).
 pub fn add_forward<R: Real>(a: &Tensor<R>, b: &Tensor<R>, relu: bool) -> Tensor<R> {
     assert_eq!(a.len(), b.len(), "add: {:?} vs {:?}", a.shape, b.shape);
-    Tensor::new(
-        a.data
-            .par_iter()
-            .zip(b.data.par_iter())
-            .with_min_len(ELEMS_PER_TASK)
-            .map(|(&x, &y)| {
-                let s = x + y;
+    let y = vec_filled(a.len(), |y| {
+        y.par_chunks_mut(ELEMS_PER_TASK)
+            .zip(a.data.par_chunks(ELEMS_PER_TASK))
+            .zip(b.data.par_chunks(ELEMS_PER_TASK))
+            .for_each(|((yc, ac), bc)| {
                 if relu {
-                    s.max(R::zero())
+                    for ((o, &x), &z) in yc.iter_mut().zip(ac).zip(bc) {
+                        o.write((x + z).max(R::zero()));
+                    }
                 } else {
-                    s
+                    for ((o, &x), &z) in yc.iter_mut().zip(ac).zip(bc) {
+                        o.write(x + z);
+                    }
                 }
             })
-            .collect(),
-        &a.shape,
-    )
+    });
+    Tensor::new(y, &a.shape)
 }
 
 /// Element-wise sum of equally shaped tensors, summed left to right.
@@ -648,7 +715,6 @@ fn lc_rows(m: usize) -> usize {
 /// write: the stacks (used by the backward) are the largest buffers of a step, and when the
 /// forward still used them, zero-filling them first showed as ~10% of its time in perf.
 fn lane_stack_rows<R: Real>(x: &[R], c: usize, rels: &[CsrIdx], r0: usize, r1: usize) -> Vec<R> {
-    use std::mem::MaybeUninit;
     let w = (rels.len() + 1) * c;
     let len = (r1 - r0) * w;
     let mut g: Vec<MaybeUninit<R>> = Vec::with_capacity(len);
@@ -696,76 +762,80 @@ pub fn lane_conv_forward<R: Real>(x: &Tensor<R>, ws: &[&Tensor<R>], rels: &[CsrI
     assert_eq!(ws.len(), rels.len() + 1, "lane_conv: weights vs relations");
     let (m, c) = (x.rows(), x.cols());
     let o = ws[0].shape[0];
-    let mut y = vec![R::zero(); m * o];
     let rows = lc_rows(m);
-    y.par_chunks_mut(rows * o).enumerate().for_each(|(b, yb)| {
-        let (r0, r1) = (b * rows, (b * rows + rows).min(m));
-        let n = r1 - r0;
-        let xb = &x.data[r0 * c..r1 * c];
-        R::gemm_seq(
-            n,
-            c,
-            o,
-            R::one(),
-            xb,
-            c as isize,
-            1,
-            &ws[0].data,
-            1,
-            c as isize,
-            R::zero(),
-            yb,
-            o as isize,
-            1,
-        );
-        let mut g = vec![R::zero(); n * c];
-        let mut p = vec![R::zero(); n * o];
-        let mut act = Vec::with_capacity(n);
-        for ((off, idx), w) in rels.iter().zip(&ws[1..]) {
-            // Only receivers with at least one sender get a product (at the larger dilations
-            // many nodes have none): gather those rows compactly, multiply, add them back.
-            act.clear();
-            act.extend((r0..r1).filter(|&i| off[i + 1] > off[i]));
-            if act.is_empty() {
-                continue;
-            }
-            let k = act.len();
-            for (&i, out) in act.iter().zip(g.chunks_mut(c)) {
-                let senders = &idx[off[i] as usize..off[i + 1] as usize];
-                out.copy_from_slice(
-                    &x.data[senders[0] as usize * c..(senders[0] as usize + 1) * c],
-                );
-                for &s in &senders[1..] {
-                    for (o, &v) in out
-                        .iter_mut()
-                        .zip(&x.data[s as usize * c..(s as usize + 1) * c])
-                    {
-                        *o = *o + v;
-                    }
-                }
-            }
+    // Every row block starts with the centre GEMM (beta = 0), which writes all of its rows.
+    let y = vec_written(m * o, |y| {
+        y.par_chunks_mut(rows * o).enumerate().for_each(|(b, yb)| {
+            let (r0, r1) = (b * rows, (b * rows + rows).min(m));
+            let n = r1 - r0;
+            let xb = &x.data[r0 * c..r1 * c];
             R::gemm_seq(
-                k,
+                n,
                 c,
                 o,
                 R::one(),
-                &g,
+                xb,
                 c as isize,
                 1,
-                &w.data,
+                &ws[0].data,
                 1,
                 c as isize,
                 R::zero(),
-                &mut p,
+                yb,
                 o as isize,
                 1,
             );
-            for (&i, pr) in act.iter().zip(p.chunks(o)) {
-                for (yv, &v) in yb[(i - r0) * o..(i - r0 + 1) * o].iter_mut().zip(pr) {
-                    *yv = *yv + v;
+            // Scratch rows: the gather writes row j of g before the GEMM reads it, and the GEMM
+            // (beta = 0) writes the rows of p that the add-back reads.
+            let mut g = vec_written(n * c, |_| ());
+            let mut p = vec_written(n * o, |_| ());
+            let mut act = Vec::with_capacity(n);
+            for ((off, idx), w) in rels.iter().zip(&ws[1..]) {
+                // Only receivers with at least one sender get a product (at the larger dilations
+                // many nodes have none): gather those rows compactly, multiply, add them back.
+                act.clear();
+                act.extend((r0..r1).filter(|&i| off[i + 1] > off[i]));
+                if act.is_empty() {
+                    continue;
+                }
+                let k = act.len();
+                for (&i, out) in act.iter().zip(g.chunks_mut(c)) {
+                    let senders = &idx[off[i] as usize..off[i + 1] as usize];
+                    out.copy_from_slice(
+                        &x.data[senders[0] as usize * c..(senders[0] as usize + 1) * c],
+                    );
+                    for &s in &senders[1..] {
+                        for (o, &v) in out
+                            .iter_mut()
+                            .zip(&x.data[s as usize * c..(s as usize + 1) * c])
+                        {
+                            *o = *o + v;
+                        }
+                    }
+                }
+                R::gemm_seq(
+                    k,
+                    c,
+                    o,
+                    R::one(),
+                    &g,
+                    c as isize,
+                    1,
+                    &w.data,
+                    1,
+                    c as isize,
+                    R::zero(),
+                    &mut p,
+                    o as isize,
+                    1,
+                );
+                for (&i, pr) in act.iter().zip(p.chunks(o)) {
+                    for (yv, &v) in yb[(i - r0) * o..(i - r0 + 1) * o].iter_mut().zip(pr) {
+                        *yv = *yv + v;
+                    }
                 }
             }
-        }
+        })
     });
     Tensor::new(y, &[m, o])
 }
@@ -797,55 +867,58 @@ pub fn lane_conv_backward<R: Real>(
         // W_r [O, C] one under another is exactly the concatenation of their data.
         let wv: Vec<R> = ws.iter().flat_map(|t| t.data.iter().copied()).collect();
         let wo = nr * o;
-        let mut dx = vec![R::zero(); m * c];
-        dx.par_chunks_mut(rows * c).enumerate().for_each(|(b, db)| {
-            let (r0, r1) = (b * rows, (b * rows + rows).min(m));
-            let h = lane_stack_rows(&dy.data, o, rels_t, r0, r1);
-            R::gemm_seq(
-                r1 - r0,
-                wo,
-                c,
-                R::one(),
-                &h,
-                wo as isize,
-                1,
-                &wv,
-                c as isize,
-                1,
-                R::zero(),
-                db,
-                c as isize,
-                1,
-            );
+        // Each row block's GEMM (beta = 0) writes all of its rows.
+        let dx = vec_written(m * c, |dx| {
+            dx.par_chunks_mut(rows * c).enumerate().for_each(|(b, db)| {
+                let (r0, r1) = (b * rows, (b * rows + rows).min(m));
+                let h = lane_stack_rows(&dy.data, o, rels_t, r0, r1);
+                R::gemm_seq(
+                    r1 - r0,
+                    wo,
+                    c,
+                    R::one(),
+                    &h,
+                    wo as isize,
+                    1,
+                    &wv,
+                    c as isize,
+                    1,
+                    R::zero(),
+                    db,
+                    c as isize,
+                    1,
+                );
+            })
         });
         Tensor::new(dx, &x.shape)
     });
     let nblk = m.div_ceil(rows);
-    let mut parts = vec![R::zero(); nblk * o * w];
-    parts
-        .par_chunks_mut(o * w)
-        .enumerate()
-        .for_each(|(b, part)| {
-            let (r0, r1) = (b * rows, (b * rows + rows).min(m));
-            let g = lane_stack_rows(&x.data, c, rels, r0, r1);
-            // part[O, R·C] = dy[r0..r1]ᵀ · g
-            R::gemm_seq(
-                o,
-                r1 - r0,
-                w,
-                R::one(),
-                &dy.data[r0 * o..],
-                1,
-                o as isize,
-                &g,
-                w as isize,
-                1,
-                R::zero(),
-                part,
-                w as isize,
-                1,
-            );
-        });
+    let parts = vec_written(nblk * o * w, |parts| {
+        parts
+            .par_chunks_mut(o * w)
+            .enumerate()
+            .for_each(|(b, part)| {
+                let (r0, r1) = (b * rows, (b * rows + rows).min(m));
+                let g = lane_stack_rows(&x.data, c, rels, r0, r1);
+                // part[O, R·C] = dy[r0..r1]ᵀ · g
+                R::gemm_seq(
+                    o,
+                    r1 - r0,
+                    w,
+                    R::one(),
+                    &dy.data[r0 * o..],
+                    1,
+                    o as isize,
+                    &g,
+                    w as isize,
+                    1,
+                    R::zero(),
+                    part,
+                    w as isize,
+                    1,
+                );
+            })
+    });
     // (0 + the first partial is exact; with no rows at all dW is zero.)
     let mut dw = vec![R::zero(); o * w];
     for p in parts.chunks(o * w) {
@@ -855,10 +928,9 @@ pub fn lane_conv_backward<R: Real>(
     }
     let dws = (0..nr)
         .map(|r| {
-            let mut d = vec![R::zero(); o * c];
-            for (row, dr) in d.chunks_mut(c).enumerate() {
-                dr.copy_from_slice(&dw[row * w + r * c..row * w + (r + 1) * c]);
-            }
+            let d: Vec<R> = (0..o)
+                .flat_map(|row| dw[row * w + r * c..row * w + (r + 1) * c].iter().copied())
+                .collect();
             Tensor::new(d, &ws[r].shape)
         })
         .collect();
