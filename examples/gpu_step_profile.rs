@@ -20,6 +20,9 @@ fn main() {
         model: ModelConfig {
             channels: ch,
             actor_widths: vec![ch / 2, ch, ch],
+            num_scales: arg(3, 6),
+            num_lane_blocks: arg(4, 4),
+            num_att_blocks: arg(5, 2),
             ..Default::default()
         },
         ..Default::default()

@@ -149,7 +149,7 @@ fn gidx(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
 }
 
 // The same product for thin shapes (min(M, N) ≤ 32: narrow models, the 2-wide inputs, their
-// weight gradients), one output element per invocation straight from global memory: no
+// weight gradients), a 4×4 register block per invocation straight from global memory: no
 // workgroup memory and no barriers, which a 64×64 tile would mostly waste here (and which
 // software rasterisers such as lavapipe execute slowly). Same k order, same flags, same
 // split-K partials (grid z = split) as `gemm`.
@@ -159,19 +159,46 @@ fn gemm_small(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
+    // A 4×4 block of C per invocation: per k, 4 loads of A and 4 of B feed 16 FMAs (one
+    // element per invocation needed 2 loads per FMA, which was the whole cost on lavapipe).
+    let mb = (P.m + 3u) / 4u;
+    let nb = (P.n + 3u) / 4u;
     let i = (wid.y * nwg.x + wid.x) * 256u + lid;
-    if i >= P.m * P.n {
+    if i >= mb * nb {
         return;
     }
-    let gm = i / P.n;
-    let gn = i % P.n;
+    let gm0 = (i / nb) * 4u;
+    let gn0 = (i % nb) * 4u;
+    // Rows/columns past the edge read row M−1 / column N−1 (valid memory) and are not stored.
+    let ra = vec4<u32>(gm0, min(gm0 + 1u, P.m - 1u), min(gm0 + 2u, P.m - 1u), min(gm0 + 3u, P.m - 1u)) * P.rsa;
+    let cb = vec4<u32>(gn0, min(gn0 + 1u, P.n - 1u), min(gn0 + 2u, P.n - 1u), min(gn0 + 3u, P.n - 1u)) * P.csb;
     let kbeg = wid.z * P.kchunk;
     let kend = min(P.k, kbeg + P.kchunk);
-    var v = 0.0;
+    var c0 = vec4<f32>(0.0);
+    var c1 = vec4<f32>(0.0);
+    var c2 = vec4<f32>(0.0);
+    var c3 = vec4<f32>(0.0);
     for (var k = kbeg; k < kend; k++) {
-        v = v + A[gm * P.rsa + k * P.csa] * B[k * P.rsb + gn * P.csb];
+        let kb = k * P.rsb;
+        let b = vec4<f32>(B[kb + cb.x], B[kb + cb.y], B[kb + cb.z], B[kb + cb.w]);
+        let ka = k * P.csa;
+        c0 = c0 + A[ra.x + ka] * b;
+        c1 = c1 + A[ra.y + ka] * b;
+        c2 = c2 + A[ra.z + ka] * b;
+        c3 = c3 + A[ra.w + ka] * b;
     }
-    store(gm, gn, wid.z, v);
+    let rows = array<vec4<f32>, 4>(c0, c1, c2, c3);
+    for (var r = 0u; r < 4u; r++) {
+        let gm = gm0 + r;
+        if gm >= P.m {
+            break;
+        }
+        for (var j = 0u; j < 4u; j++) {
+            if gn0 + j < P.n {
+                store(gm, gn0 + j, wid.z, rows[r][j]);
+            }
+        }
+    }
 }
 
 // Second stage of split-K: C = (C +) Σ_split part[split] (+ bias), splits in order.

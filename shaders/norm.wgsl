@@ -117,6 +117,69 @@ fn group_norm_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workg
     }
 }
 
+// The same two kernels with one invocation per row, for rows of at most GN_ROW_MAX values (the
+// 128-channel node and actor features): no workgroup memory and no barriers, which cost more
+// than the arithmetic on short rows (on lavapipe the 14 barriers per row were ~40% of a step).
+// Each row is summed in ascending order by its thread: a fixed order, so results repeat.
+@compute @workgroup_size(256, 1, 1)
+fn group_norm_forward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let row = (wid.y * nwg.x + wid.x) * 256u + lid;
+    if row >= P.n {
+        return;
+    }
+    let f = P.f;
+    let base = row * f;
+    let nf = f32(f);
+    var s = 0.0;
+    for (var j = 0u; j < f; j++) {
+        s = s + x[base + j];
+    }
+    let mean = s / nf;
+    var q = 0.0;
+    for (var j = 0u; j < f; j++) {
+        let d = x[base + j] - mean;
+        q = q + d * d;
+    }
+    let rstd = 1.0 / sqrt(q / nf + 1e-5);
+    for (var j = 0u; j < f; j++) {
+        let ch = j % P.c;
+        var h = (x[base + j] - mean) * rstd * gamma[ch] + beta[ch];
+        if P.relu != 0u {
+            h = max(h, 0.0);
+        }
+        y_out[base + j] = h;
+    }
+    stats_out[2u * row] = mean;
+    stats_out[2u * row + 1u] = rstd;
+}
+
+@compute @workgroup_size(256, 1, 1)
+fn group_norm_backward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let row = (wid.y * nwg.x + wid.x) * 256u + lid;
+    if row >= P.n {
+        return;
+    }
+    let f = P.f;
+    let base = row * f;
+    let nf = f32(f);
+    let mean = stats[2u * row];
+    let rstd = stats[2u * row + 1u];
+    var sg = 0.0;
+    var sgx = 0.0;
+    for (var j = 0u; j < f; j++) {
+        let g = masked_dy(base + j) * gamma[j % P.c];
+        sg = sg + g;
+        sgx = sgx + g * ((x[base + j] - mean) * rstd);
+    }
+    let mg = sg / nf;
+    let mgx = sgx / nf;
+    for (var j = 0u; j < f; j++) {
+        let g = masked_dy(base + j) * gamma[j % P.c];
+        let xh = (x[base + j] - mean) * rstd;
+        dx[base + j] = rstd * (g - mg - xh * mgx);
+    }
+}
+
 // Stage 1 of dγ/dβ: part_out[chunk, 2C] = (Σ d·x̂, Σ d) over the chunk's rows, per channel;
 // grid (ceil(C / 64), chunks), one thread per channel.
 @compute @workgroup_size(64, 1, 1)

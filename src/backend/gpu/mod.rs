@@ -179,6 +179,19 @@ fn grid1(n: usize) -> [u32; 3] {
 }
 
 /// One workgroup per row, flattened the same way.
+/// Rows of at most this many values get one invocation each in GroupNorm (no barriers);
+/// longer rows (ActorNet's T×C maps) one 64-thread workgroup each (see norm.wgsl).
+const GN_ROW_MAX: usize = 256;
+
+/// The GroupNorm kernel and grid for `n` rows of `f` values: `{base}_rows` for short rows.
+fn gn_entry(base: &'static str, n: usize, f: usize) -> (&'static str, [u32; 3]) {
+    match (base, f <= GN_ROW_MAX) {
+        ("group_norm_forward", true) => ("group_norm_forward_rows", grid1(n)),
+        ("group_norm_backward", true) => ("group_norm_backward_rows", grid1(n)),
+        _ => (base, grid_rows(n)),
+    }
+}
+
 fn grid_rows(n: usize) -> [u32; 3] {
     if n == 0 {
         return [0, 0, 0];
@@ -703,7 +716,7 @@ impl GpuBackend {
         // Thin products go to the barrier-free kernel (see matmul.wgsl).
         let small = m.min(n) <= 32;
         let (entry, grid) = if small {
-            ("gemm_small", grid1(m * n))
+            ("gemm_small", grid1(m.div_ceil(4) * n.div_ceil(4)))
         } else {
             ("gemm", [tn as u32, tm as u32, 1])
         };
@@ -978,7 +991,8 @@ impl Backend for GpuBackend {
             self.rw(4, &y),
             self.rw(5, &stats),
         ];
-        self.launch(Shader::Norm, "group_norm_forward", &p, &binds, grid_rows(n));
+        let (entry, grid) = gn_entry("group_norm_forward", n, fw);
+        self.launch(Shader::Norm, entry, &p, &binds, grid);
         (y, stats)
     }
     fn group_norm_backward(
@@ -1004,13 +1018,8 @@ impl Backend for GpuBackend {
             self.ro(8, dy),
             self.rw(9, &dx),
         ];
-        self.launch(
-            Shader::Norm,
-            "group_norm_backward",
-            &p,
-            &binds,
-            grid_rows(n),
-        );
+        let (entry, grid) = gn_entry("group_norm_backward", n, fw);
+        self.launch(Shader::Norm, entry, &p, &binds, grid);
         let part = self.alloc(&[chunks.max(1), 2 * c], "group_norm dγ/dβ partials");
         let binds = [
             self.ro(1, x),

@@ -1,0 +1,77 @@
+use lanegcn::backend::cpu::CpuBackend;
+use lanegcn::config::{Config, ModelConfig};
+use lanegcn::data::preprocess::PreprocessConfig;
+use lanegcn::data::synthetic::{SyntheticConfig, SyntheticWorld};
+use lanegcn::data::Scenario;
+use lanegcn::eval::evaluate;
+use lanegcn::train::{train, NanPolicy, TrainOptions};
+fn env(k: &str, d: f64) -> f64 {
+    std::env::var(k)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(d)
+}
+fn main() {
+    let ch = env("CH", 32.0) as usize;
+    let mut cfg = Config {
+        model: ModelConfig {
+            channels: ch,
+            actor_widths: vec![ch / 2, ch, ch],
+            num_scales: env("SCALES", 2.0) as usize,
+            num_lane_blocks: env("BLOCKS", 2.0) as usize,
+            num_att_blocks: env("ATT", 1.0) as usize,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let epochs = env("EPOCHS", 10.0) as usize;
+    cfg.optim.lr = vec![env("LR", 5e-3) as f32, env("LR2", 1e-3) as f32];
+    cfg.optim.lr_epochs = vec![env("LRE", 8.0) as f32];
+    let crop = env("CROP", 40.0);
+    let (a0, a1) = (env("A0", 4.0) as usize, env("A1", 8.0) as usize);
+    let load = |n: u64, seed| -> Vec<Scenario> {
+        let world = SyntheticWorld::new(
+            &SyntheticConfig {
+                actors: (a0, a1),
+                ..Default::default()
+            },
+            seed,
+        );
+        let pc = PreprocessConfig {
+            pred_range: [-crop, crop, -crop, crop],
+            ..PreprocessConfig::av1()
+        };
+        (0..n).map(|i| world.scenario(i, &pc).unwrap()).collect()
+    };
+    let tr = load(env("NTR", 96.0) as u64, 0);
+    let va = load(32, 99);
+    let nodes: usize = tr.iter().map(|s| s.graph.num_nodes).sum::<usize>() / tr.len();
+    let out = std::env::temp_dir().join(format!("probe-{}", std::process::id()));
+    let opts = TrainOptions {
+        epochs,
+        batch_size: env("BS", 8.0) as usize,
+        seed: 0,
+        out: out.clone(),
+        resume: None,
+        log_every: 1,
+        checkpoint_every: 0,
+        nan_policy: NanPolicy::Stop,
+        max_skipped: 0,
+        progress: false,
+        max_steps: None,
+    };
+    let mut be = CpuBackend::<f32>::new();
+    let t = std::time::Instant::now();
+    let s = train(&mut be, &cfg, &opts, &tr, Some(&va)).unwrap();
+    let dt = t.elapsed().as_secs_f64();
+    let fdes: Vec<String> = s
+        .val
+        .iter()
+        .map(|(_, m)| format!("{:.2}", m.minFDE6))
+        .collect();
+    let best = lanegcn::checkpoint::Checkpoint::load(&out.join("best.safetensors"), &cfg).unwrap();
+    let r = evaluate(&mut be, &cfg, &best.params, &va, 16);
+    println!("nodes/scen {nodes} steps {} in {dt:.0}s; val minFDE6 per epoch {}; best: lanegcn {:.3} cv {:.3} lf {:.3}",
+        s.steps, fdes.join(" "), r.lanegcn.minFDE6, r.constant_velocity.minFDE6, r.lane_following.minFDE6);
+    let _ = std::fs::remove_dir_all(out);
+}
