@@ -1,3 +1,9 @@
+//! How far a small LaneGCN gets on small synthetic scenes in a given number of steps, on the
+//! CPU backend (which trains like the GPU backend, `e2e_lavapipe`, but ~100× faster than
+//! lavapipe): the sizing study behind the lavapipe end-to-end test. Settings by environment
+//! variable, e.g. `EPOCHS=50 LRE=40 cargo run --release --example probe_small`:
+//! CH (32), SCALES (2), BLOCKS (2), ATT (1), EPOCHS (10), LR (5e-3), LR2 (1e-3), LRE (8),
+//! CROP half-width in m (40), A0/A1 actors per scene (4/8), NTR training scenes (96), BS (8).
 use lanegcn::backend::cpu::CpuBackend;
 use lanegcn::config::{Config, ModelConfig};
 use lanegcn::data::preprocess::PreprocessConfig;

@@ -121,12 +121,23 @@ impl OptimConfig {
     }
 }
 
+/// Training-time data augmentation. Off by default: the reference recipe has none.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct AugmentConfig {
+    /// Rotate the agent frame of each training scenario by an angle drawn uniformly from
+    /// [−rot_deg, rot_deg] degrees, a fresh angle per scenario and step (0 = off). The targets
+    /// are in the world frame and stay as they are; validation and evaluation never rotate.
+    pub rot_deg: f32,
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]
 #[serde(default, deny_unknown_fields)]
 pub struct Config {
     pub model: ModelConfig,
     pub loss: LossConfig,
     pub optim: OptimConfig,
+    pub augment: AugmentConfig,
 }
 
 /// Upper bounds accepted from outside files (a config or a checkpoint's metadata): far above
@@ -189,6 +200,10 @@ impl Config {
             if !(r.is_finite() && r > 0.0) {
                 bail!("{name} = {r}: expected a positive finite distance");
             }
+        }
+        let r = self.augment.rot_deg;
+        if !(r.is_finite() && (0.0..=180.0).contains(&r)) {
+            bail!("augment.rot_deg = {r}: expected 0 to 180 degrees");
         }
         let l = &self.loss;
         for (name, v) in [

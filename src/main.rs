@@ -97,6 +97,11 @@ enum Cmd {
         /// Epochs at which the learning rate steps, comma separated (e.g. 32).
         #[arg(long, value_delimiter = ',')]
         lr_epochs: Option<Vec<f32>>,
+        /// Rotation augmentation: rotate each training scenario's agent frame by a random angle
+        /// in [−DEG, DEG] degrees, fresh per scenario and step (default 0 = off, as in the
+        /// reference recipe; config key augment.rot_deg).
+        #[arg(long, value_name = "DEG")]
+        rot_aug: Option<f32>,
         #[arg(long, value_enum, default_value_t = Device::Gpu)]
         device: Device,
         /// Adapter name substring (also WGPU_ADAPTER_NAME).
@@ -369,6 +374,7 @@ fn run() -> Result<()> {
             batch_size,
             lr,
             lr_epochs,
+            rot_aug,
             device,
             adapter,
             config,
@@ -386,6 +392,10 @@ fn run() -> Result<()> {
             }
             if let Some(e) = lr_epochs {
                 cfg.optim.lr_epochs = e;
+            }
+            if let Some(r) = rot_aug {
+                cfg.augment.rot_deg = r;
+                cfg.validate()?;
             }
             let synthetic = data.data.starts_with("synthetic");
             // Defaults sized so the synthetic demo finishes in minutes.

@@ -5,6 +5,7 @@ use crate::backend::cpu::loss_from_terms;
 use crate::backend::{AdamParams, Backend};
 use crate::checkpoint::{Checkpoint, Progress};
 use crate::config::Config;
+use crate::data::augment::{rotate_scenario, rotation_angle};
 use crate::data::batch::Batch;
 use crate::data::Scenario;
 use crate::metrics::{softmax, AgentPred, MetricSums, Metrics};
@@ -368,10 +369,24 @@ pub fn train<B: Backend>(
                 break 'epochs;
             }
             let bi = prog.batch;
-            let refs: Vec<&Scenario> = order[bi * bs..(bi + 1) * bs]
+            let mut refs: Vec<&Scenario> = order[bi * bs..(bi + 1) * bs]
                 .iter()
                 .map(|&i| &train[i])
                 .collect();
+            // Rotation augmentation (off in the recipe): the angles depend on (seed, epoch,
+            // batch, slot) only, so resuming draws the same ones.
+            let rotated: Vec<Scenario>;
+            if cfg.augment.rot_deg > 0.0 {
+                rotated = refs
+                    .iter()
+                    .enumerate()
+                    .map(|(slot, s)| {
+                        let phi = rotation_angle(seed, epoch, bi, slot, cfg.augment.rot_deg);
+                        rotate_scenario(s, phi)
+                    })
+                    .collect();
+                refs = rotated.iter().collect();
+            }
             // A device fault inside the step becomes an error; the parameters are untouched
             // (Adam has not run) and the checkpoints on disk are complete files.
             let (terms, grads, loss, bad) = guarded(|| {

@@ -3,7 +3,10 @@
 //! scenes, lowers its loss, beats constant velocity on held-out scenes (another seed of the
 //! world), and ends within 15% of the minFDE6 that the same run on the CPU backend reaches.
 //! (At this size lane following stays ahead, 3.26 against about 5: the small 80 m crops are
-//! nearly all lane-following traffic. `e2e_synthetic` shows LaneGCN beating both baselines at a
+//! nearly all lane-following traffic. The sizing study `examples/probe_small.rs`, on the CPU
+//! backend, which trains like this one: 120 steps reach 5.04, 360 steps 3.99, 600 steps 3.84,
+//! so beating lane following here takes well over 600 steps, over 7 minutes of lavapipe even
+//! at its current 0.7 s per step. `e2e_synthetic` shows LaneGCN beating both baselines at a
 //! size the CPU backend trains in two minutes.)
 
 mod common;

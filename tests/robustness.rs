@@ -407,6 +407,17 @@ fn config_validation() {
         &err_of(Config::from_text("[optim]\neps = -1.0\n", false)),
         &["optim.eps"],
     );
+    has(
+        &err_of(Config::from_text("[augment]\nrot_deg = 720.0\n", false)),
+        &["augment.rot_deg = 720", "0 to 180"],
+    );
+    assert_eq!(
+        Config::from_text("[augment]\nrot_deg = 30.0\n", false)
+            .unwrap()
+            .augment
+            .rot_deg,
+        30.0
+    );
     // Wrong types, unknown fields, negative sizes, and the line of the error.
     let e = err_of(Config::from_text("[model]\n\nchannels = \"128\"\n", false));
     has(&e, &["TOML", "line 3", "channels"]);

@@ -6,6 +6,7 @@ use lanegcn::backend::AdamParams;
 use lanegcn::config::{Config, ModelConfig};
 use lanegcn::data::toy::toy_scenario;
 use lanegcn::data::Scenario;
+use lanegcn::model::ParamSet;
 use lanegcn::train::{train, NanPolicy, TrainOptions};
 use std::path::PathBuf;
 
@@ -111,12 +112,30 @@ fn overfits_a_fixed_batch_by_ten_times() {
 
 #[test]
 fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
-    let cfg = tiny_config();
+    resume_matches(&tiny_config(), "plain");
+}
+
+#[test]
+fn rotation_augmentation_changes_training_and_resumes_bit_identically() {
+    let mut cfg = tiny_config();
+    cfg.augment.rot_deg = 30.0;
+    let rotated = resume_matches(&cfg, "rot");
+    let plain = resume_matches(&tiny_config(), "plain2");
+    assert!(
+        rotated.values != plain.values,
+        "rotation augmentation left the trained parameters unchanged"
+    );
+    assert!(rotated.values.iter().flatten().all(|v| v.is_finite()));
+}
+
+/// Trains 3 epochs uninterrupted, then the same interrupted twice and resumed; asserts the
+/// parameters are bit-identical and returns them.
+fn resume_matches(cfg: &Config, tag: &str) -> ParamSet {
     let set = toy_set(10, &cfg.model);
-    let full_dir = tmp("full");
+    let full_dir = tmp(&format!("full-{tag}"));
     let full = train(
         &mut CpuBackend::<f32>::new(),
-        &cfg,
+        cfg,
         &opts(full_dir.clone(), 3, 3),
         &set,
         None,
@@ -128,15 +147,15 @@ fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
     );
 
     // Interrupt after 4 steps (mid-epoch), resume, interrupt again after 2, resume to the end.
-    let dir = tmp("resumed");
+    let dir = tmp(&format!("resumed-{tag}"));
     let mut o = opts(dir.clone(), 3, 3);
     o.max_steps = Some(4);
-    train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap();
+    train(&mut CpuBackend::<f32>::new(), cfg, &o, &set, None).unwrap();
     o.resume = Some(dir.join("last.safetensors"));
     o.max_steps = Some(2);
-    train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap();
+    train(&mut CpuBackend::<f32>::new(), cfg, &o, &set, None).unwrap();
     o.max_steps = None;
-    let resumed = train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap();
+    let resumed = train(&mut CpuBackend::<f32>::new(), cfg, &o, &set, None).unwrap();
     for (i, (a, b)) in full
         .params
         .values
@@ -146,12 +165,13 @@ fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
     {
         assert!(
             a == b,
-            "parameter {} differs after resume",
+            "parameter {} differs after resume ({tag})",
             full.params.names[i]
         );
     }
     let _ = std::fs::remove_dir_all(full_dir);
     let _ = std::fs::remove_dir_all(dir);
+    full.params
 }
 
 #[test]

@@ -5,6 +5,7 @@
 //! (see `../shared/fixtures/official_lanegcn/README.md`): geometry in the agent frame, ground
 //! truth in the world frame, actor 0 is the agent.
 
+pub mod augment;
 pub mod av1;
 pub mod av2;
 pub mod batch;

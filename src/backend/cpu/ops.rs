@@ -36,6 +36,12 @@ fn vec_written<R: Real>(n: usize, f: impl FnOnce(&mut [R])) -> Vec<R> {
     })
 }
 
+/// Scratch rows, not initialised, for buffers of which only rows written first are read (the
+/// LaneConv forward's gathered rows and their products).
+fn scratch<R: Real>(n: usize) -> Vec<R> {
+    vec_written(n, |_| ())
+}
+
 /// Σ f(x) in 8 interleaved partial sums (vectorisable, and a fixed order: deterministic).
 fn lane_sum<R: Real>(xs: &[R], f: impl Fn(usize, R) -> R) -> R {
     let mut acc = [R::zero(); 8];
@@ -191,24 +197,25 @@ pub fn conv1d_forward<R: Real>(x: &Tensor<R>, w: &Tensor<R>, stride: usize) -> T
     assert_eq!(x.shape[2], ci, "conv1d: x {:?} vs w {:?}", x.shape, w.shape);
     let n = x.shape[0];
     let (cols, to) = im2col(x, k, stride);
-    let mut y = vec![R::zero(); n * to * co];
     let kk = ci * k;
-    R::gemm(
-        n * to,
-        kk,
-        co,
-        R::one(),
-        &cols,
-        kk as isize,
-        1,
-        &w.data,
-        1,
-        kk as isize,
-        R::zero(),
-        &mut y,
-        co as isize,
-        1,
-    );
+    let y = vec_written(n * to * co, |y| {
+        R::gemm(
+            n * to,
+            kk,
+            co,
+            R::one(),
+            &cols,
+            kk as isize,
+            1,
+            &w.data,
+            1,
+            kk as isize,
+            R::zero(),
+            y,
+            co as isize,
+            1,
+        )
+    });
     Tensor::new(y, &[n, to, co])
 }
 
@@ -787,8 +794,8 @@ pub fn lane_conv_forward<R: Real>(x: &Tensor<R>, ws: &[&Tensor<R>], rels: &[CsrI
             );
             // Scratch rows: the gather writes row j of g before the GEMM reads it, and the GEMM
             // (beta = 0) writes the rows of p that the add-back reads.
-            let mut g = vec_written(n * c, |_| ());
-            let mut p = vec_written(n * o, |_| ());
+            let mut g = scratch(n * c);
+            let mut p = scratch(n * o);
             let mut act = Vec::with_capacity(n);
             for ((off, idx), w) in rels.iter().zip(&ws[1..]) {
                 // Only receivers with at least one sender get a product (at the larger dilations
