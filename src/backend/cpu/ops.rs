@@ -716,49 +716,6 @@ fn lc_rows(m: usize) -> usize {
     m.div_ceil(8).clamp(128, 1024)
 }
 
-/// Rows [r0, r1) of the LaneConv input stack of x[M, C]: [x | A₁x | … | A_{R−1}x], where block r
-/// of row i sums, in list order, the rows of x that relation r sends to i. Returned as a fresh
-/// buffer of (r1 − r0)·R·C values, each written exactly once or accumulated after its first
-/// write: the stacks (used by the backward) are the largest buffers of a step, and when the
-/// forward still used them, zero-filling them first showed as ~10% of its time in perf.
-fn lane_stack_rows<R: Real>(x: &[R], c: usize, rels: &[CsrIdx], r0: usize, r1: usize) -> Vec<R> {
-    let w = (rels.len() + 1) * c;
-    let len = (r1 - r0) * w;
-    let mut g: Vec<MaybeUninit<R>> = Vec::with_capacity(len);
-    // SAFETY: MaybeUninit needs no initialisation.
-    unsafe { g.set_len(len) };
-    let put = |dst: &mut [MaybeUninit<R>], src: &[R]| {
-        for (d, &v) in dst.iter_mut().zip(src) {
-            d.write(v);
-        }
-    };
-    for (i, gr) in (r0..r1).zip(g.chunks_mut(w)) {
-        put(&mut gr[..c], &x[i * c..(i + 1) * c]);
-        for (r, (off, idx)) in rels.iter().enumerate() {
-            let out = &mut gr[(r + 1) * c..(r + 2) * c];
-            let senders = &idx[off[i] as usize..off[i + 1] as usize];
-            let Some((&s0, rest)) = senders.split_first() else {
-                out.iter_mut().for_each(|d| {
-                    d.write(R::zero());
-                });
-                continue;
-            };
-            put(out, &x[s0 as usize * c..(s0 as usize + 1) * c]);
-            // SAFETY: every element of `out` was written just above.
-            let out: &mut [R] = unsafe { &mut *(out as *mut [MaybeUninit<R>] as *mut [R]) };
-            for &s in rest {
-                for (o, &v) in out.iter_mut().zip(&x[s as usize * c..(s as usize + 1) * c]) {
-                    *o = *o + v;
-                }
-            }
-        }
-    }
-    // SAFETY: all `len` elements are initialised (each row writes blocks 0..R in full), and
-    // MaybeUninit<R> has R's layout.
-    let mut g = std::mem::ManuallyDrop::new(g);
-    unsafe { Vec::from_raw_parts(g.as_mut_ptr() as *mut R, g.len(), g.capacity()) }
-}
-
 /// y[M, O] = x·W₀ᵀ + Σ_r (A_r x)·W_rᵀ, per block of rows (one block per task, the block's y
 /// cache-resident): y_b = x_b·W₀ᵀ, then y_b += (A_r x)_b·W_rᵀ relation by relation. That is the
 /// reference's order of accumulation (ctr first, then each relation added in turn), which keeps
@@ -847,11 +804,16 @@ pub fn lane_conv_forward<R: Real>(x: &Tensor<R>, ws: &[&Tensor<R>], rels: &[CsrI
     Tensor::new(y, &[m, o])
 }
 
-/// Backward of `lane_conv_forward`.
-/// - dx = Σ_r A_rᵀ (dy·W_r) = Σ_r (A_rᵀ dy)·W_r: the same block-stack GEMM as the forward, on dy
-///   with the transposed relations and the weights one under another [R·O, C].
-/// - dW[O, R·C] = dyᵀ·g: one partial per row block (the blocks are a function of M only),
-///   added in block order, so the sum is the same for any thread count.
+/// Backward of `lane_conv_forward`, on the rows that take part only (as the forward):
+/// - dx = dy·W₀ + Σ_r (A_rᵀ dy)·W_r, which is `lane_conv_forward` itself on dy with the
+///   transposed relations and the transposed weights;
+/// - dW_r = Σ_i dy_iᵀ (A_r x)_i over the receivers i of relation r (dW₀ over every row): per row
+///   block, the active rows of dy and of A_r x are gathered and multiplied, and the block
+///   partials are added in block order (the blocks are a function of M only), so the sum is
+///   the same for any thread count.
+///
+/// About a quarter of the rows of the dilated relations have no sender; the stacked form
+/// (every row, K = R·C) spent a quarter of its FLOPs on them.
 pub fn lane_conv_backward<R: Real>(
     x: &Tensor<R>,
     ws: &[&Tensor<R>],
@@ -862,86 +824,111 @@ pub fn lane_conv_backward<R: Real>(
 ) -> (Option<Tensor<R>>, Vec<Tensor<R>>) {
     let (m, c) = (x.rows(), x.cols());
     let (o, nr) = (ws[0].shape[0], ws.len());
-    let w = nr * c;
     assert_eq!(
         dy.len(),
         m * o,
         "lane_conv_backward: dy shape {:?}",
         dy.shape
     );
-    let rows = lc_rows(m);
     let dx = need_dx.then(|| {
-        // W_r [O, C] one under another is exactly the concatenation of their data.
-        let wv: Vec<R> = ws.iter().flat_map(|t| t.data.iter().copied()).collect();
-        let wo = nr * o;
-        // Each row block's GEMM (beta = 0) writes all of its rows.
-        let dx = vec_written(m * c, |dx| {
-            dx.par_chunks_mut(rows * c).enumerate().for_each(|(b, db)| {
-                let (r0, r1) = (b * rows, (b * rows + rows).min(m));
-                let h = lane_stack_rows(&dy.data, o, rels_t, r0, r1);
-                R::gemm_seq(
-                    r1 - r0,
-                    wo,
-                    c,
-                    R::one(),
-                    &h,
-                    wo as isize,
-                    1,
-                    &wv,
-                    c as isize,
-                    1,
-                    R::zero(),
-                    db,
-                    c as isize,
-                    1,
-                );
-            })
-        });
-        Tensor::new(dx, &x.shape)
+        let wt: Vec<Tensor<R>> = ws.iter().map(|w| transpose(w)).collect();
+        let wr: Vec<&Tensor<R>> = wt.iter().collect();
+        // [M, C], the shape of x.
+        lane_conv_forward(dy, &wr, rels_t)
     });
+    let rows = lc_rows(m);
     let nblk = m.div_ceil(rows);
-    let parts = vec_written(nblk * o * w, |parts| {
+    // parts[block][r] = dW_r partial [O, C] of the block.
+    let parts = vec_written(nblk * nr * o * c, |parts| {
         parts
-            .par_chunks_mut(o * w)
+            .par_chunks_mut(nr * o * c)
             .enumerate()
             .for_each(|(b, part)| {
                 let (r0, r1) = (b * rows, (b * rows + rows).min(m));
-                let g = lane_stack_rows(&x.data, c, rels, r0, r1);
-                // part[O, R·C] = dy[r0..r1]ᵀ · g
+                let n = r1 - r0;
+                // Relation 0 (the centre): every row of the block.
                 R::gemm_seq(
                     o,
-                    r1 - r0,
-                    w,
+                    n,
+                    c,
                     R::one(),
                     &dy.data[r0 * o..],
                     1,
                     o as isize,
-                    &g,
-                    w as isize,
+                    &x.data[r0 * c..],
+                    c as isize,
                     1,
                     R::zero(),
-                    part,
-                    w as isize,
+                    &mut part[..o * c],
+                    c as isize,
                     1,
                 );
+                let mut g = scratch(n * c);
+                let mut d = scratch(n * o);
+                let mut act = Vec::with_capacity(n);
+                for ((off, idx), pr) in rels.iter().zip(part[o * c..].chunks_mut(o * c)) {
+                    act.clear();
+                    act.extend((r0..r1).filter(|&i| off[i + 1] > off[i]));
+                    if act.is_empty() {
+                        pr.iter_mut().for_each(|v| *v = R::zero());
+                        continue;
+                    }
+                    let k = act.len();
+                    for ((&i, gr), dr) in act.iter().zip(g.chunks_mut(c)).zip(d.chunks_mut(o)) {
+                        let senders = &idx[off[i] as usize..off[i + 1] as usize];
+                        let s0 = senders[0] as usize;
+                        gr.copy_from_slice(&x.data[s0 * c..(s0 + 1) * c]);
+                        for &sv in &senders[1..] {
+                            let sv = sv as usize;
+                            for (a, &v) in gr.iter_mut().zip(&x.data[sv * c..(sv + 1) * c]) {
+                                *a = *a + v;
+                            }
+                        }
+                        dr.copy_from_slice(&dy.data[i * o..(i + 1) * o]);
+                    }
+                    // pr[O, C] = d[k, O]ᵀ · g[k, C]
+                    R::gemm_seq(
+                        o,
+                        k,
+                        c,
+                        R::one(),
+                        &d,
+                        1,
+                        o as isize,
+                        &g,
+                        c as isize,
+                        1,
+                        R::zero(),
+                        pr,
+                        c as isize,
+                        1,
+                    );
+                }
             })
     });
-    // (0 + the first partial is exact; with no rows at all dW is zero.)
-    let mut dw = vec![R::zero(); o * w];
-    for p in parts.chunks(o * w) {
-        for (a, &b) in dw.iter_mut().zip(p) {
-            *a = *a + b;
-        }
-    }
     let dws = (0..nr)
         .map(|r| {
-            let d: Vec<R> = (0..o)
-                .flat_map(|row| dw[row * w + r * c..row * w + (r + 1) * c].iter().copied())
-                .collect();
-            Tensor::new(d, &ws[r].shape)
+            // (0 + the first partial is exact; with no rows at all dW is zero.)
+            let mut dw = vec![R::zero(); o * c];
+            for p in parts.chunks(nr * o * c) {
+                for (a, &v) in dw.iter_mut().zip(&p[r * o * c..(r + 1) * o * c]) {
+                    *a = *a + v;
+                }
+            }
+            Tensor::new(dw, &ws[r].shape)
         })
         .collect();
     (dx, dws)
+}
+
+/// wᵀ of a row-major [O, C] matrix.
+fn transpose<R: Real>(w: &Tensor<R>) -> Tensor<R> {
+    let (o, c) = (w.shape[0], w.shape[1]);
+    let mut t = Vec::with_capacity(o * c);
+    for j in 0..c {
+        t.extend((0..o).map(|i| w.data[i * c + j]));
+    }
+    Tensor::new(t, &[c, o])
 }
 
 /// One Adam step, in the exact arithmetic of torch.optim.Adam (no weight decay, no amsgrad):
