@@ -365,7 +365,31 @@ fn gn_backward_chunk<R: Real>(
         &dyc[..n],
         &gamma[..n],
     );
-    for i in 0..n {
+    // Fixed-width groups of 8 (and a scalar tail): the shape LLVM vectorises; a plain
+    // indexed loop here stayed scalar with a branch per element.
+    const W: usize = 8;
+    let full = n - n % W;
+    let mut i = 0;
+    while i < full {
+        let mut d = [R::zero(); W];
+        for k in 0..W {
+            d[k] = if relu && yc[i + k] <= R::zero() {
+                R::zero()
+            } else {
+                dyc[i + k]
+            };
+        }
+        let (xs, gs) = (&xc[i..i + W], &gamma[i..i + W]);
+        let (pgs, pbs, dxs) = (&mut pg[i..i + W], &mut pb[i..i + W], &mut dxc[i..i + W]);
+        for k in 0..W {
+            let xh = (xs[k] - mean) * rstd;
+            pgs[k] = pgs[k] + d[k] * xh;
+            pbs[k] = pbs[k] + d[k];
+            dxs[k] = d[k] * gs[k];
+        }
+        i += W;
+    }
+    for i in full..n {
         let d = if relu && yc[i] <= R::zero() {
             R::zero()
         } else {
