@@ -734,8 +734,9 @@ pub fn dest_offsets<R: Real>(off: &Tensor<R>, ctrs: &Tensor<R>, k: usize) -> Ten
 }
 
 /// Rows per LaneConv block: about an eighth of the nodes (one block per task, enough tasks to
-/// balance the threads), at most 1,024 (a block's stack, rows × R·C values, is a task's scratch
-/// memory). A function of M only, so the results do not depend on the thread count.
+/// balance the threads), at most 1,024 (a block's gathered rows and products are a task's
+/// cache-resident scratch). A function of M only, so the results do not depend on the thread
+/// count.
 fn lc_rows(m: usize) -> usize {
     m.div_ceil(8).clamp(128, 1024)
 }
