@@ -95,6 +95,3 @@ fn main() {
     });
     time("relu_forward", &mut be, &|be| drop(be.relu_forward(&x)));
 }
-
-#[allow(dead_code)]
-fn _unused() {}

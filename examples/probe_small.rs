@@ -10,7 +10,7 @@ use lanegcn::data::preprocess::PreprocessConfig;
 use lanegcn::data::synthetic::{SyntheticConfig, SyntheticWorld};
 use lanegcn::data::Scenario;
 use lanegcn::eval::evaluate;
-use lanegcn::train::{train, NanPolicy, TrainOptions};
+use lanegcn::train::{train, TrainOptions};
 fn env(k: &str, d: f64) -> f64 {
     std::env::var(k)
         .ok()
@@ -56,15 +56,8 @@ fn main() {
     let opts = TrainOptions {
         epochs,
         batch_size: env("BS", 8.0) as usize,
-        seed: 0,
         out: out.clone(),
-        resume: None,
-        log_every: 1,
-        checkpoint_every: 0,
-        nan_policy: NanPolicy::Stop,
-        max_skipped: 0,
-        progress: false,
-        max_steps: None,
+        ..Default::default()
     };
     let mut be = CpuBackend::<f32>::new();
     let t = std::time::Instant::now();

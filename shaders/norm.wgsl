@@ -67,12 +67,7 @@ fn group_norm_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgr
     let variance = wg_sum(q, lid) / nf;
     let rstd = 1.0 / sqrt(variance + 1e-5);
     for (var j = lid; j < f; j += WG) {
-        let ch = j % P.c;
-        var h = (x[base + j] - mean) * rstd * gamma[ch] + beta[ch];
-        if P.relu != 0u {
-            h = max(h, 0.0);
-        }
-        y_out[base + j] = h;
+        y_out[base + j] = gn_out(base, j, mean, rstd);
     }
     if lid == 0u {
         stats_out[2u * row] = mean;
@@ -86,6 +81,23 @@ fn masked_dy(i: u32) -> f32 {
         return 0.0;
     }
     return dy[i];
+}
+
+// Output j of a row starting at `base`: x̂·γ + β, then ReLU if asked (both forward kernels).
+fn gn_out(base: u32, j: u32, mean: f32, rstd: f32) -> f32 {
+    let ch = j % P.c;
+    var h = (x[base + j] - mean) * rstd * gamma[ch] + beta[ch];
+    if P.relu != 0u {
+        h = max(h, 0.0);
+    }
+    return h;
+}
+
+// dx of element j of a row, given the row's mean(g) and mean(g·x̂) (both backward kernels).
+fn gn_dx(base: u32, j: u32, mean: f32, rstd: f32, mg: f32, mgx: f32) -> f32 {
+    let g = masked_dy(base + j) * gamma[j % P.c];
+    let xh = (x[base + j] - mean) * rstd;
+    return rstd * (g - mg - xh * mgx);
 }
 
 // dx = rstd·(g − mean(g) − x̂·mean(g·x̂)), g = dy·γ.
@@ -111,9 +123,7 @@ fn group_norm_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workg
     let mg = wg_sum(sg, lid) / nf;
     let mgx = wg_sum(sgx, lid) / nf;
     for (var j = lid; j < f; j += WG) {
-        let g = masked_dy(base + j) * gamma[j % P.c];
-        let xh = (x[base + j] - mean) * rstd;
-        dx[base + j] = rstd * (g - mg - xh * mgx);
+        dx[base + j] = gn_dx(base, j, mean, rstd, mg, mgx);
     }
 }
 
@@ -142,12 +152,7 @@ fn group_norm_forward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_w
     }
     let rstd = 1.0 / sqrt(q / nf + 1e-5);
     for (var j = 0u; j < f; j++) {
-        let ch = j % P.c;
-        var h = (x[base + j] - mean) * rstd * gamma[ch] + beta[ch];
-        if P.relu != 0u {
-            h = max(h, 0.0);
-        }
-        y_out[base + j] = h;
+        y_out[base + j] = gn_out(base, j, mean, rstd);
     }
     stats_out[2u * row] = mean;
     stats_out[2u * row + 1u] = rstd;
@@ -174,9 +179,7 @@ fn group_norm_backward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_
     let mg = sg / nf;
     let mgx = sgx / nf;
     for (var j = 0u; j < f; j++) {
-        let g = masked_dy(base + j) * gamma[j % P.c];
-        let xh = (x[base + j] - mean) * rstd;
-        dx[base + j] = rstd * (g - mg - xh * mgx);
+        dx[base + j] = gn_dx(base, j, mean, rstd, mg, mgx);
     }
 }
 

@@ -47,6 +47,27 @@ pub struct TrainOptions {
     pub max_steps: Option<u64>,
 }
 
+/// For library callers and tests: one epoch, batch 32, seed 0, `runs/latest`, a log line
+/// and no progress bar per step, checkpoints at epoch ends only, stop at the first non-finite
+/// batch. The command line sets every field itself.
+impl Default for TrainOptions {
+    fn default() -> Self {
+        TrainOptions {
+            epochs: 1,
+            batch_size: 32,
+            seed: 0,
+            out: PathBuf::from("runs/latest"),
+            resume: None,
+            log_every: 1,
+            checkpoint_every: 0,
+            nan_policy: NanPolicy::Stop,
+            max_skipped: 0,
+            progress: false,
+            max_steps: None,
+        }
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct TrainSummary {
     pub steps: u64,

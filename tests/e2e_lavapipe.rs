@@ -17,7 +17,7 @@ use lanegcn::data::preprocess::PreprocessConfig;
 use lanegcn::data::synthetic::{SyntheticConfig, SyntheticWorld};
 use lanegcn::data::Scenario;
 use lanegcn::eval::evaluate;
-use lanegcn::train::{train, NanPolicy, TrainOptions};
+use lanegcn::train::{train, TrainOptions};
 
 #[test]
 fn trains_on_the_gpu_backend_like_the_cpu_backend() {
@@ -56,15 +56,8 @@ fn trains_on_the_gpu_backend_like_the_cpu_backend() {
     let opts = TrainOptions {
         epochs: 10,
         batch_size: 8,
-        seed: 0,
         out: out.clone(),
-        resume: None,
-        log_every: 1,
-        checkpoint_every: 0,
-        nan_policy: NanPolicy::Stop,
-        max_skipped: 0,
-        progress: false,
-        max_steps: None,
+        ..Default::default()
     };
     let mut be =
         GpuBackend::new().expect("no wgpu adapter: install mesa-vulkan-drivers (lavapipe)");

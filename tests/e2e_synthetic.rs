@@ -8,7 +8,7 @@ use lanegcn::backend::cpu::CpuBackend;
 use lanegcn::config::{Config, ModelConfig};
 use lanegcn::data::source::{DataSource, LoadOptions};
 use lanegcn::eval::evaluate;
-use lanegcn::train::{train, NanPolicy, TrainOptions};
+use lanegcn::train::{train, TrainOptions};
 
 #[test]
 fn trains_on_synthetic_and_beats_both_baselines() {
@@ -34,15 +34,8 @@ fn trains_on_synthetic_and_beats_both_baselines() {
     let opts = TrainOptions {
         epochs: 12,
         batch_size: 16,
-        seed: 0,
         out: out.clone(),
-        resume: None,
-        log_every: 1,
-        checkpoint_every: 0,
-        nan_policy: NanPolicy::Stop,
-        max_skipped: 0,
-        progress: false,
-        max_steps: None,
+        ..Default::default()
     };
     let mut be = CpuBackend::<f32>::new();
     let s = train(&mut be, &cfg, &opts, &tr, Some(&va)).unwrap();

@@ -6,7 +6,7 @@ use lanegcn::backend::gpu::GpuBackend;
 use lanegcn::config::{Config, ModelConfig};
 use lanegcn::data::toy::toy_scenario;
 use lanegcn::data::Scenario;
-use lanegcn::train::{train, NanPolicy, TrainOptions};
+use lanegcn::train::{train, TrainOptions};
 use std::path::PathBuf;
 
 fn tiny() -> Config {
@@ -24,17 +24,11 @@ fn toy_set(n: usize, cfg: &ModelConfig) -> Vec<Scenario> {
 
 fn opts(out: PathBuf, resume: Option<PathBuf>) -> TrainOptions {
     TrainOptions {
-        epochs: 1,
         batch_size: 2,
         seed: 5,
         out,
         resume,
-        log_every: 1,
-        checkpoint_every: 0,
-        nan_policy: NanPolicy::Stop,
-        max_skipped: 0,
-        progress: false,
-        max_steps: None,
+        ..Default::default()
     }
 }
 

@@ -29,13 +29,9 @@ fn opts(out: PathBuf, epochs: usize, bs: usize) -> TrainOptions {
         batch_size: bs,
         seed: 7,
         out,
-        resume: None,
-        log_every: 1,
-        checkpoint_every: 0,
         nan_policy: NanPolicy::Skip,
         max_skipped: 5,
-        progress: false,
-        max_steps: None,
+        ..Default::default()
     }
 }
 

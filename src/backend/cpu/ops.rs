@@ -733,6 +733,19 @@ pub fn dest_offsets<R: Real>(off: &Tensor<R>, ctrs: &Tensor<R>, k: usize) -> Ten
     Tensor::new(e, &[n * k, 2])
 }
 
+/// out = Σ of the rows `senders` (non-empty, summed in list order as the reference's
+/// index_add_ does) of the row-major x with rows of out.len() values.
+fn sum_senders<R: Real>(out: &mut [R], x: &[R], senders: &[u32]) {
+    let c = out.len();
+    let row = |s: u32| &x[s as usize * c..(s as usize + 1) * c];
+    out.copy_from_slice(row(senders[0]));
+    for &s in &senders[1..] {
+        for (o, &v) in out.iter_mut().zip(row(s)) {
+            *o = *o + v;
+        }
+    }
+}
+
 /// Rows per LaneConv block: about an eighth of the nodes (one block per task, enough tasks to
 /// balance the threads), at most 1,024 (a block's gathered rows and products are a task's
 /// cache-resident scratch). A function of M only, so the results do not depend on the thread
@@ -789,18 +802,7 @@ pub fn lane_conv_forward<R: Real>(x: &Tensor<R>, ws: &[&Tensor<R>], rels: &[CsrI
                 }
                 let k = act.len();
                 for (&i, out) in act.iter().zip(g.chunks_mut(c)) {
-                    let senders = &idx[off[i] as usize..off[i + 1] as usize];
-                    out.copy_from_slice(
-                        &x.data[senders[0] as usize * c..(senders[0] as usize + 1) * c],
-                    );
-                    for &s in &senders[1..] {
-                        for (o, &v) in out
-                            .iter_mut()
-                            .zip(&x.data[s as usize * c..(s as usize + 1) * c])
-                        {
-                            *o = *o + v;
-                        }
-                    }
+                    sum_senders(out, &x.data, &idx[off[i] as usize..off[i + 1] as usize]);
                 }
                 R::gemm_seq(
                     k,
@@ -900,15 +902,7 @@ pub fn lane_conv_backward<R: Real>(
                     }
                     let k = act.len();
                     for ((&i, gr), dr) in act.iter().zip(g.chunks_mut(c)).zip(d.chunks_mut(o)) {
-                        let senders = &idx[off[i] as usize..off[i + 1] as usize];
-                        let s0 = senders[0] as usize;
-                        gr.copy_from_slice(&x.data[s0 * c..(s0 + 1) * c]);
-                        for &sv in &senders[1..] {
-                            let sv = sv as usize;
-                            for (a, &v) in gr.iter_mut().zip(&x.data[sv * c..(sv + 1) * c]) {
-                                *a = *a + v;
-                            }
-                        }
+                        sum_senders(gr, &x.data, &idx[off[i] as usize..off[i + 1] as usize]);
                         dr.copy_from_slice(&dy.data[i * o..(i + 1) * o]);
                     }
                     // pr[O, C] = d[k, O]ᵀ · g[k, C]

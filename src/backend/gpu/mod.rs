@@ -183,12 +183,18 @@ fn grid1(n: usize) -> [u32; 3] {
 /// longer rows (ActorNet's T×C maps) one 64-thread workgroup each (see norm.wgsl).
 const GN_ROW_MAX: usize = 256;
 
-/// The GroupNorm kernel and grid for `n` rows of `f` values: `{base}_rows` for short rows.
-fn gn_entry(base: &'static str, n: usize, f: usize) -> (&'static str, [u32; 3]) {
-    match (base, f <= GN_ROW_MAX) {
-        ("group_norm_forward", true) => ("group_norm_forward_rows", grid1(n)),
-        ("group_norm_backward", true) => ("group_norm_backward_rows", grid1(n)),
-        _ => (base, grid_rows(n)),
+/// The GroupNorm kernel and grid for `n` rows of `f` values: `rows` (one invocation per row)
+/// for short rows, else `per_wg` (one workgroup per row).
+fn gn_entry(
+    n: usize,
+    f: usize,
+    per_wg: &'static str,
+    rows: &'static str,
+) -> (&'static str, [u32; 3]) {
+    if f <= GN_ROW_MAX {
+        (rows, grid1(n))
+    } else {
+        (per_wg, grid_rows(n))
     }
 }
 
@@ -991,7 +997,7 @@ impl Backend for GpuBackend {
             self.rw(4, &y),
             self.rw(5, &stats),
         ];
-        let (entry, grid) = gn_entry("group_norm_forward", n, fw);
+        let (entry, grid) = gn_entry(n, fw, "group_norm_forward", "group_norm_forward_rows");
         self.launch(Shader::Norm, entry, &p, &binds, grid);
         (y, stats)
     }
@@ -1018,7 +1024,7 @@ impl Backend for GpuBackend {
             self.ro(8, dy),
             self.rw(9, &dx),
         ];
-        let (entry, grid) = gn_entry("group_norm_backward", n, fw);
+        let (entry, grid) = gn_entry(n, fw, "group_norm_backward", "group_norm_backward_rows");
         self.launch(Shader::Norm, entry, &p, &binds, grid);
         let part = self.alloc(&[chunks.max(1), 2 * c], "group_norm dγ/dβ partials");
         let binds = [
