@@ -151,15 +151,15 @@ fn bench(c: &mut Criterion) {
 
     // LaneConv with the default 14 relations (6 scales pre/suc + left/right).
     let mut ws = vec![w.clone()];
-    let mut rels = Vec::new();
-    let mut rels_t = Vec::new();
+    let mut csrs = Vec::new();
+    let mut trs = Vec::new();
     for r in 0..14 {
         let csr = chain(n, 1 << (r % 6));
-        let tr = csr.transpose(n);
-        rels.push((g.upload_idx(&csr.offsets), g.upload_idx(&csr.idx)));
-        rels_t.push((g.upload_idx(&tr.offsets), g.upload_idx(&tr.idx)));
+        trs.push(csr.transpose(n));
+        csrs.push(csr);
         ws.push(g.upload(&rnd(10 + r, C * C), &[C, C]));
     }
+    let rels = g.lane_relations(&csrs, &trs, n, C);
     let wr: Vec<_> = ws.iter().collect();
     grp.throughput(Throughput::Elements((15 * 3 * 2 * n * C * C) as u64));
     grp.bench_function(
@@ -167,7 +167,7 @@ fn bench(c: &mut Criterion) {
         |bn| {
             bn.iter(|| {
                 let _y = g.lane_conv_forward(&x, &wr, &rels);
-                let _d = g.lane_conv_backward(&x, &wr, &rels, &rels_t, &dy, true);
+                let _d = g.lane_conv_backward(&x, &wr, &rels, &dy, true);
                 g.sync();
             })
         },
@@ -252,7 +252,7 @@ fn bench(c: &mut Criterion) {
         let (y, st) = g.group_norm_forward(&x, &gm, &b, true);
         let _ = g.group_norm_backward(&x, &gm, &st, &y, &dy, true);
         let _ = g.lane_conv_forward(&x, &wr, &rels);
-        let _ = g.lane_conv_backward(&x, &wr, &rels, &rels_t, &dy, true);
+        let _ = g.lane_conv_backward(&x, &wr, &rels, &dy, true);
         let _ = g.pair_add(&pa, &x, &it, &xa, &ic);
         let _ = g.pred_loss(&off, &cls, &inp, &lp);
         g.adam_step(

@@ -21,14 +21,15 @@ fn main() {
     let maps = MapStore::new(root.join("map_files"));
     let pcfg = PreprocessConfig::av1();
     let cfg = Config::default();
-    let files = av1_csvs(&root.join("train")).expect("train csvs");
+    let split = std::env::var("SPLIT").unwrap_or_else(|_| "train".into());
+    let files = av1_csvs(&root.join(&split)).expect("csvs");
     let sc: Vec<Scenario> = files
         .par_iter()
         .map(|p| load_scenario(p, &maps, &pcfg).expect("load"))
         .collect();
     let n = sc.len() as f64;
     let mean = |f: &dyn Fn(&Scenario) -> usize| sc.iter().map(f).sum::<usize>() as f64 / n;
-    println!("{} train sequences", sc.len());
+    println!("{} {split} sequences", sc.len());
     println!(
         "per sequence: actors {:.1}, actors with a future step >= 1 {:.1}, nodes {:.0}, lanes {:.0}",
         mean(&|s| s.num_actors),

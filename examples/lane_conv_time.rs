@@ -30,11 +30,7 @@ fn main() {
         })
         .collect();
     let wr: Vec<_> = ws.iter().collect();
-    let rels: Vec<_> = b
-        .relations
-        .iter()
-        .map(|r| (be.upload_idx(&r.offsets), be.upload_idx(&r.idx)))
-        .collect();
+    let rels = be.lane_relations(&b.relations, &b.relations_t, m, c);
     let active: usize = b
         .relations
         .iter()

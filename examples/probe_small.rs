@@ -3,7 +3,9 @@
 //! lavapipe): the sizing study behind the lavapipe end-to-end test. Settings by environment
 //! variable, e.g. `EPOCHS=50 LRE=40 cargo run --release --example probe_small`:
 //! CH (32), SCALES (2), BLOCKS (2), ATT (1), EPOCHS (10), LR (5e-3), LR2 (1e-3), LRE (8),
-//! CROP half-width in m (40), A0/A1 actors per scene (4/8), NTR training scenes (96), BS (8).
+//! CROP half-width in m (40), A0/A1 actors per scene (4/8), NTR training scenes (96), NVA
+//! held-out scenes (32), BS (8),
+//! GPU=1 to train on the GPU backend (the best adapter, lavapipe here) instead of the CPU.
 use lanegcn::backend::cpu::CpuBackend;
 use lanegcn::config::{Config, ModelConfig};
 use lanegcn::data::preprocess::PreprocessConfig;
@@ -50,7 +52,7 @@ fn main() {
         (0..n).map(|i| world.scenario(i, &pc).unwrap()).collect()
     };
     let tr = load(env("NTR", 96.0) as u64, 0);
-    let va = load(32, 99);
+    let va = load(env("NVA", 32.0) as u64, 99);
     let nodes: usize = tr.iter().map(|s| s.graph.num_nodes).sum::<usize>() / tr.len();
     let out = std::env::temp_dir().join(format!("probe-{}", std::process::id()));
     let opts = TrainOptions {
@@ -59,9 +61,14 @@ fn main() {
         out: out.clone(),
         ..Default::default()
     };
-    let mut be = CpuBackend::<f32>::new();
     let t = std::time::Instant::now();
-    let s = train(&mut be, &cfg, &opts, &tr, Some(&va)).unwrap();
+    let mut be = CpuBackend::<f32>::new();
+    let s = if env("GPU", 0.0) > 0.0 {
+        let mut g = lanegcn::backend::gpu::GpuBackend::new().expect("wgpu adapter");
+        train(&mut g, &cfg, &opts, &tr, Some(&va)).unwrap()
+    } else {
+        train(&mut be, &cfg, &opts, &tr, Some(&va)).unwrap()
+    };
     let dt = t.elapsed().as_secs_f64();
     let fdes: Vec<String> = s
         .val

@@ -36,6 +36,11 @@ pub struct BenchReport {
     pub peak_memory_kind: String,
     /// One profiled training step (the backend synced at each boundary), milliseconds per stage.
     pub stages_ms: Vec<(String, f64)>,
+    /// GPU: compute dispatches per training step, and the host milliseconds per step spent
+    /// recording and submitting them (bind groups, encoding): the CPU-side floor of a step
+    /// on any adapter.
+    pub dispatches_per_step: Option<u64>,
+    pub host_record_ms_per_step: Option<f64>,
 }
 
 pub struct BenchOptions {
@@ -151,11 +156,22 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
     train_step(be, &mut model, None);
     train_step(be, &mut model, None);
     let mut train = Vec::new();
+    let before = be.dispatch_stats();
     for _ in 0..opt.steps.max(1) {
         let t = Instant::now();
         train_step(be, &mut model, None);
         train.push(t.elapsed().as_secs_f64());
     }
+    let per_step = match (before, be.dispatch_stats()) {
+        (Some((d0, h0)), Some((d1, h1))) => {
+            let n = opt.steps.max(1) as f64;
+            (
+                Some(((d1 - d0) as f64 / n).round() as u64),
+                Some((h1 - h0) / n * 1e3),
+            )
+        }
+        _ => (None, None),
+    };
     let mut stages = Vec::new();
     train_step(be, &mut model, Some(&mut stages));
     let mut fwd = Vec::new();
@@ -188,6 +204,8 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
         peak_memory_bytes: peak,
         peak_memory_kind: kind.into(),
         stages_ms: stages,
+        dispatches_per_step: per_step.0,
+        host_record_ms_per_step: per_step.1,
     })
 }
 
@@ -217,6 +235,13 @@ impl BenchReport {
                 "peak memory: {:.1} MiB ({})\n",
                 b as f64 / 1048576.0,
                 self.peak_memory_kind
+            );
+        }
+        if let (Some(d), Some(h)) = (self.dispatches_per_step, self.host_record_ms_per_step) {
+            s += &format!(
+                "host: {d} dispatches per training step, {h:.1} ms recording and submitting them \
+                 ({:.1} µs per dispatch)\n",
+                1e3 * h / d.max(1) as f64
             );
         }
         let total: f64 = self.stages_ms.iter().map(|x| x.1).sum();

@@ -94,8 +94,11 @@ impl Default for LossConfig {
 #[serde(default, deny_unknown_fields)]
 pub struct OptimConfig {
     /// Learning rates of the step schedule: `lr[i]` applies before epoch `lr_epochs[i]`.
+    /// With `schedule = "cosine"`: `[peak, floor]`, reached at epochs 0 and `lr_epochs[0]`.
     pub lr: Vec<f32>,
     pub lr_epochs: Vec<f32>,
+    /// `step` (the reference's StepLR, the default) or `cosine` (beyond the recipe).
+    pub schedule: LrSchedule,
     pub beta1: f32,
     pub beta2: f32,
     pub eps: f32,
@@ -106,6 +109,7 @@ impl Default for OptimConfig {
         OptimConfig {
             lr: vec![1e-3, 1e-4],
             lr_epochs: vec![32.0],
+            schedule: LrSchedule::Step,
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-8,
@@ -113,11 +117,37 @@ impl Default for OptimConfig {
     }
 }
 
+/// The learning-rate schedule.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, Default, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// Piecewise constant: `lr[i]` before epoch `lr_epochs[i]` (the reference's StepLR).
+    #[default]
+    Step,
+    /// Half a cosine from `lr[0]` at epoch 0 down to `lr[1]` at epoch `lr_epochs[0]`, then
+    /// `lr[1]`: lr(e) = lr1 + (lr0 − lr1)(1 + cos(π e / E)) / 2.
+    Cosine,
+}
+
 impl OptimConfig {
-    /// The reference's StepLR: the first lr whose milestone is above `epoch`.
+    /// The learning rate at a (fractional) epoch. Step: the reference's StepLR, the first lr
+    /// whose milestone is above `epoch`. Cosine: see [`LrSchedule::Cosine`].
     pub fn lr_at(&self, epoch: f32) -> f32 {
-        let idx = self.lr_epochs.iter().take_while(|&&e| epoch >= e).count();
-        self.lr[idx.min(self.lr.len() - 1)]
+        match self.schedule {
+            LrSchedule::Step => {
+                let idx = self.lr_epochs.iter().take_while(|&&e| epoch >= e).count();
+                self.lr[idx.min(self.lr.len() - 1)]
+            }
+            LrSchedule::Cosine => {
+                let (hi, lo, end) = (
+                    self.lr[0] as f64,
+                    self.lr[1] as f64,
+                    self.lr_epochs[0] as f64,
+                );
+                let f = (epoch as f64 / end).clamp(0.0, 1.0);
+                (lo + 0.5 * (hi - lo) * (1.0 + (std::f64::consts::PI * f).cos())) as f32
+            }
+        }
     }
 }
 
@@ -231,6 +261,14 @@ impl Config {
         if let Some(v) = o.lr.iter().chain(&o.lr_epochs).find(|v| !v.is_finite()) {
             bail!("optim.lr / optim.lr_epochs contain {v}: expected finite numbers");
         }
+        if o.schedule == LrSchedule::Cosine && (o.lr.len() != 2 || o.lr_epochs[0] <= 0.0) {
+            bail!(
+                "optim.schedule = \"cosine\" needs lr = [peak, floor] and lr_epochs = [E] with E > 0 \
+                 (the epoch at which the floor is reached), found lr {:?}, lr_epochs {:?}",
+                o.lr,
+                o.lr_epochs
+            );
+        }
         for (name, v) in [("optim.beta1", o.beta1), ("optim.beta2", o.beta2)] {
             if !(0.0..1.0).contains(&v) {
                 bail!("{name} = {v}: expected 0 <= {name} < 1");
@@ -240,5 +278,44 @@ impl Config {
             bail!("optim.eps = {}: expected a positive finite number", o.eps);
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn step_schedule_is_the_reference_steplr() {
+        let o = OptimConfig {
+            lr: vec![1e-3, 1e-4],
+            lr_epochs: vec![13.0],
+            ..Default::default()
+        };
+        assert_eq!(o.lr_at(0.0), 1e-3);
+        assert_eq!(o.lr_at(12.99), 1e-3);
+        assert_eq!(o.lr_at(13.0), 1e-4);
+        assert_eq!(o.lr_at(100.0), 1e-4);
+    }
+
+    #[test]
+    fn cosine_schedule_runs_from_peak_to_floor() {
+        let o = OptimConfig {
+            lr: vec![1e-3, 1e-5],
+            lr_epochs: vec![16.0],
+            schedule: LrSchedule::Cosine,
+            ..Default::default()
+        };
+        let close = |a: f32, b: f64| ((a as f64 - b).abs() / b) < 1e-5;
+        assert!(close(o.lr_at(0.0), 1e-3));
+        assert!(close(o.lr_at(8.0), 0.5 * (1e-3 + 1e-5)));
+        // cos(pi/4) at a quarter of the way.
+        let q = 1e-5 + 0.5 * (1e-3 - 1e-5) * (1.0 + std::f64::consts::FRAC_1_SQRT_2);
+        assert!(close(o.lr_at(4.0), q));
+        assert!(close(o.lr_at(16.0), 1e-5));
+        assert!(close(o.lr_at(20.0), 1e-5));
+        // Monotone non-increasing over the run.
+        let lrs: Vec<f32> = (0..=64).map(|i| o.lr_at(i as f32 * 0.25)).collect();
+        assert!(lrs.windows(2).all(|w| w[1] <= w[0]));
     }
 }

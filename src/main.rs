@@ -97,6 +97,11 @@ enum Cmd {
         /// Epochs at which the learning rate steps, comma separated (e.g. 32).
         #[arg(long, value_delimiter = ',')]
         lr_epochs: Option<Vec<f32>>,
+        /// Learning-rate schedule: `step` (the reference's, default) or `cosine` (from the
+        /// first --lr at epoch 0 down to the second at the --lr-epochs epoch; config key
+        /// optim.schedule).
+        #[arg(long, value_enum)]
+        lr_schedule: Option<lanegcn::config::LrSchedule>,
         /// Rotation augmentation: rotate each training scenario's agent frame by a random angle
         /// in [−DEG, DEG] degrees, fresh per scenario and step (default 0 = off, as in the
         /// reference recipe; config key augment.rot_deg).
@@ -374,6 +379,7 @@ fn run() -> Result<()> {
             batch_size,
             lr,
             lr_epochs,
+            lr_schedule,
             rot_aug,
             device,
             adapter,
@@ -393,9 +399,11 @@ fn run() -> Result<()> {
             if let Some(e) = lr_epochs {
                 cfg.optim.lr_epochs = e;
             }
+            if let Some(sch) = lr_schedule {
+                cfg.optim.schedule = sch;
+            }
             if let Some(r) = rot_aug {
                 cfg.augment.rot_deg = r;
-                cfg.validate()?;
             }
             let synthetic = data.data.starts_with("synthetic");
             // Defaults sized so the synthetic demo finishes in minutes.
@@ -407,6 +415,7 @@ fn run() -> Result<()> {
             if cfg.optim.lr.len() != cfg.optim.lr_epochs.len() + 1 {
                 bail!("--lr needs one more value than --lr-epochs");
             }
+            cfg.validate()?;
             let gpu = match device {
                 Device::Cpu => None,
                 Device::Gpu => match open_gpu(adapter.as_deref()) {

@@ -382,20 +382,20 @@ fn lane_conv_case<B: Backend>(be: &mut B, m: usize, c: usize, nrel: usize) -> Ou
     for r in 0..=nrel {
         ws.push(be.upload(&rnd(s + 10 + r as u64, c * c, -0.3, 0.3), &[c, c]));
     }
-    let mut rels = Vec::new();
-    let mut rels_t = Vec::new();
+    let mut csrs = Vec::new();
+    let mut trs = Vec::new();
     for r in 0..nrel {
         // Relation 1 is empty, as a far dilation often is.
         let nnz = if r == 1 { 0 } else { m + r * 3 };
         let csr = rand_csr(s + 100 + r as u64, m, m, nnz);
-        let tr = csr.transpose(m);
-        rels.push((be.upload_idx(&csr.offsets), be.upload_idx(&csr.idx)));
-        rels_t.push((be.upload_idx(&tr.offsets), be.upload_idx(&tr.idx)));
+        trs.push(csr.transpose(m));
+        csrs.push(csr);
     }
+    let rels = be.lane_relations(&csrs, &trs, m, c);
     let wr: Vec<&B::T> = ws.iter().collect();
     let y = be.lane_conv_forward(&x, &wr, &rels);
     let dy = be.upload(&rnd(s + 1, m * c, -1.0, 1.0), &[m, c]);
-    let (dx, dws) = be.lane_conv_backward(&x, &wr, &rels, &rels_t, &dy, true);
+    let (dx, dws) = be.lane_conv_backward(&x, &wr, &rels, &dy, true);
     let mut v = Vec::new();
     out(be, &mut v, "y", &y, Tol::Rel(1e-5));
     out(be, &mut v, "dx", &dx.unwrap(), Tol::Rel(1e-5));
@@ -408,7 +408,13 @@ fn lane_conv_case<B: Backend>(be: &mut B, m: usize, c: usize, nrel: usize) -> Ou
 #[test]
 fn lane_conv_forward_backward() {
     let g = &mut gpu();
-    for &(m, c, nrel) in &[(1, 4, 2), (37, 16, 3), (300, 128, 4), (0, 8, 2)] {
+    for &(m, c, nrel) in &[
+        (1, 4, 2),
+        (37, 16, 3),
+        (300, 128, 4),
+        (0, 8, 2),
+        (500, 32, 14),
+    ] {
         check!(
             g,
             format!("lane_conv m={m} c={c} rels={nrel}"),
@@ -418,6 +424,22 @@ fn lane_conv_forward_backward() {
             nrel
         );
     }
+    // The stacked products Z = N × (relations·C) split into chunks of relations when they
+    // would pass the binding limit: 300 nodes × 128 channels × 4 B = 150 KiB per relation,
+    // so a 400 KiB limit gives chunks of 2 (the 5 stacked relations: 2 + 2 + 1), and a
+    // 160 KiB limit one relation per chunk.
+    for limit in [400 << 10, 160 << 10] {
+        g.set_binding_limit(Some(limit));
+        check!(
+            g,
+            format!("lane_conv m=300 c=128 rels=4, binding limit {limit} B"),
+            lane_conv_case,
+            300,
+            128,
+            4
+        );
+    }
+    g.set_binding_limit(None);
 }
 
 // ---------------------------------------------------------------- loss

@@ -411,6 +411,17 @@ fn config_validation() {
         &err_of(Config::from_text("[augment]\nrot_deg = 720.0\n", false)),
         &["augment.rot_deg = 720", "0 to 180"],
     );
+    has(
+        &err_of(Config::from_text(
+            "[optim]\nschedule = \"cosine\"\nlr = [1e-3, 1e-4, 1e-5]\nlr_epochs = [8.0, 12.0]\n",
+            false,
+        )),
+        &["optim.schedule = \"cosine\"", "[peak, floor]"],
+    );
+    has(
+        &err_of(Config::from_text("[optim]\nschedule = \"linear\"\n", false)),
+        &["schedule", "linear"],
+    );
     assert_eq!(
         Config::from_text("[augment]\nrot_deg = 30.0\n", false)
             .unwrap()

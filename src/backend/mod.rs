@@ -104,6 +104,9 @@ pub struct AdamParams {
 pub trait Backend {
     type T: Clone;
     type I: Clone;
+    /// The LaneConv relations of a batch in the form this backend's kernels read
+    /// (see [`Backend::lane_relations`]).
+    type R: Clone;
 
     fn name(&self) -> String;
     fn shape<'a>(&self, t: &'a Self::T) -> &'a [usize];
@@ -210,22 +213,28 @@ pub trait Backend {
     /// ctrs[N, 2], evaluated in that order as the reference does. Detached: no backward.
     fn dest_offsets(&mut self, off: &Self::T, ctrs: &Self::T, k: usize) -> Self::T;
 
-    /// LaneConv: y[M, C] = x·W₀ᵀ + Σ_r (A_r x)·W_rᵀ, with W₀ = ws[0] the centre weight and
-    /// ws[r+1] the weight of relation r (CSR `rels[r]` = (offsets, idx)). Plain sums.
-    fn lane_conv_forward(
+    /// The relations of a batch for LaneConv, prepared once per batch: `rels[r]` is the CSR
+    /// of relation r (receiver rows, sender indices), `rels_t[r]` its transpose, over
+    /// `num_nodes` nodes, for LaneConvs `channels` wide. The CPU keeps the per-relation CSRs;
+    /// the GPU builds the stacked form (centre plus all relations in one CSR, see
+    /// `lane_conv_forward` in src/backend/gpu/mod.rs).
+    fn lane_relations(
         &mut self,
-        x: &Self::T,
-        ws: &[&Self::T],
-        rels: &[(Self::I, Self::I)],
-    ) -> Self::T;
-    /// Returns (dx if `need_dx`, dW for each of ws). `rels_t` are the transposed relations.
-    /// The relation aggregates A_r x are recomputed here rather than stored.
+        rels: &[Csr],
+        rels_t: &[Csr],
+        num_nodes: usize,
+        channels: usize,
+    ) -> Self::R;
+    /// LaneConv: y[M, C] = x·W₀ᵀ + Σ_r (A_r x)·W_rᵀ, with W₀ = ws[0] the centre weight and
+    /// ws[r+1] the weight of relation r. Plain sums.
+    fn lane_conv_forward(&mut self, x: &Self::T, ws: &[&Self::T], rels: &Self::R) -> Self::T;
+    /// Returns (dx if `need_dx`, dW for each of ws). Nothing of the forward is stored: the
+    /// relation aggregates are recomputed (CPU) or the transposed gather is applied (GPU).
     fn lane_conv_backward(
         &mut self,
         x: &Self::T,
         ws: &[&Self::T],
-        rels: &[(Self::I, Self::I)],
-        rels_t: &[(Self::I, Self::I)],
+        rels: &Self::R,
         dy: &Self::T,
         need_dx: bool,
     ) -> (Option<Self::T>, Vec<Self::T>);
@@ -249,6 +258,12 @@ pub trait Backend {
 
     /// Bytes of device memory the backend holds for tensors, where it knows (the GPU pool).
     fn device_bytes(&self) -> Option<u64> {
+        None
+    }
+
+    /// (dispatches recorded so far, host seconds spent recording and submitting them) on
+    /// backends that record command lists; None on the CPU.
+    fn dispatch_stats(&self) -> Option<(u64, f64)> {
         None
     }
 

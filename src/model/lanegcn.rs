@@ -42,8 +42,8 @@ pub struct DevBatch<B: Backend> {
     pub node_ctrs: B::T,
     pub node_feats: B::T,
     pub node_meta: B::T,
-    pub rels: Vec<(B::I, B::I)>,
-    pub rels_t: Vec<(B::I, B::I)>,
+    /// LaneConv relations (pre/suc per scale, left, right) in the backend's form.
+    pub rels: B::R,
     pub a2m: DevPairs<B>,
     pub m2a: DevPairs<B>,
     pub a2a: DevPairs<B>,
@@ -117,16 +117,7 @@ impl<B: Backend> DevBatch<B> {
         let (n, m) = (b.num_actors(), b.num_nodes());
         let t = cfg.obs_steps;
         let tp = cfg.pred_steps;
-        let rels = b
-            .relations
-            .iter()
-            .map(|c| (be.upload_idx(&c.offsets), be.upload_idx(&c.idx)))
-            .collect();
-        let rels_t = b
-            .relations_t
-            .iter()
-            .map(|c| (be.upload_idx(&c.offsets), be.upload_idx(&c.idx)))
-            .collect();
+        let rels = be.lane_relations(&b.relations, &b.relations_t, m, cfg.channels);
         DevBatch {
             num_actors: n,
             num_nodes: m,
@@ -136,7 +127,6 @@ impl<B: Backend> DevBatch<B> {
             node_feats: be.upload(&b.node_feats, &[m, 2]),
             node_meta: be.upload(&b.node_meta, &[m, 4]),
             rels,
-            rels_t,
             a2m: dev_pairs(be, &b.a2m),
             m2a: dev_pairs(be, &b.m2a),
             a2a: dev_pairs(be, &b.a2a),
@@ -295,7 +285,7 @@ impl<B: Backend> LaneGcn<B> {
             for k in &keys {
                 ws.push(self.p(t, &format!("{p}.{k}.{i}.weight")));
             }
-            let y = t.lane_conv(be, feat, &ws, &bt.rels, &bt.rels_t);
+            let y = t.lane_conv(be, feat, &ws, &bt.rels);
             let y = self.gn(be, t, &format!("{p}.norm.{i}"), y, true);
             let y = self.lin(be, t, &format!("{p}.ctr2.{i}"), y, false);
             feat = t.add(be, y, feat, true);

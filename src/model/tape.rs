@@ -79,8 +79,7 @@ pub enum Op<B: Backend> {
     LaneConv {
         x: Var,
         ws: Vec<Var>,
-        rels: Vec<(B::I, B::I)>,
-        rels_t: Vec<(B::I, B::I)>,
+        rels: B::R,
     },
 }
 
@@ -237,22 +236,14 @@ impl<B: Backend> Tape<B> {
         let ng = self.ng(&[x]);
         self.push(Op::Reshape { x }, y, ng)
     }
-    pub fn lane_conv(
-        &mut self,
-        be: &mut B,
-        x: Var,
-        ws: &[Var],
-        rels: &[(B::I, B::I)],
-        rels_t: &[(B::I, B::I)],
-    ) -> Var {
+    pub fn lane_conv(&mut self, be: &mut B, x: Var, ws: &[Var], rels: &B::R) -> Var {
         let wt: Vec<&B::T> = ws.iter().map(|&w| &self.vals[w]).collect();
         let y = be.lane_conv_forward(&self.vals[x], &wt, rels);
         let ng = self.ng(&[x]) || self.ng(ws);
         let op = Op::LaneConv {
             x,
             ws: ws.to_vec(),
-            rels: rels.to_vec(),
-            rels_t: rels_t.to_vec(),
+            rels: rels.clone(),
         };
         self.push(op, y, ng)
     }
@@ -413,15 +404,9 @@ impl<B: Backend> Tape<B> {
                     let dx = be.reshape(&dy, &shape);
                     acc(be, &mut grads, *x, dx);
                 }
-                Op::LaneConv {
-                    x,
-                    ws,
-                    rels,
-                    rels_t,
-                } => {
+                Op::LaneConv { x, ws, rels } => {
                     let wt: Vec<&B::T> = ws.iter().map(|&w| &self.vals[w]).collect();
-                    let (dx, dws) =
-                        be.lane_conv_backward(&self.vals[*x], &wt, rels, rels_t, &dy, ng(*x));
+                    let (dx, dws) = be.lane_conv_backward(&self.vals[*x], &wt, rels, &dy, ng(*x));
                     if let Some(dx) = dx {
                         acc(be, &mut grads, *x, dx);
                     }

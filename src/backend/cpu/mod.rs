@@ -10,6 +10,7 @@ pub use loss::{loss_from_terms, pred_loss_cpu};
 pub use ops::*;
 
 use super::{AdamParams, Backend, LossInputs, LossParams};
+use crate::backend::Csr;
 use rayon::prelude::*;
 use std::sync::Arc;
 
@@ -302,9 +303,20 @@ impl<R: Real> CpuBackend<R> {
     }
 }
 
+/// One CSR on the CPU: (row offsets, column indices).
+pub type CpuCsr = (Arc<Vec<u32>>, Arc<Vec<u32>>);
+
+/// The CPU's LaneConv relations: the per-relation CSRs and their transposes.
+#[derive(Clone, Debug)]
+pub struct CpuRels {
+    pub fwd: Vec<CpuCsr>,
+    pub bwd: Vec<CpuCsr>,
+}
+
 impl<R: Real> Backend for CpuBackend<R> {
     type T = Tensor<R>;
     type I = Arc<Vec<u32>>;
+    type R = CpuRels;
 
     fn name(&self) -> String {
         format!(
@@ -440,24 +452,31 @@ impl<R: Real> Backend for CpuBackend<R> {
     fn dest_offsets(&mut self, off: &Tensor<R>, ctrs: &Tensor<R>, k: usize) -> Tensor<R> {
         dest_offsets(off, ctrs, k)
     }
-    fn lane_conv_forward(
+    fn lane_relations(
         &mut self,
-        x: &Tensor<R>,
-        ws: &[&Tensor<R>],
-        rels: &[(Self::I, Self::I)],
-    ) -> Tensor<R> {
-        lane_conv_forward(x, ws, rels)
+        rels: &[Csr],
+        rels_t: &[Csr],
+        _num_nodes: usize,
+        _channels: usize,
+    ) -> CpuRels {
+        let up = |be: &mut Self, c: &Csr| (be.upload_idx(&c.offsets), be.upload_idx(&c.idx));
+        CpuRels {
+            fwd: rels.iter().map(|c| up(self, c)).collect(),
+            bwd: rels_t.iter().map(|c| up(self, c)).collect(),
+        }
+    }
+    fn lane_conv_forward(&mut self, x: &Tensor<R>, ws: &[&Tensor<R>], rels: &CpuRels) -> Tensor<R> {
+        lane_conv_forward(x, ws, &rels.fwd)
     }
     fn lane_conv_backward(
         &mut self,
         x: &Tensor<R>,
         ws: &[&Tensor<R>],
-        rels: &[(Self::I, Self::I)],
-        rels_t: &[(Self::I, Self::I)],
+        rels: &CpuRels,
         dy: &Tensor<R>,
         need_dx: bool,
     ) -> (Option<Tensor<R>>, Vec<Tensor<R>>) {
-        lane_conv_backward(x, ws, rels, rels_t, dy, need_dx)
+        lane_conv_backward(x, ws, &rels.fwd, &rels.bwd, dy, need_dx)
     }
     fn pred_loss(
         &mut self,

@@ -12,6 +12,7 @@ mod pool;
 pub use context::{list_adapters, AdapterSummary, GpuContext};
 pub use pool::PoolStats;
 
+use crate::backend::Csr;
 use crate::backend::{AdamParams, Backend, LossInputs, LossParams};
 use pool::{Pool, PoolBuf};
 use std::collections::HashMap;
@@ -131,9 +132,12 @@ enum Cmd {
         label: &'static str,
     },
     Clear(Arc<PoolBuf>),
+    /// Byte ranges: `bytes` from `src` at `src_off` to `dst` at `dst_off`.
     Copy {
         src: Arc<PoolBuf>,
+        src_off: u64,
         dst: Arc<PoolBuf>,
+        dst_off: u64,
         bytes: u64,
     },
 }
@@ -162,6 +166,10 @@ pub struct GpuBackend {
     timings: HashMap<&'static str, (u64, f64)>,
     /// A lower binding limit than the adapter's, if set (`set_binding_limit`).
     binding_limit: Option<u64>,
+    /// Dispatches recorded and host nanoseconds spent recording and submitting them
+    /// (`dispatch_stats`): the CPU-side cost a step pays on any adapter.
+    n_dispatches: u64,
+    host_ns: u64,
 }
 
 fn f(x: f32) -> u32 {
@@ -243,6 +251,8 @@ impl GpuBackend {
             timing: false,
             timings: HashMap::new(),
             binding_limit: None,
+            n_dispatches: 0,
+            host_ns: 0,
         }
     }
 
@@ -430,6 +440,7 @@ impl GpuBackend {
         if groups.contains(&0) {
             return;
         }
+        let t0 = std::time::Instant::now();
         let cap = if self.timing { MAX_TIMED } else { MAX_SLOTS };
         if self.params.len() / PARAM_WORDS >= cap {
             self.flush();
@@ -472,6 +483,8 @@ impl GpuBackend {
             groups,
             label: entry,
         });
+        self.n_dispatches += 1;
+        self.host_ns += t0.elapsed().as_nanos() as u64;
     }
 
     /// Submit the pending commands (no wait).
@@ -479,6 +492,7 @@ impl GpuBackend {
         if self.cmds.is_empty() {
             return;
         }
+        let t0 = std::time::Instant::now();
         let staged: Vec<u32> = self
             .params
             .chunks(PARAM_WORDS)
@@ -543,8 +557,14 @@ impl GpuBackend {
                     enc.clear_buffer(b.raw(), 0, None);
                     i += 1;
                 }
-                Cmd::Copy { src, dst, bytes } => {
-                    enc.copy_buffer_to_buffer(src.raw(), 0, dst.raw(), 0, *bytes);
+                Cmd::Copy {
+                    src,
+                    src_off,
+                    dst,
+                    dst_off,
+                    bytes,
+                } => {
+                    enc.copy_buffer_to_buffer(src.raw(), *src_off, dst.raw(), *dst_off, *bytes);
                     i += 1;
                 }
             }
@@ -570,6 +590,7 @@ impl GpuBackend {
         q.submit([enc.finish()]);
         self.cmds.clear();
         self.params.clear();
+        self.host_ns += t0.elapsed().as_nanos() as u64;
         if let Some(read) = resolve {
             let ticks: Vec<u64> =
                 bytemuck::cast_slice(&self.map_read(&read, 16 * labels.len() as u64)).to_vec();
@@ -622,7 +643,9 @@ impl GpuBackend {
         let rb = self.pool.get(&self.ctx.device, bytes, true, max);
         self.cmds.push(Cmd::Copy {
             src: src.clone(),
+            src_off: 0,
             dst: rb.clone(),
+            dst_off: 0,
             bytes,
         });
         self.flush();
@@ -644,7 +667,9 @@ impl GpuBackend {
         if !t.is_empty() {
             self.cmds.push(Cmd::Copy {
                 src: t.buf.clone(),
+                src_off: 0,
                 dst: out.buf.clone(),
+                dst_off: 0,
                 bytes: t.len() as u64 * 4,
             });
         }
@@ -805,15 +830,130 @@ impl GpuBackend {
         (cols, to)
     }
 
+    /// out[rows, c] (+)= CSR gather-sum of x read as rows of c values (see laneconv.wgsl).
+    fn gather_into(
+        &mut self,
+        (offsets, idx): &(GpuIdx, GpuIdx),
+        rows: usize,
+        c: usize,
+        x: &GpuTensor,
+        out: &GpuTensor,
+        acc: bool,
+    ) {
+        assert_eq!(offsets.len, rows + 1, "csr offsets");
+        assert_eq!(out.len(), rows * c, "gather output");
+        let binds = [
+            self.ro(1, x),
+            self.rw(3, out),
+            self.roi(4, offsets),
+            self.roi(5, idx),
+        ];
+        self.ew(
+            Shader::Laneconv,
+            "csr_gather_sum",
+            rows * c,
+            &[c as u32, acc as u32],
+            &binds,
+        );
+    }
+
+    /// The row-wise concatenation of same-width matrices (one tensor as it is).
+    fn stack_rows(&mut self, ts: &[&GpuTensor]) -> GpuTensor {
+        if let [t] = ts {
+            return (*t).clone();
+        }
+        let cols = ts[0].cols();
+        let rows: usize = ts.iter().map(|t| t.rows()).sum();
+        let out = self.alloc(&[rows, cols], "stacked rows");
+        let mut off = 0u64;
+        for t in ts {
+            assert_eq!(t.cols(), cols, "stack_rows widths");
+            let bytes = t.len() as u64 * 4;
+            if bytes > 0 {
+                self.cmds.push(Cmd::Copy {
+                    src: t.buf.clone(),
+                    src_off: 0,
+                    dst: out.buf.clone(),
+                    dst_off: off,
+                    bytes,
+                });
+            }
+            off += bytes;
+        }
+        out
+    }
+
+    /// `parts` equal row blocks of t as separate tensors (t itself for one part).
+    fn split_rows(&mut self, t: &GpuTensor, parts: usize) -> Vec<GpuTensor> {
+        if parts == 1 {
+            return vec![t.clone()];
+        }
+        let (rows, cols) = (t.rows() / parts, t.cols());
+        let bytes = (rows * cols) as u64 * 4;
+        (0..parts)
+            .map(|p| {
+                let out = self.alloc(&[rows, cols], "split rows");
+                if bytes > 0 {
+                    self.cmds.push(Cmd::Copy {
+                        src: t.buf.clone(),
+                        src_off: p as u64 * bytes,
+                        dst: out.buf.clone(),
+                        dst_off: 0,
+                        bytes,
+                    });
+                }
+                out
+            })
+            .collect()
+    }
+
     fn add_acc(&mut self, acc: &GpuTensor, x: &GpuTensor) {
         let binds = [self.ro(1, x), self.rw(3, acc)];
         self.ew(Shader::Elementwise, "add_acc", acc.len(), &[], &binds);
     }
 }
 
+/// The LaneConv relations of a batch in stacked form: the centre (relation 0, the identity)
+/// and every relation in one CSR per chunk of relations, chunked so that the stacked
+/// products Z = N × (chunk·C) fit one storage binding.
+#[derive(Clone)]
+pub struct GpuRels {
+    rows: usize,
+    channels: usize,
+    chunks: Vec<RelChunk>,
+}
+
+#[derive(Clone)]
+struct RelChunk {
+    /// First stacked relation (0 = centre) and how many.
+    r0: usize,
+    g: usize,
+    /// Receiver rows u → entries v·g + (r − r0).
+    fwd: (GpuIdx, GpuIdx),
+    /// Rows v·g + (r − r0) → receivers u.
+    bwd: (GpuIdx, GpuIdx),
+}
+
+impl GpuRels {
+    fn check(&self, rows: usize, channels: usize, weights: usize) {
+        let total: usize = self.chunks.iter().map(|c| c.g).sum();
+        assert!(
+            rows == self.rows
+                && (channels == self.channels || rows == 0)
+                && (weights == total || rows == 0),
+            "lane_conv: relations prepared for {} nodes, {} channels, {} weights; called with \
+             {rows}, {channels}, {weights}",
+            self.rows,
+            self.channels,
+            total
+        );
+    }
+}
+
 impl Backend for GpuBackend {
     type T = GpuTensor;
     type I = GpuIdx;
+    type R = GpuRels;
 
     /// One single-workgroup flag kernel per tensor and one small read-back (a flag per
     /// tensor), instead of downloading every gradient.
@@ -845,6 +985,10 @@ impl Backend for GpuBackend {
 
     fn device_bytes(&self) -> Option<u64> {
         Some(self.pool_stats().bytes_created)
+    }
+
+    fn dispatch_stats(&self) -> Option<(u64, f64)> {
+        Some((self.n_dispatches, self.host_ns as f64 * 1e-9))
     }
 
     fn name(&self) -> String {
@@ -1157,7 +1301,7 @@ impl Backend for GpuBackend {
             Shader::Laneconv,
             "csr_gather_sum",
             rows * c,
-            &[c as u32],
+            &[c as u32, 0],
             &binds,
         );
         y
@@ -1278,52 +1422,115 @@ impl Backend for GpuBackend {
         e
     }
 
-    fn lane_conv_forward(
+    fn lane_relations(
         &mut self,
-        x: &GpuTensor,
-        ws: &[&GpuTensor],
-        rels: &[(GpuIdx, GpuIdx)],
-    ) -> GpuTensor {
+        rels: &[Csr],
+        rels_t: &[Csr],
+        num_nodes: usize,
+        channels: usize,
+    ) -> GpuRels {
+        // Relations in stacked order: 0 = the centre (identity), then rels in order. As many
+        // per chunk as keep Z = N × (chunk·C) within one binding.
+        let n = num_nodes;
+        let total = rels.len() + 1;
+        let per_rel = (n.max(1) * channels.max(1) * 4) as u64;
+        let g = ((self.max_binding() / per_rel) as usize).clamp(1, total);
+        let row = |r: usize, cs: &[Csr], u: usize| -> std::ops::Range<usize> {
+            if r == 0 {
+                u..u + 1
+            } else {
+                let c = &cs[r - 1];
+                c.offsets[u] as usize..c.offsets[u + 1] as usize
+            }
+        };
+        let senders = |r: usize, cs: &[Csr], u: usize| -> Vec<u32> {
+            if r == 0 {
+                vec![u as u32]
+            } else {
+                cs[r - 1].idx[row(r, cs, u)].to_vec()
+            }
+        };
+        let mut chunks = Vec::new();
+        let mut r0 = 0;
+        while r0 < total {
+            let gc = g.min(total - r0);
+            // Forward: row u lists (v·gc + r − r0) over the chunk's relations, in order.
+            let (mut fo, mut fi) = (vec![0u32], Vec::new());
+            for u in 0..n {
+                for r in r0..r0 + gc {
+                    fi.extend(
+                        senders(r, rels, u)
+                            .iter()
+                            .map(|&v| v * gc as u32 + (r - r0) as u32),
+                    );
+                }
+                fo.push(fi.len() as u32);
+            }
+            // Backward: row (v·gc + r − r0) lists the receivers u of v in relation r.
+            let (mut bo, mut bi) = (vec![0u32], Vec::new());
+            for v in 0..n {
+                for r in r0..r0 + gc {
+                    bi.extend(senders(r, rels_t, v));
+                    bo.push(bi.len() as u32);
+                }
+            }
+            chunks.push(RelChunk {
+                r0,
+                g: gc,
+                fwd: (self.upload_idx(&fo), self.upload_idx(&fi)),
+                bwd: (self.upload_idx(&bo), self.upload_idx(&bi)),
+            });
+            r0 += gc;
+        }
+        GpuRels {
+            rows: n,
+            channels,
+            chunks,
+        }
+    }
+
+    fn lane_conv_forward(&mut self, x: &GpuTensor, ws: &[&GpuTensor], rels: &GpuRels) -> GpuTensor {
         let (m, c) = (x.rows(), x.cols());
         let o = ws[0].shape[0];
+        rels.check(m, o, ws.len());
         let y = self.alloc(&[m, o], "lane_conv output");
-        self.gemm((m, o, c), x, (c, 1), ws[0], (1, c), &y, false, None);
-        for ((off, idx), w) in rels.iter().zip(&ws[1..]) {
-            if idx.is_empty() {
-                continue;
-            }
-            // Gather, then accumulate its product into y: one relation aggregate live at a time.
-            let g = self.csr_gather_sum(off, idx, m, x);
-            self.gemm((m, o, c), &g, (c, 1), w, (1, c), &y, true, None);
+        for (ci, ch) in rels.chunks.iter().enumerate() {
+            let w = self.stack_rows(&ws[ch.r0..ch.r0 + ch.g]);
+            let z = self.alloc(&[m, ch.g * o], "lane_conv stacked products");
+            self.gemm((m, ch.g * o, c), x, (c, 1), &w, (1, c), &z, false, None);
+            self.gather_into(&ch.fwd, m, o, &z, &y, ci > 0);
         }
         y
     }
+
     fn lane_conv_backward(
         &mut self,
         x: &GpuTensor,
         ws: &[&GpuTensor],
-        rels: &[(GpuIdx, GpuIdx)],
-        rels_t: &[(GpuIdx, GpuIdx)],
+        rels: &GpuRels,
         dy: &GpuTensor,
         need_dx: bool,
     ) -> (Option<GpuTensor>, Vec<GpuTensor>) {
-        let m = x.rows();
-        let (dx, dw0, _) = self.linear_backward(x, ws[0], dy, need_dx, false);
-        let mut dws = vec![dw0];
-        for (r, w) in ws[1..].iter().enumerate() {
-            let (off, idx) = &rels[r];
-            if idx.is_empty() {
-                dws.push(self.zeros(&w.shape));
-                continue;
+        let (m, c) = (x.rows(), x.cols());
+        let o = ws[0].shape[0];
+        rels.check(m, o, ws.len());
+        if m == 0 {
+            let dx = need_dx.then(|| self.alloc(&[0, c], "lane_conv dx"));
+            return (dx, ws.iter().map(|w| self.zeros(&w.shape)).collect());
+        }
+        let dx = need_dx.then(|| self.alloc(&[m, c], "lane_conv dx"));
+        let mut dws = Vec::with_capacity(ws.len());
+        for (ci, ch) in rels.chunks.iter().enumerate() {
+            let go = ch.g * o;
+            let dz = self.alloc(&[m, go], "lane_conv stacked gradients");
+            self.gather_into(&ch.bwd, m * ch.g, o, dy, &dz, false);
+            if let Some(dx) = dx.as_ref() {
+                let w = self.stack_rows(&ws[ch.r0..ch.r0 + ch.g]);
+                self.gemm((m, c, go), &dz, (go, 1), &w, (c, 1), dx, ci > 0, None);
             }
-            let g = self.csr_gather_sum(off, idx, m, x);
-            let (dg, dw, _) = self.linear_backward(&g, w, dy, need_dx, false);
-            dws.push(dw);
-            if let (Some(dx), Some(dg)) = (dx.as_ref(), dg) {
-                let (toff, tidx) = &rels_t[r];
-                let back = self.csr_gather_sum(toff, tidx, m, &dg);
-                self.add_acc(dx, &back);
-            }
+            let dw = self.alloc(&[go, c], "lane_conv stacked weight gradients");
+            self.gemm((go, c, m), &dz, (1, go), x, (c, 1), &dw, false, None);
+            dws.extend(self.split_rows(&dw, ch.g));
         }
         (dx, dws)
     }
