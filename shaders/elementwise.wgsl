@@ -261,3 +261,31 @@ fn non_finite_flag(@builtin(local_invocation_index) lid: u32) {
         out[P.p0] = f32(nf_flags[0]);
     }
 }
+
+// Packed form of the same check: x holds every tensor at the element starts in ia
+// (ia[t] .. ia[t+1], zero padding after each), so one dispatch covers them all.
+// out[t] = 1 when tensor t has a non-finite element (several invocations may write the
+// same 1.0: no race on the value). P.n = elements, P.p0 = tensors.
+
+@compute @workgroup_size(256, 1, 1)
+fn non_finite_flags_packed(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = (wid.y * nwg.x + wid.x) * 256u + lid;
+    if i >= P.n {
+        return;
+    }
+    if (bitcast<u32>(x[i]) & 0x7f800000u) != 0x7f800000u {
+        return;
+    }
+    // The last tensor whose start is <= i.
+    var lo = 0u;
+    var hi = P.p0;
+    while hi - lo > 1u {
+        let mid = (lo + hi) / 2u;
+        if ia[mid] <= i {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    out[lo] = 1.0;
+}

@@ -122,9 +122,7 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
             match stages {
                 None => {
                     let (terms, grads, _) = model.loss_and_grads(be, &bt, &cfg.loss);
-                    for i in 0..n_params {
-                        be.adam_step(&mut model.params[i], &grads[i], &mut m[i], &mut v[i], &ap);
-                    }
+                    be.adam_step_all(&mut model.params, &grads, &mut m, &mut v, &ap);
                     be.download(&terms);
                 }
                 Some(out) => {
@@ -142,11 +140,17 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
                     be.sync();
                     out.push(("backward".into(), t.elapsed().as_secs_f64() * 1e3));
                     let t = Instant::now();
-                    for (i, g) in g.iter().enumerate() {
-                        if let Some(g) = g {
-                            be.adam_step(&mut model.params[i], g, &mut m[i], &mut v[i], &ap);
-                        }
-                    }
+                    let grads: Vec<B::T> = g
+                        .into_iter()
+                        .zip(&model.params)
+                        .map(|(g, p)| {
+                            g.unwrap_or_else(|| {
+                                let s = be.shape(p).to_vec();
+                                be.zeros(&s)
+                            })
+                        })
+                        .collect();
+                    be.adam_step_all(&mut model.params, &grads, &mut m, &mut v, &ap);
                     be.download(&terms);
                     out.push(("adam".into(), t.elapsed().as_secs_f64() * 1e3));
                 }

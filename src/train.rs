@@ -464,13 +464,9 @@ pub fn train<B: Backend>(
                 eps: cfg.optim.eps,
                 step: prog.step as u32,
             };
-            guarded(|| {
-                for i in 0..model.params.len() {
-                    be.adam_step(&mut model.params[i], &grads[i], &mut m[i], &mut v[i], &ap);
-                }
-            })
-            .map_err(|e| {
-                anyhow::anyhow!(
+            guarded(|| be.adam_step_all(&mut model.params, &grads, &mut m, &mut v, &ap)).map_err(
+                |e| {
+                    anyhow::anyhow!(
                     "Adam step failed at epoch {} batch {bi} on {}: {e}\nThe checkpoints in {} \
                      are intact: resume with --resume {}.",
                     epoch + 1,
@@ -478,7 +474,8 @@ pub fn train<B: Backend>(
                     opts.out.display(),
                     opts.out.join("last.safetensors").display()
                 )
-            })?;
+                },
+            )?;
             drop(grads);
             steps_here += 1;
             summary.steps += 1;

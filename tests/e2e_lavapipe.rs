@@ -1,13 +1,15 @@
 //! End to end on the GPU backend (lavapipe in CI, so small): a 32-channel LaneGCN with 2 scales,
-//! 2 LaneConv blocks and 1 Att block per fusion stage, trained for 120 steps on small synthetic
-//! scenes, lowers its loss, beats constant velocity on held-out scenes (another seed of the
-//! world), and ends within 15% of the minFDE6 that the same run on the CPU backend reaches.
-//! (At this size lane following stays ahead, 3.26 against about 5: the small 80 m crops are
-//! nearly all lane-following traffic. The sizing study `examples/probe_small.rs`, on the CPU
-//! backend, which trains like this one: 120 steps reach 5.04, 360 steps 3.99, 600 steps 3.84,
-//! so beating lane following here takes well over 600 steps, over 7 minutes of lavapipe even
-//! at its current 0.7 s per step. `e2e_synthetic` shows LaneGCN beating both baselines at a
-//! size the CPU backend trains in two minutes.)
+//! 2 LaneConv blocks and 1 Att block per fusion stage, trained for 375 steps (600 small
+//! synthetic scenes, batch 8, 5 epochs) on the GPU, lowers its loss, beats both baselines
+//! (constant velocity and lane following) in minFDE6 on 96 held-out scenes (another seed of
+//! the world), and ends within 15% of the minFDE6 that the same run on the CPU backend reaches.
+//!
+//! Sizing (`examples/probe_small.rs`, settings by environment variable, `GPU=1` for this
+//! backend): 96 held-out scenes rather than 32, whose lane-following figure (3.26) was
+//! unrepresentatively good (4.01 on 96); 600 distinct training scenes so that 375 steps do not
+//! overfit; lr 5e-3 stepped to 1e-3 at epoch 4. On the CPU this reaches minFDE6 3.17, on
+//! lavapipe 3.28, against lane following 4.01 and constant velocity 8.34. About 5 minutes of
+//! lavapipe on the 2-core machine.
 
 mod common;
 
@@ -33,7 +35,7 @@ fn trains_on_the_gpu_backend_like_the_cpu_backend() {
         ..Default::default()
     };
     cfg.optim.lr = vec![5e-3, 1e-3];
-    cfg.optim.lr_epochs = vec![8.0];
+    cfg.optim.lr_epochs = vec![4.0];
     // Small scenes (4–8 actors, an 80 m map crop) keep a lavapipe step near a second.
     let load = |n: u64, seed| -> Vec<Scenario> {
         let world = SyntheticWorld::new(
@@ -49,12 +51,12 @@ fn trains_on_the_gpu_backend_like_the_cpu_backend() {
         };
         (0..n).map(|i| world.scenario(i, &pc).unwrap()).collect()
     };
-    let tr = load(96, 0);
-    let va = load(32, 99);
+    let tr = load(600, 0);
+    let va = load(96, 99);
     let out = std::env::temp_dir().join(format!("lanegcn-e2e-gpu-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
     let opts = TrainOptions {
-        epochs: 10,
+        epochs: 5,
         batch_size: 8,
         out: out.clone(),
         ..Default::default()
@@ -91,12 +93,17 @@ fn trains_on_the_gpu_backend_like_the_cpu_backend() {
     let cpu = evaluate(&mut cpu_be, &cfg, &best_cpu.params, &va, 16);
     eprintln!("CPU-trained:\n{}", cpu.table());
 
-    assert!(
-        gpu.lanegcn.minFDE6 < gpu.constant_velocity.minFDE6,
-        "GPU-trained minFDE6 {:.3} should beat constant velocity {:.3}",
-        gpu.lanegcn.minFDE6,
-        gpu.constant_velocity.minFDE6
-    );
+    for (name, b) in [
+        ("constant velocity", &gpu.constant_velocity),
+        ("lane following", &gpu.lane_following),
+    ] {
+        assert!(
+            gpu.lanegcn.minFDE6 < b.minFDE6,
+            "GPU-trained minFDE6 {:.3} should beat {name} {:.3}",
+            gpu.lanegcn.minFDE6,
+            b.minFDE6
+        );
+    }
     let rel = (gpu.lanegcn.minFDE6 - cpu.lanegcn.minFDE6).abs() / cpu.lanegcn.minFDE6;
     assert!(
         rel < 0.15,

@@ -232,4 +232,12 @@ fn gpu_first_non_finite_finds_nan_and_inf() {
     assert_eq!(g.first_non_finite(&[&a, &e, &a]), None);
     assert_eq!(g.first_non_finite(&[&a, &e, &b, &c]), Some(2));
     assert_eq!(g.first_non_finite(&[&a, &c]), Some(1));
+    // At the edges of a tensor in the packed check: its last element, and the first.
+    let mut last = ok.clone();
+    last[999] = f32::INFINITY;
+    let d = g.upload(&last, &[1000]);
+    let one = g.upload(&[f32::NAN], &[1]);
+    assert_eq!(g.first_non_finite(&[&a, &e, &a, &d]), Some(3));
+    assert_eq!(g.first_non_finite(&[&e, &one, &a]), Some(1));
+    assert_eq!(g.first_non_finite(&[&a, &e]), None);
 }

@@ -570,6 +570,71 @@ fn adam_case<B: Backend>(be: &mut B, n: usize, step: u32) -> Outs {
     o
 }
 
+/// The training loop's Adam over all parameters at once (one dispatch over packed buffers
+/// on the GPU): several odd-sized tensors, v sharing m's buffers at the start, and a clone
+/// of one parameter held across a step (which must keep its old values and force a repack).
+fn adam_all_case<B: Backend>(be: &mut B, steps: u32) -> Outs {
+    let sizes = [1usize, 1000, 0, 12345, 64, 65];
+    let mut ps: Vec<B::T> = Vec::new();
+    let mut gs: Vec<B::T> = Vec::new();
+    let mut ms: Vec<B::T> = Vec::new();
+    for (i, &n) in sizes.iter().enumerate() {
+        let s = 100 + i as u64;
+        ps.push(be.upload(&rnd(s, n, -1.0, 1.0), &[n]));
+        gs.push(be.upload(&rnd(s + 10, n, -1e-2, 1e-2), &[n]));
+        ms.push(be.upload(&rnd(s + 20, n, -1e-3, 1e-3), &[n]));
+    }
+    let mut vs: Vec<B::T> = Vec::new();
+    for m in &ms {
+        let a = be_abs(be, m);
+        let n = a.len();
+        vs.push(be.upload(&a, &[n]));
+    }
+    let mut ms2 = ms.clone(); // shares buffers with ms
+    let mut keep = None;
+    for step in 1..=steps {
+        let ap = AdamParams {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            step,
+        };
+        be.adam_step_all(&mut ps, &gs, &mut ms2, &mut vs, &ap);
+        if step == 1 {
+            keep = Some((ps[1].clone(), be.download(&ps[1])));
+        }
+    }
+    let mut o = Vec::new();
+    for i in 0..sizes.len() {
+        out(be, &mut o, &format!("param{i}"), &ps[i], Tol::Elem(1e-6));
+        out(be, &mut o, &format!("m{i}"), &ms2[i], Tol::Elem(1e-6));
+        out(be, &mut o, &format!("v{i}"), &vs[i], Tol::Elem(1e-6));
+        // The first moments the loop started from are untouched (ms2 was a clone).
+        out(be, &mut o, &format!("m_start{i}"), &ms[i], Tol::Exact);
+    }
+    let (kt, kv) = keep.unwrap();
+    assert_eq!(be.download(&kt), kv, "a clone held across a step changed");
+    o
+}
+
+fn be_abs<B: Backend>(be: &mut B, t: &B::T) -> Vec<f32> {
+    be.download(t).iter().map(|x| x.abs() * 1e-2).collect()
+}
+
+#[test]
+fn adam_step_all_matches_per_tensor_adam() {
+    let g = &mut gpu();
+    for steps in [1, 3] {
+        check!(
+            g,
+            format!("adam_step_all steps={steps}"),
+            adam_all_case,
+            steps
+        );
+    }
+}
+
 #[test]
 fn adam_step_matches_torch_formula() {
     let g = &mut gpu();

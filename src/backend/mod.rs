@@ -281,4 +281,20 @@ pub trait Backend {
         v: &mut Self::T,
         p: &AdamParams,
     );
+
+    /// One Adam step on every parameter (the training loop's call). The default runs
+    /// `adam_step` per tensor; the GPU updates all of them in one dispatch over packed
+    /// buffers, with the same arithmetic per element.
+    fn adam_step_all(
+        &mut self,
+        params: &mut [Self::T],
+        grads: &[Self::T],
+        m: &mut [Self::T],
+        v: &mut [Self::T],
+        p: &AdamParams,
+    ) {
+        for i in 0..params.len() {
+            self.adam_step(&mut params[i], &grads[i], &mut m[i], &mut v[i], p);
+        }
+    }
 }

@@ -121,12 +121,11 @@ fn gemm_with<T: Real>(
         (last(m, n, rsc, csc) as usize) < c.len(),
         "gemm: C too short"
     );
-    let nt = rayon::current_num_threads();
-    if threads && nt > 1 && m * n * k >= 1 << 20 {
+    if threads && m * n * k >= 1 << 20 {
         // Split across threads ourselves: the gemm crate's own split scales poorly for the
         // thin shapes that dominate here (N×128 by 128×128; 128×N by N×128). The split is a
-        // function of the shape only, never of the thread count, so results are the same
-        // on any machine.
+        // function of the shape only, never of the thread count (with one thread the bands
+        // run one after another), so results are the same on any machine.
         if m >= 512 && csc == 1 && rsc >= n as isize {
             // Rows of C (and A) in up to 8 contiguous bands.
             let rows = m.div_ceil(8).max(64);
@@ -198,8 +197,9 @@ fn gemm_with<T: Real>(
             return;
         }
     }
+    // The gemm crate splits the output, not k, between threads (each element the same sum).
     let par = if threads && m * n * k >= 1 << 18 {
-        gemm::Parallelism::Rayon(nt)
+        gemm::Parallelism::Rayon(rayon::current_num_threads())
     } else {
         gemm::Parallelism::None
     };

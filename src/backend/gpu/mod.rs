@@ -70,10 +70,13 @@ impl Shader {
     }
 }
 
-/// A device tensor: a shared pooled buffer plus its shape (clones share the buffer).
+/// A device tensor: a shared pooled buffer, the byte offset of its data in it (0 except for
+/// the views of a packed parameter arena, see `adam_step_all`) and its shape (clones share
+/// the buffer).
 #[derive(Clone)]
 pub struct GpuTensor {
     buf: Arc<PoolBuf>,
+    off: u64,
     shape: Vec<usize>,
 }
 
@@ -142,8 +145,8 @@ enum Cmd {
     },
 }
 
-/// One storage binding of a dispatch: (slot, buffer, bytes, read-only).
-type Bind<'a> = (u32, &'a wgpu::Buffer, u64, bool);
+/// One storage binding of a dispatch: (slot, buffer, byte offset, bytes, read-only).
+type Bind<'a> = (u32, &'a wgpu::Buffer, u64, u64, bool);
 
 /// Uniform parameters per dispatch: 16 words in a 256-byte slot of the arena.
 const PARAM_WORDS: usize = 16;
@@ -170,6 +173,9 @@ pub struct GpuBackend {
     /// (`dispatch_stats`): the CPU-side cost a step pays on any adapter.
     n_dispatches: u64,
     host_ns: u64,
+    /// The element start of each tensor in the packed layout last used (arena views), and
+    /// the same starts on the device for the packed non-finite check.
+    arena_starts: Option<(Vec<usize>, GpuIdx)>,
 }
 
 fn f(x: f32) -> u32 {
@@ -253,6 +259,7 @@ impl GpuBackend {
             binding_limit: None,
             n_dispatches: 0,
             host_ns: 0,
+            arena_starts: None,
         }
     }
 
@@ -337,6 +344,7 @@ impl GpuBackend {
         let max = self.ctx.limits.max_buffer_size;
         GpuTensor {
             buf: self.pool.get(&self.ctx.device, bytes, false, max),
+            off: 0,
             shape: shape.to_vec(),
         }
     }
@@ -394,7 +402,7 @@ impl GpuBackend {
             },
             count: None,
         }];
-        for &(slot, _, _, ro) in binds {
+        for &(slot, _, _, _, ro) in binds {
             entries.push(wgpu::BindGroupLayoutEntry {
                 binding: slot,
                 visibility: wgpu::ShaderStages::COMPUTE,
@@ -459,12 +467,12 @@ impl GpuBackend {
                 size: NonZeroU64::new((PARAM_WORDS * 4) as u64),
             }),
         }];
-        for &(b, buf, bytes, _) in binds {
+        for &(b, buf, off, bytes, _) in binds {
             entries.push(wgpu::BindGroupEntry {
                 binding: b,
                 resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                     buffer: buf,
-                    offset: 0,
+                    offset: off,
                     size: NonZeroU64::new(bytes.max(4)),
                 }),
             });
@@ -635,7 +643,7 @@ impl GpuBackend {
         out
     }
 
-    fn read_bytes(&mut self, src: &Arc<PoolBuf>, bytes: u64) -> Vec<u8> {
+    fn read_bytes(&mut self, src: &Arc<PoolBuf>, src_off: u64, bytes: u64) -> Vec<u8> {
         if bytes == 0 {
             return Vec::new();
         }
@@ -643,7 +651,7 @@ impl GpuBackend {
         let rb = self.pool.get(&self.ctx.device, bytes, true, max);
         self.cmds.push(Cmd::Copy {
             src: src.clone(),
-            src_off: 0,
+            src_off,
             dst: rb.clone(),
             dst_off: 0,
             bytes,
@@ -652,14 +660,14 @@ impl GpuBackend {
         self.map_read(rb.raw(), bytes)
     }
 
-    fn write_bytes(&mut self, dst: &Arc<PoolBuf>, data: &[u8]) {
+    fn write_bytes(&mut self, dst: &Arc<PoolBuf>, off: u64, data: &[u8]) {
         if data.is_empty() {
             return;
         }
         // Queue writes land before the pending commands, which may still read this (recycled)
         // buffer: submit those first so the order is the program order.
         self.flush();
-        self.ctx.queue.write_buffer(dst.raw(), 0, data);
+        self.ctx.queue.write_buffer(dst.raw(), off, data);
     }
 
     fn copy_of(&mut self, t: &GpuTensor) -> GpuTensor {
@@ -667,7 +675,7 @@ impl GpuBackend {
         if !t.is_empty() {
             self.cmds.push(Cmd::Copy {
                 src: t.buf.clone(),
-                src_off: 0,
+                src_off: t.off,
                 dst: out.buf.clone(),
                 dst_off: 0,
                 bytes: t.len() as u64 * 4,
@@ -684,13 +692,13 @@ impl GpuBackend {
     }
 
     fn ro<'a>(&self, slot: u32, t: &'a GpuTensor) -> Bind<'a> {
-        (slot, t.buf.raw(), t.len() as u64 * 4, true)
+        (slot, t.buf.raw(), t.off, t.len() as u64 * 4, true)
     }
     fn rw<'a>(&self, slot: u32, t: &'a GpuTensor) -> Bind<'a> {
-        (slot, t.buf.raw(), t.len() as u64 * 4, false)
+        (slot, t.buf.raw(), t.off, t.len() as u64 * 4, false)
     }
     fn roi<'a>(&self, slot: u32, t: &'a GpuIdx) -> Bind<'a> {
-        (slot, t.buf.raw(), t.len as u64 * 4, true)
+        (slot, t.buf.raw(), 0, t.len as u64 * 4, true)
     }
 
     /// C[M, N] (+)= A·B (+ bias) with A(m, k) = a[m·sa.0 + k·sa.1], B(k, n) = b[k·sb.0 + n·sb.1].
@@ -728,7 +736,7 @@ impl GpuBackend {
         let dummy = self.dummy.clone();
         let bias_bind: Bind = match bias {
             Some(t) => self.ro(4, t),
-            None => (4, &dummy, 16, true),
+            None => (4, &dummy, 0, 16, true),
         };
         let p = |flags: u32| {
             [
@@ -760,7 +768,7 @@ impl GpuBackend {
                 self.ro(1, a),
                 self.ro(2, b),
                 self.rw(3, &part),
-                (4, &dummy, 16, true),
+                (4, &dummy, 0, 16, true),
             ];
             self.launch(
                 Shader::Matmul,
@@ -872,7 +880,7 @@ impl GpuBackend {
             if bytes > 0 {
                 self.cmds.push(Cmd::Copy {
                     src: t.buf.clone(),
-                    src_off: 0,
+                    src_off: t.off,
                     dst: out.buf.clone(),
                     dst_off: off,
                     bytes,
@@ -896,7 +904,7 @@ impl GpuBackend {
                 if bytes > 0 {
                     self.cmds.push(Cmd::Copy {
                         src: t.buf.clone(),
-                        src_off: p as u64 * bytes,
+                        src_off: t.off + p as u64 * bytes,
                         dst: out.buf.clone(),
                         dst_off: 0,
                         bytes,
@@ -905,6 +913,91 @@ impl GpuBackend {
                 out
             })
             .collect()
+    }
+
+    /// The packed layout of tensors of these lengths: each starts on the storage-offset
+    /// alignment (so a view binds on its own); returns (element starts, total elements).
+    fn arena_layout(&self, lens: &[usize]) -> (Vec<usize>, usize) {
+        let align = (self.ctx.limits.min_storage_buffer_offset_alignment as usize / 4).max(1);
+        let mut starts = Vec::with_capacity(lens.len() + 1);
+        let mut at = 0usize;
+        for &n in lens {
+            starts.push(at);
+            at += n.div_ceil(align) * align;
+        }
+        starts.push(at);
+        (starts, at)
+    }
+
+    /// Whether `ts` are exactly the views of one arena in this layout, held by nothing else.
+    fn is_packed(ts: &[GpuTensor], starts: &[usize]) -> bool {
+        let Some(first) = ts.first() else {
+            return true;
+        };
+        Arc::strong_count(&first.buf) == ts.len()
+            && ts
+                .iter()
+                .zip(starts)
+                .all(|(t, &st)| Arc::ptr_eq(&t.buf, &first.buf) && t.off == st as u64 * 4)
+    }
+
+    /// A fresh arena (zeroed, so padding stays 0) holding copies of `ts` in this layout.
+    fn pack_copy(&mut self, ts: &[&GpuTensor], starts: &[usize], total: usize) -> GpuTensor {
+        let arena = self.zeros(&[total]);
+        for (t, &st) in ts.iter().zip(starts) {
+            let bytes = t.len() as u64 * 4;
+            if bytes > 0 {
+                self.cmds.push(Cmd::Copy {
+                    src: t.buf.clone(),
+                    src_off: t.off,
+                    dst: arena.buf.clone(),
+                    dst_off: st as u64 * 4,
+                    bytes,
+                });
+            }
+        }
+        arena
+    }
+
+    /// Makes `ts` views of one arena of their own (copying them there unless they already
+    /// are), so that one dispatch can update them all in place.
+    fn pack_in_place(&mut self, ts: &mut [GpuTensor], starts: &[usize], total: usize) -> GpuTensor {
+        if !Self::is_packed(ts, starts) {
+            let refs: Vec<&GpuTensor> = ts.iter().collect();
+            let arena = self.pack_copy(&refs, starts, total);
+            for (t, &st) in ts.iter_mut().zip(starts) {
+                *t = GpuTensor {
+                    buf: arena.buf.clone(),
+                    off: st as u64 * 4,
+                    shape: t.shape.clone(),
+                };
+            }
+        }
+        GpuTensor {
+            buf: ts[0].buf.clone(),
+            off: 0,
+            shape: vec![total],
+        }
+    }
+
+    /// The device copy of the layout's starts (uploaded once per layout).
+    fn starts_on_device(&mut self, starts: &[usize]) -> GpuIdx {
+        if let Some((s, d)) = &self.arena_starts {
+            if s == starts {
+                return d.clone();
+            }
+        }
+        let v: Vec<u32> = starts.iter().map(|&x| x as u32).collect();
+        let d = self.upload_idx(&v);
+        self.arena_starts = Some((starts.to_vec(), d.clone()));
+        d
+    }
+
+    /// Whether the packed path applies: a few tensors or more, and the arena fits a binding.
+    fn packable(&self, lens: &[usize]) -> Option<(Vec<usize>, usize)> {
+        let (starts, total) = self.arena_layout(lens);
+        let fits = total > 0 && total as u64 * 4 <= self.max_binding() && total < u32::MAX as usize;
+        (lens.len() > 1 && fits).then_some((starts, total))
     }
 
     fn add_acc(&mut self, acc: &GpuTensor, x: &GpuTensor) {
@@ -961,20 +1054,36 @@ impl Backend for GpuBackend {
         if xs.is_empty() {
             return None;
         }
+        let lens: Vec<usize> = xs.iter().map(|x| x.len()).collect();
         // Zeroed, so the flags of empty tensors (no dispatch) read as finite.
         let flags = self.zeros(&[xs.len()]);
-        for (i, x) in xs.iter().enumerate() {
-            if x.is_empty() {
-                continue;
-            }
-            let binds = [self.ro(1, x), self.rw(3, &flags)];
-            self.launch(
+        if let Some((starts, total)) = self.packable(&lens) {
+            // All tensors in one arena (padding zero), one dispatch flags the tensor of every
+            // non-finite element.
+            let arena = self.pack_copy(xs, &starts, total);
+            let st = self.starts_on_device(&starts);
+            let binds = [self.ro(1, &arena), self.rw(3, &flags), self.roi(4, &st)];
+            self.ew(
                 Shader::Elementwise,
-                "non_finite_flag",
-                &[x.len() as u32, i as u32],
+                "non_finite_flags_packed",
+                total,
+                &[xs.len() as u32],
                 &binds,
-                grid1(256),
             );
+        } else {
+            for (i, x) in xs.iter().enumerate() {
+                if x.is_empty() {
+                    continue;
+                }
+                let binds = [self.ro(1, x), self.rw(3, &flags)];
+                self.launch(
+                    Shader::Elementwise,
+                    "non_finite_flag",
+                    &[x.len() as u32, i as u32],
+                    &binds,
+                    grid1(256),
+                );
+            }
         }
         self.download(&flags).iter().position(|&f| f != 0.0)
     }
@@ -1013,7 +1122,7 @@ impl Backend for GpuBackend {
             "upload: data vs shape {shape:?}"
         );
         let t = self.alloc(shape, "uploaded tensor");
-        self.write_bytes(&t.buf, bytemuck::cast_slice(data));
+        self.write_bytes(&t.buf, 0, bytemuck::cast_slice(data));
         t
     }
     fn upload_idx(&mut self, data: &[u32]) -> GpuIdx {
@@ -1021,14 +1130,14 @@ impl Backend for GpuBackend {
         self.check_size(bytes, "index tensor", &[data.len()]);
         let max = self.ctx.limits.max_buffer_size;
         let buf = self.pool.get(&self.ctx.device, bytes, false, max);
-        self.write_bytes(&buf, bytemuck::cast_slice(data));
+        self.write_bytes(&buf, 0, bytemuck::cast_slice(data));
         GpuIdx {
             buf,
             len: data.len(),
         }
     }
     fn download(&mut self, t: &GpuTensor) -> Vec<f32> {
-        let b = self.read_bytes(&t.buf, t.len() as u64 * 4);
+        let b = self.read_bytes(&t.buf, t.off, t.len() as u64 * 4);
         bytemuck::pod_collect_to_vec(&b)
     }
     fn zeros(&mut self, shape: &[usize]) -> GpuTensor {
@@ -1040,6 +1149,7 @@ impl Backend for GpuBackend {
         assert_eq!(t.len(), shape.iter().product::<usize>(), "reshape size");
         GpuTensor {
             buf: t.buf.clone(),
+            off: t.off,
             shape: shape.to_vec(),
         }
     }
@@ -1610,6 +1720,7 @@ impl Backend for GpuBackend {
         );
         let terms = GpuTensor {
             buf: terms8.buf.clone(),
+            off: terms8.off,
             shape: vec![4],
         };
         (terms, d_off, d_cls)
@@ -1647,6 +1758,62 @@ impl Backend for GpuBackend {
             self.rw(4, v),
         ];
         self.ew(Shader::Adam, "adam_step", grad.len(), &params, &binds);
+    }
+
+    /// One dispatch for every parameter: params, m and v become views of one arena each (on
+    /// the first call, or when something else shares their buffers), the gradients are copied
+    /// into one arena, and adam.wgsl runs over all of it. Elementwise the same arithmetic as
+    /// `adam_step`, so the result is bit-identical to the per-tensor loop.
+    fn adam_step_all(
+        &mut self,
+        params: &mut [GpuTensor],
+        grads: &[GpuTensor],
+        m: &mut [GpuTensor],
+        v: &mut [GpuTensor],
+        p: &AdamParams,
+    ) {
+        let n = params.len();
+        assert!(
+            grads.len() == n && m.len() == n && v.len() == n,
+            "adam_step_all: {n} params, {} grads, {} m, {} v",
+            grads.len(),
+            m.len(),
+            v.len()
+        );
+        let lens: Vec<usize> = params.iter().map(|t| t.len()).collect();
+        for (i, &l) in lens.iter().enumerate() {
+            assert!(
+                grads[i].len() == l && m[i].len() == l && v[i].len() == l,
+                "adam_step_all shapes of tensor {i}"
+            );
+        }
+        let Some((starts, total)) = self.packable(&lens) else {
+            for i in 0..n {
+                self.adam_step(&mut params[i], &grads[i], &mut m[i], &mut v[i], p);
+            }
+            return;
+        };
+        let pa = self.pack_in_place(params, &starts, total);
+        let ma = self.pack_in_place(m, &starts, total);
+        let va = self.pack_in_place(v, &starts, total);
+        let grefs: Vec<&GpuTensor> = grads.iter().collect();
+        let ga = self.pack_copy(&grefs, &starts, total);
+        let bc1 = 1.0 - (p.beta1 as f64).powi(p.step as i32);
+        let bc2 = 1.0 - (p.beta2 as f64).powi(p.step as i32);
+        let params_u = [
+            f((p.lr as f64 / bc1) as f32),
+            f(bc2.sqrt() as f32),
+            f(p.beta1),
+            f(p.beta2),
+            f(p.eps),
+        ];
+        let binds = [
+            self.ro(1, &ga),
+            self.rw(2, &pa),
+            self.rw(3, &ma),
+            self.rw(4, &va),
+        ];
+        self.ew(Shader::Adam, "adam_step", total, &params_u, &binds);
     }
 }
 
