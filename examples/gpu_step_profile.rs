@@ -1,4 +1,5 @@
-//! One training step on the GPU backend with per-kernel timestamps (and the per-stage
+//! One training step on the GPU backend (as `train` runs it: loss and gradients, the
+//! non-finite guard, Adam on every parameter) with per-kernel timestamps (and the per-stage
 //! forward breakdown): `cargo run --release --example gpu_step_profile -- [channels] [batch]`.
 //! Uses small synthetic scenes (4–8 actors, an 80 m crop) so it also runs on lavapipe.
 use lanegcn::backend::gpu::GpuBackend;
@@ -53,15 +54,36 @@ fn main() {
     );
     let mut be = GpuBackend::new().unwrap();
     let ps = ParamSet::init(&cfg.model, 0);
-    let model = LaneGcn::new(&mut be, &cfg.model, &ps);
+    let mut model = LaneGcn::new(&mut be, &cfg.model, &ps);
     let bt = DevBatch::upload(&mut be, &b, &cfg.model);
+    let zeros = |be: &mut GpuBackend| -> Vec<_> {
+        model
+            .params
+            .iter()
+            .map(|p| be.zeros(&be.shape(p).to_vec()))
+            .collect()
+    };
+    let (mut m, mut v) = (zeros(&mut be), zeros(&mut be));
+    println!("{} parameter tensors", model.params.len());
+    // The training loop's step: loss and gradients, the non-finite guard, Adam on everything.
     for i in 0..3 {
         if i == 2 {
             be.set_timing(true);
         }
         let t = std::time::Instant::now();
-        let (terms, _g, _) = model.loss_and_grads(&mut be, &bt, &cfg.loss);
+        let (terms, g, _) = model.loss_and_grads(&mut be, &bt, &cfg.loss);
         be.download(&terms);
+        let refs: Vec<_> = g.iter().collect();
+        assert_eq!(be.first_non_finite(&refs), None);
+        let ap = lanegcn::backend::AdamParams {
+            lr: 1e-9,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            step: i + 1,
+        };
+        be.adam_step_all(&mut model.params, &g, &mut m, &mut v, &ap);
+        be.sync();
         println!("step {i}: {:.2} s", t.elapsed().as_secs_f64());
     }
     let k = be.kernel_timings();

@@ -1006,39 +1006,39 @@ impl GpuBackend {
     }
 }
 
-/// The LaneConv relations of a batch in stacked form: the centre (relation 0, the identity)
-/// and every relation in one CSR per chunk of relations, chunked so that the stacked
+/// The LaneConv relations of a batch in stacked form: the centre (the identity relation) and
+/// every non-empty relation in one CSR per chunk of relations, chunked so that the stacked
 /// products Z = N × (chunk·C) fit one storage binding.
 #[derive(Clone)]
 pub struct GpuRels {
     rows: usize,
     channels: usize,
+    /// Weights of the LaneConv: the centre plus one per relation.
+    weights: usize,
     chunks: Vec<RelChunk>,
 }
 
 #[derive(Clone)]
 struct RelChunk {
-    /// First stacked relation (0 = centre) and how many.
-    r0: usize,
-    g: usize,
-    /// Receiver rows u → entries v·g + (r − r0).
+    /// The weight index of each stacked relation j of the chunk (0 = the centre).
+    ws: Vec<usize>,
+    /// Receiver rows u → entries v·g + j (g = ws.len()).
     fwd: (GpuIdx, GpuIdx),
-    /// Rows v·g + (r − r0) → receivers u.
+    /// Rows v·g + j → receivers u.
     bwd: (GpuIdx, GpuIdx),
 }
 
 impl GpuRels {
     fn check(&self, rows: usize, channels: usize, weights: usize) {
-        let total: usize = self.chunks.iter().map(|c| c.g).sum();
         assert!(
             rows == self.rows
                 && (channels == self.channels || rows == 0)
-                && (weights == total || rows == 0),
+                && weights == self.weights,
             "lane_conv: relations prepared for {} nodes, {} channels, {} weights; called with \
              {rows}, {channels}, {weights}",
             self.rows,
             self.channels,
-            total
+            self.weights
         );
     }
 }
@@ -1539,62 +1539,53 @@ impl Backend for GpuBackend {
         num_nodes: usize,
         channels: usize,
     ) -> GpuRels {
-        // Relations in stacked order: 0 = the centre (identity), then rels in order. As many
+        // Stacked relations: the centre (weight 0, the identity), then the non-empty rels in
+        // order (an empty relation contributes nothing; its weight gradient is zero). As many
         // per chunk as keep Z = N × (chunk·C) within one binding.
         let n = num_nodes;
-        let total = rels.len() + 1;
+        let kept: Vec<usize> = std::iter::once(0)
+            .chain((1..=rels.len()).filter(|&r| !rels[r - 1].idx.is_empty()))
+            .collect();
         let per_rel = (n.max(1) * channels.max(1) * 4) as u64;
-        let g = ((self.max_binding() / per_rel) as usize).clamp(1, total);
-        let row = |r: usize, cs: &[Csr], u: usize| -> std::ops::Range<usize> {
-            if r == 0 {
-                u..u + 1
-            } else {
-                let c = &cs[r - 1];
-                c.offsets[u] as usize..c.offsets[u + 1] as usize
-            }
-        };
+        let g = ((self.max_binding() / per_rel) as usize).clamp(1, kept.len());
+        // Senders of node u in stacked relation r (0 = the node itself).
         let senders = |r: usize, cs: &[Csr], u: usize| -> Vec<u32> {
             if r == 0 {
                 vec![u as u32]
             } else {
-                cs[r - 1].idx[row(r, cs, u)].to_vec()
+                let c = &cs[r - 1];
+                c.idx[c.offsets[u] as usize..c.offsets[u + 1] as usize].to_vec()
             }
         };
         let mut chunks = Vec::new();
-        let mut r0 = 0;
-        while r0 < total {
-            let gc = g.min(total - r0);
-            // Forward: row u lists (v·gc + r − r0) over the chunk's relations, in order.
+        for ws in kept.chunks(g) {
+            let gc = ws.len() as u32;
+            // Forward: row u lists (v·gc + j) over the chunk's relations j, in order.
             let (mut fo, mut fi) = (vec![0u32], Vec::new());
             for u in 0..n {
-                for r in r0..r0 + gc {
-                    fi.extend(
-                        senders(r, rels, u)
-                            .iter()
-                            .map(|&v| v * gc as u32 + (r - r0) as u32),
-                    );
+                for (j, &r) in ws.iter().enumerate() {
+                    fi.extend(senders(r, rels, u).iter().map(|&v| v * gc + j as u32));
                 }
                 fo.push(fi.len() as u32);
             }
-            // Backward: row (v·gc + r − r0) lists the receivers u of v in relation r.
+            // Backward: row (v·gc + j) lists the receivers u of v in relation ws[j].
             let (mut bo, mut bi) = (vec![0u32], Vec::new());
             for v in 0..n {
-                for r in r0..r0 + gc {
+                for &r in ws {
                     bi.extend(senders(r, rels_t, v));
                     bo.push(bi.len() as u32);
                 }
             }
             chunks.push(RelChunk {
-                r0,
-                g: gc,
+                ws: ws.to_vec(),
                 fwd: (self.upload_idx(&fo), self.upload_idx(&fi)),
                 bwd: (self.upload_idx(&bo), self.upload_idx(&bi)),
             });
-            r0 += gc;
         }
         GpuRels {
             rows: n,
             channels,
+            weights: rels.len() + 1,
             chunks,
         }
     }
@@ -1605,9 +1596,11 @@ impl Backend for GpuBackend {
         rels.check(m, o, ws.len());
         let y = self.alloc(&[m, o], "lane_conv output");
         for (ci, ch) in rels.chunks.iter().enumerate() {
-            let w = self.stack_rows(&ws[ch.r0..ch.r0 + ch.g]);
-            let z = self.alloc(&[m, ch.g * o], "lane_conv stacked products");
-            self.gemm((m, ch.g * o, c), x, (c, 1), &w, (1, c), &z, false, None);
+            let g = ch.ws.len();
+            let wl: Vec<&GpuTensor> = ch.ws.iter().map(|&r| ws[r]).collect();
+            let w = self.stack_rows(&wl);
+            let z = self.alloc(&[m, g * o], "lane_conv stacked products");
+            self.gemm((m, g * o, c), x, (c, 1), &w, (1, c), &z, false, None);
             self.gather_into(&ch.fwd, m, o, &z, &y, ci > 0);
         }
         y
@@ -1629,19 +1622,28 @@ impl Backend for GpuBackend {
             return (dx, ws.iter().map(|w| self.zeros(&w.shape)).collect());
         }
         let dx = need_dx.then(|| self.alloc(&[m, c], "lane_conv dx"));
-        let mut dws = Vec::with_capacity(ws.len());
+        let mut dws: Vec<Option<GpuTensor>> = vec![None; ws.len()];
         for (ci, ch) in rels.chunks.iter().enumerate() {
-            let go = ch.g * o;
+            let g = ch.ws.len();
+            let go = g * o;
             let dz = self.alloc(&[m, go], "lane_conv stacked gradients");
-            self.gather_into(&ch.bwd, m * ch.g, o, dy, &dz, false);
+            self.gather_into(&ch.bwd, m * g, o, dy, &dz, false);
             if let Some(dx) = dx.as_ref() {
-                let w = self.stack_rows(&ws[ch.r0..ch.r0 + ch.g]);
+                let wl: Vec<&GpuTensor> = ch.ws.iter().map(|&r| ws[r]).collect();
+                let w = self.stack_rows(&wl);
                 self.gemm((m, c, go), &dz, (go, 1), &w, (c, 1), dx, ci > 0, None);
             }
             let dw = self.alloc(&[go, c], "lane_conv stacked weight gradients");
             self.gemm((go, c, m), &dz, (1, go), x, (c, 1), &dw, false, None);
-            dws.extend(self.split_rows(&dw, ch.g));
+            for (&r, d) in ch.ws.iter().zip(self.split_rows(&dw, g)) {
+                dws[r] = Some(d);
+            }
         }
+        let dws = dws
+            .into_iter()
+            .zip(ws)
+            .map(|(d, w)| d.unwrap_or_else(|| self.zeros(&w.shape)))
+            .collect();
         (dx, dws)
     }
 
