@@ -60,7 +60,7 @@ fn main() {
         model
             .params
             .iter()
-            .map(|p| be.zeros(&be.shape(p).to_vec()))
+            .map(|p| be.zeros(be.shape(p)))
             .collect()
     };
     let (mut m, mut v) = (zeros(&mut be), zeros(&mut be));
