@@ -57,11 +57,7 @@ fn main() {
     let mut model = LaneGcn::new(&mut be, &cfg.model, &ps);
     let bt = DevBatch::upload(&mut be, &b, &cfg.model);
     let zeros = |be: &mut GpuBackend| -> Vec<_> {
-        model
-            .params
-            .iter()
-            .map(|p| be.zeros(be.shape(p)))
-            .collect()
+        model.params.iter().map(|p| be.zeros(be.shape(p))).collect()
     };
     let (mut m, mut v) = (zeros(&mut be), zeros(&mut be));
     println!("{} parameter tensors", model.params.len());
