@@ -1548,15 +1548,11 @@ impl Backend for GpuBackend {
             .collect();
         let per_rel = (n.max(1) * channels.max(1) * 4) as u64;
         let g = ((self.max_binding() / per_rel) as usize).clamp(1, kept.len());
-        // Senders of node u in stacked relation r (0 = the node itself).
-        let senders = |r: usize, cs: &[Csr], u: usize| -> Vec<u32> {
-            if r == 0 {
-                vec![u as u32]
-            } else {
-                let c = &cs[r - 1];
-                c.idx[c.offsets[u] as usize..c.offsets[u + 1] as usize].to_vec()
-            }
-        };
+        // Senders of node u in relation r ≥ 1 (the centre, r = 0, is handled inline).
+        fn senders(r: usize, cs: &[Csr], u: usize) -> &[u32] {
+            let c = &cs[r - 1];
+            &c.idx[c.offsets[u] as usize..c.offsets[u + 1] as usize]
+        }
         let mut chunks = Vec::new();
         for ws in kept.chunks(g) {
             let gc = ws.len() as u32;
@@ -1564,7 +1560,11 @@ impl Backend for GpuBackend {
             let (mut fo, mut fi) = (vec![0u32], Vec::new());
             for u in 0..n {
                 for (j, &r) in ws.iter().enumerate() {
-                    fi.extend(senders(r, rels, u).iter().map(|&v| v * gc + j as u32));
+                    if r == 0 {
+                        fi.push(u as u32 * gc + j as u32);
+                    } else {
+                        fi.extend(senders(r, rels, u).iter().map(|&v| v * gc + j as u32));
+                    }
                 }
                 fo.push(fi.len() as u32);
             }
@@ -1572,7 +1572,11 @@ impl Backend for GpuBackend {
             let (mut bo, mut bi) = (vec![0u32], Vec::new());
             for v in 0..n {
                 for &r in ws {
-                    bi.extend(senders(r, rels_t, v));
+                    if r == 0 {
+                        bi.push(v as u32);
+                    } else {
+                        bi.extend_from_slice(senders(r, rels_t, v));
+                    }
                     bo.push(bi.len() as u32);
                 }
             }
