@@ -241,3 +241,59 @@ fn gpu_first_non_finite_finds_nan_and_inf() {
     assert_eq!(g.first_non_finite(&[&e, &one, &a]), Some(1));
     assert_eq!(g.first_non_finite(&[&a, &e]), None);
 }
+
+/// Resume on the GPU backend: a run interrupted mid-epoch and resumed from its checkpoint ends
+/// with the parameters of the uninterrupted run, bit for bit. This goes through the packed
+/// optimizer state (parameters and moments as views of one buffer each, `adam_step_all`),
+/// its download into the checkpoint and its re-packing after the upload.
+#[test]
+fn gpu_resume_is_bit_identical() {
+    use lanegcn::config::Config;
+    use lanegcn::train::{train, TrainOptions};
+    let cfg = Config {
+        model: ModelConfig::tiny(),
+        ..Default::default()
+    };
+    let set: Vec<_> = (0..10)
+        .map(|i| toy_scenario(300 + i as u64, 3 + i as usize % 4, 3, 4, &cfg.model))
+        .collect();
+    let tmp = |n: &str| {
+        let d = std::env::temp_dir().join(format!("lanegcn-gpu-resume-{n}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    };
+    let opts = |out: std::path::PathBuf| TrainOptions {
+        epochs: 3,
+        batch_size: 3,
+        seed: 11,
+        out,
+        ..Default::default()
+    };
+    let mut g = lanegcn::backend::gpu::GpuBackend::new()
+        .expect("a wgpu adapter (lavapipe: apt-get install mesa-vulkan-drivers)");
+    let full_dir = tmp("full");
+    let full = train(&mut g, &cfg, &opts(full_dir.clone()), &set, None).unwrap();
+    assert_eq!(full.steps, 9);
+    let dir = tmp("resumed");
+    let mut o = opts(dir.clone());
+    o.max_steps = Some(4);
+    train(&mut g, &cfg, &o, &set, None).unwrap();
+    o.resume = Some(dir.join("last.safetensors"));
+    o.max_steps = None;
+    let resumed = train(&mut g, &cfg, &o, &set, None).unwrap();
+    for (i, (a, b)) in full
+        .params
+        .values
+        .iter()
+        .zip(&resumed.params.values)
+        .enumerate()
+    {
+        assert!(
+            a == b,
+            "parameter {} differs after resume",
+            full.params.names[i]
+        );
+    }
+    let _ = std::fs::remove_dir_all(full_dir);
+    let _ = std::fs::remove_dir_all(dir);
+}
