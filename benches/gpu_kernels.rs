@@ -240,6 +240,57 @@ fn bench(c: &mut Criterion) {
             g.sync();
         })
     });
+
+    // The training loop's form: the same parameters as the default model's 405 tensors,
+    // updated by one packed dispatch (`adam_step_all`, which also copies the gradients into one
+    // buffer), and the packed non-finite guard over those gradients.
+    let ps = lanegcn::model::ParamSet::init(&lanegcn::config::ModelConfig::default(), 0);
+    let mut tp: Vec<_> = ps
+        .values
+        .iter()
+        .zip(&ps.shapes)
+        .map(|(x, sh)| g.upload(x, sh))
+        .collect();
+    let tg: Vec<_> = ps
+        .shapes
+        .iter()
+        .enumerate()
+        .map(|(i, sh)| {
+            let n: usize = sh.iter().product();
+            g.upload(&rnd(60 + i as u64, n), sh)
+        })
+        .collect();
+    let mut tm: Vec<_> = ps.shapes.iter().map(|sh| g.zeros(sh)).collect();
+    let mut tv: Vec<_> = ps.shapes.iter().map(|sh| g.zeros(sh)).collect();
+    let mut step2 = 0;
+    grp.throughput(Throughput::Bytes((7 * np * 4) as u64));
+    grp.bench_function(
+        BenchmarkId::new("adam_step_all", format!("{} tensors", tp.len())),
+        |bn| {
+            bn.iter(|| {
+                step2 += 1;
+                let ap = AdamParams {
+                    lr: 1e-3,
+                    beta1: 0.9,
+                    beta2: 0.999,
+                    eps: 1e-8,
+                    step: step2,
+                };
+                g.adam_step_all(&mut tp, &tg, &mut tm, &mut tv, &ap);
+                g.sync();
+            })
+        },
+    );
+    grp.throughput(Throughput::Bytes((np * 4) as u64));
+    grp.bench_function(
+        BenchmarkId::new("first_non_finite_packed", format!("{} tensors", tg.len())),
+        |bn| {
+            bn.iter(|| {
+                let r: Vec<_> = tg.iter().collect();
+                assert_eq!(g.first_non_finite(&r), None);
+            })
+        },
+    );
     grp.finish();
 
     // GPU-side time per kernel for one pass of everything above (timestamp queries).
