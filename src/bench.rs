@@ -140,16 +140,7 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
                     be.sync();
                     out.push(("backward".into(), t.elapsed().as_secs_f64() * 1e3));
                     let t = Instant::now();
-                    let grads: Vec<B::T> = g
-                        .into_iter()
-                        .zip(&model.params)
-                        .map(|(g, p)| {
-                            g.unwrap_or_else(|| {
-                                let s = be.shape(p).to_vec();
-                                be.zeros(&s)
-                            })
-                        })
-                        .collect();
+                    let grads = model.complete_grads(be, g);
                     be.adam_step_all(&mut model.params, &grads, &mut m, &mut v, &ap);
                     be.download(&terms);
                     out.push(("adam".into(), t.elapsed().as_secs_f64() * 1e3));

@@ -1,6 +1,8 @@
 //! CPU training: Adam against a hand computation, overfitting a fixed batch, exact resume,
 //! and the non-finite guard.
 
+mod common;
+
 use lanegcn::backend::cpu::{self, CpuBackend, Tensor};
 use lanegcn::backend::AdamParams;
 use lanegcn::config::{Config, ModelConfig};
@@ -152,19 +154,11 @@ fn resume_matches(cfg: &Config, tag: &str) -> ParamSet {
     train(&mut CpuBackend::<f32>::new(), cfg, &o, &set, None).unwrap();
     o.max_steps = None;
     let resumed = train(&mut CpuBackend::<f32>::new(), cfg, &o, &set, None).unwrap();
-    for (i, (a, b)) in full
-        .params
-        .values
-        .iter()
-        .zip(&resumed.params.values)
-        .enumerate()
-    {
-        assert!(
-            a == b,
-            "parameter {} differs after resume ({tag})",
-            full.params.names[i]
-        );
-    }
+    common::assert_same_params(
+        &full.params,
+        &resumed.params,
+        &format!("after resume ({tag})"),
+    );
     let _ = std::fs::remove_dir_all(full_dir);
     let _ = std::fs::remove_dir_all(dir);
     full.params

@@ -479,8 +479,13 @@ impl<B: Backend> LaneGcn<B> {
             vec![(fw.off, d_off), (fw.cls, d_cls)],
             self.params.len(),
         );
-        let grads = g
-            .into_iter()
+        let grads = self.complete_grads(be, g);
+        (terms, grads, fw)
+    }
+
+    /// One gradient per parameter from the tape's backward: zeros where none arrived.
+    pub fn complete_grads(&self, be: &mut B, g: Vec<Option<B::T>>) -> Vec<B::T> {
+        g.into_iter()
             .zip(&self.params)
             .map(|(g, p)| {
                 g.unwrap_or_else(|| {
@@ -488,8 +493,7 @@ impl<B: Backend> LaneGcn<B> {
                     be.zeros(&s)
                 })
             })
-            .collect();
-        (terms, grads, fw)
+            .collect()
     }
 }
 

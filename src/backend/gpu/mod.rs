@@ -839,9 +839,11 @@ impl GpuBackend {
     }
 
     /// out[rows, c] (+)= CSR gather-sum of x read as rows of c values (see laneconv.wgsl).
+    #[allow(clippy::too_many_arguments)]
     fn gather_into(
         &mut self,
-        (offsets, idx): &(GpuIdx, GpuIdx),
+        offsets: &GpuIdx,
+        idx: &GpuIdx,
         rows: usize,
         c: usize,
         x: &GpuTensor,
@@ -1396,24 +1398,10 @@ impl Backend for GpuBackend {
         rows: usize,
         x: &GpuTensor,
     ) -> GpuTensor {
-        let c = x.cols();
-        assert_eq!(offsets.len, rows + 1, "csr offsets");
         let mut shape = x.shape.clone();
         shape[0] = rows;
         let y = self.alloc(&shape, "csr_gather_sum output");
-        let binds = [
-            self.ro(1, x),
-            self.rw(3, &y),
-            self.roi(4, offsets),
-            self.roi(5, idx),
-        ];
-        self.ew(
-            Shader::Laneconv,
-            "csr_gather_sum",
-            rows * c,
-            &[c as u32, 0],
-            &binds,
-        );
+        self.gather_into(offsets, idx, rows, x.cols(), x, &y, false);
         y
     }
     fn pair_add(
@@ -1605,7 +1593,7 @@ impl Backend for GpuBackend {
             let w = self.stack_rows(&wl);
             let z = self.alloc(&[m, g * o], "lane_conv stacked products");
             self.gemm((m, g * o, c), x, (c, 1), &w, (1, c), &z, false, None);
-            self.gather_into(&ch.fwd, m, o, &z, &y, ci > 0);
+            self.gather_into(&ch.fwd.0, &ch.fwd.1, m, o, &z, &y, ci > 0);
         }
         y
     }
@@ -1631,7 +1619,7 @@ impl Backend for GpuBackend {
             let g = ch.ws.len();
             let go = g * o;
             let dz = self.alloc(&[m, go], "lane_conv stacked gradients");
-            self.gather_into(&ch.bwd, m * g, o, dy, &dz, false);
+            self.gather_into(&ch.bwd.0, &ch.bwd.1, m * g, o, dy, &dz, false);
             if let Some(dx) = dx.as_ref() {
                 let wl: Vec<&GpuTensor> = ch.ws.iter().map(|&r| ws[r]).collect();
                 let w = self.stack_rows(&wl);
