@@ -119,8 +119,14 @@ enum Cmd {
         #[arg(long, default_value = "runs/latest")]
         out: PathBuf,
         /// Resume from a checkpoint (e.g. RUN_DIR/last.safetensors).
-        #[arg(long)]
+        #[arg(long, conflicts_with = "init")]
         resume: Option<PathBuf>,
+        /// Start a new run from these weights instead of the seeded initialisation: a checkpoint
+        /// of this project, or a safetensors file with the official LaneGCN parameter names
+        /// (e.g. a converted PyTorch state_dict, or the fixture's initial weights). Adam starts
+        /// fresh, at step 0.
+        #[arg(long)]
+        init: Option<PathBuf>,
         /// Also checkpoint every N steps (0: at epoch ends only).
         #[arg(long, default_value_t = 0)]
         checkpoint_every: usize,
@@ -386,6 +392,7 @@ fn run() -> Result<()> {
             config,
             out,
             resume,
+            init,
             checkpoint_every,
             log_every,
             on_nan,
@@ -475,6 +482,7 @@ fn run() -> Result<()> {
                 seed: data.seed,
                 out: out.clone(),
                 resume,
+                init,
                 log_every,
                 checkpoint_every,
                 nan_policy: on_nan,

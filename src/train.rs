@@ -35,6 +35,11 @@ pub struct TrainOptions {
     pub seed: u64,
     pub out: PathBuf,
     pub resume: Option<PathBuf>,
+    /// Start from these weights instead of the seeded initialisation: a checkpoint of this
+    /// project or a plain safetensors file with the official parameter names (e.g. a converted
+    /// PyTorch `state_dict`). Only the weights are taken: Adam starts at zero and the run at
+    /// step 0, shuffled with `seed`. Excludes `resume`.
+    pub init: Option<PathBuf>,
     /// Log a train line every this many steps.
     pub log_every: usize,
     /// Also checkpoint every this many steps (0 = at epoch ends only).
@@ -58,6 +63,7 @@ impl Default for TrainOptions {
             seed: 0,
             out: PathBuf::from("runs/latest"),
             resume: None,
+            init: None,
             log_every: 1,
             checkpoint_every: 0,
             nan_policy: NanPolicy::Stop,
@@ -260,6 +266,9 @@ pub fn train<B: Backend>(
             train.len()
         );
     }
+    if opts.init.is_some() && opts.resume.is_some() {
+        bail!("--init and --resume exclude each other: --resume continues a run, --init starts one from given weights");
+    }
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("creating {}", opts.out.display()))?;
     crate::checkpoint::write_atomic(
@@ -287,7 +296,17 @@ pub fn train<B: Backend>(
             (ck.params, ck.m, ck.v, ck.progress)
         }
         None => (
-            ParamSet::init(mc, opts.seed),
+            match &opts.init {
+                Some(p) => {
+                    // Only the tensors are taken; the shapes are checked against this
+                    // run's model config, so a file of another model is a clear error.
+                    let mut ps = ParamSet::init(mc, opts.seed);
+                    ps.load_safetensors(p)
+                        .with_context(|| format!("--init {}", p.display()))?;
+                    ps
+                }
+                None => ParamSet::init(mc, opts.seed),
+            },
             Vec::new(),
             Vec::new(),
             Progress {

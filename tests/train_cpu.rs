@@ -165,6 +165,65 @@ fn resume_matches(cfg: &Config, tag: &str) -> ParamSet {
 }
 
 #[test]
+fn init_from_a_weights_file_starts_a_fresh_run_from_those_weights() {
+    // A plain weights file (official names, no Adam state, no progress) holding exactly the
+    // seed-7 initialisation: `--init FILE --seed 7` must then retrace the seed-7 run bit for
+    // bit (same weights, Adam from zero, step 0, the same shuffling).
+    let cfg = tiny_config();
+    let set = toy_set(10, &cfg.model);
+    let dir = tmp("init");
+    std::fs::create_dir_all(&dir).unwrap();
+    let weights = dir.join("init.safetensors");
+    ParamSet::init(&cfg.model, 7)
+        .save_safetensors(&weights)
+        .unwrap();
+    let full = train(
+        &mut CpuBackend::<f32>::new(),
+        &cfg,
+        &opts(dir.join("seeded"), 2, 3),
+        &set,
+        None,
+    )
+    .unwrap();
+    let mut o = opts(dir.join("from-init"), 2, 3);
+    o.init = Some(weights.clone());
+    let from_init = train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap();
+    assert_eq!(from_init.steps, full.steps);
+    common::assert_same_params(
+        &full.params,
+        &from_init.params,
+        "--init of the seed-7 weights",
+    );
+
+    // Other weights give another run: the file's values are used, not the seed's.
+    ParamSet::init(&cfg.model, 8)
+        .save_safetensors(&weights)
+        .unwrap();
+    let other = train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap();
+    assert_ne!(other.params.values, full.params.values);
+
+    // A file of another model is refused, naming the file and the tensor.
+    let big = Config::default();
+    ParamSet::init(&big.model, 0)
+        .save_safetensors(&weights)
+        .unwrap();
+    let e = train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap_err();
+    let msg = format!("{e:#}");
+    assert!(
+        msg.contains("init.safetensors") && (msg.contains("shape") || msg.contains("missing")),
+        "{msg}"
+    );
+
+    // --init with --resume is refused before anything is written.
+    o.resume = Some(dir.join("seeded").join("last.safetensors"));
+    o.out = dir.join("never");
+    let e = train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap_err();
+    assert!(format!("{e}").contains("--init and --resume"), "{e}");
+    assert!(!o.out.exists());
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
 fn non_finite_batches_are_skipped_or_stop_the_run_with_the_checkpoint_intact() {
     let cfg = tiny_config();
     let mut set = toy_set(6, &cfg.model);

@@ -220,6 +220,28 @@ impl ParamSet {
         self.values.iter().map(|v| v.len()).sum()
     }
 
+    /// Write the parameters alone, under the reference's names, as a plain safetensors file
+    /// (atomically: a crash leaves the old file or the new one). `load_safetensors` and
+    /// `lanegcn train --init` read it back.
+    pub fn save_safetensors(&self, path: &std::path::Path) -> anyhow::Result<()> {
+        let views = self
+            .names
+            .iter()
+            .zip(&self.shapes)
+            .zip(&self.values)
+            .map(|((n, s), v)| {
+                safetensors::tensor::TensorView::new(
+                    safetensors::Dtype::F32,
+                    s.clone(),
+                    bytemuck::cast_slice(v),
+                )
+                .map(|t| (n.clone(), t))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let bytes = safetensors::serialize(views, &None)?;
+        crate::checkpoint::write_atomic(path, &bytes)
+    }
+
     /// Replace values from a safetensors file with the reference's names. Every parameter must
     /// be present with the right shape and dtype F32; extra tensors are an error too.
     pub fn load_safetensors(&mut self, path: &std::path::Path) -> anyhow::Result<()> {
