@@ -86,9 +86,9 @@ fn bench(c: &mut Criterion) {
     let bytes = (m * C * 4 * 2) as u64;
     g.throughput(Throughput::Bytes(bytes));
     g.bench_function("group_norm_forward+relu (bytes)", |b| {
-        b.iter(|| cpu::group_norm_forward(&x, &gam, &bet, true))
+        b.iter(|| cpu::group_norm_forward(&x, &gam, &bet, None, true))
     });
-    let (y, st) = cpu::group_norm_forward(&x, &gam, &bet, true);
+    let (y, st) = cpu::group_norm_forward(&x, &gam, &bet, None, true);
     g.throughput(Throughput::Bytes(bytes * 2));
     g.bench_function("group_norm_backward+relu (bytes)", |b| {
         b.iter(|| cpu::group_norm_backward(&x, &gam, &st, &y, &dy, true))

@@ -112,7 +112,7 @@ fn bench(c: &mut Criterion) {
         BenchmarkId::new("group_norm_fwd_bwd", format!("{n}x{C}")),
         |bn| {
             bn.iter(|| {
-                let (y, st) = g.group_norm_forward(&x, &gm, &b, true);
+                let (y, st) = g.group_norm_forward(&x, &gm, &b, None, true);
                 let _d = g.group_norm_backward(&x, &gm, &st, &y, &dy, true);
                 g.sync();
             })
@@ -300,7 +300,7 @@ fn bench(c: &mut Criterion) {
         let _ = g.linear_backward(&x, &w, &dy, true, true);
         let _ = g.conv1d_forward(&xa, &wc, 1);
         let _ = g.conv1d_backward(&xa, &wc, &dya, 1, true);
-        let (y, st) = g.group_norm_forward(&x, &gm, &b, true);
+        let (y, st) = g.group_norm_forward(&x, &gm, &b, None, true);
         let _ = g.group_norm_backward(&x, &gm, &st, &y, &dy, true);
         let _ = g.lane_conv_forward(&x, &wr, &rels);
         let _ = g.lane_conv_backward(&x, &wr, &rels, &dy, true);

@@ -80,9 +80,9 @@ fn main() {
         println!("{name}: median {:.3} ms", times[15] * 1e3);
     };
     time("group_norm_forward+relu", &mut be, &|be| {
-        drop(be.group_norm_forward(&x, &g, &bb, true))
+        drop(be.group_norm_forward(&x, &g, &bb, None, true))
     });
-    let (yg, st) = be.group_norm_forward(&x, &g, &bb, true);
+    let (yg, st) = be.group_norm_forward(&x, &g, &bb, None, true);
     time("group_norm_backward+relu", &mut be, &|be| {
         drop(be.group_norm_backward(&x, &g, &st, &yg, &x, true))
     });

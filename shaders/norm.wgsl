@@ -1,5 +1,6 @@
-// GroupNorm with one group per row of x[N, F] (channel = f mod C), eps 1e-5, optional fused
-// ReLU. One 64-thread workgroup per row; each thread sums a fixed strided subset and a fixed
+// GroupNorm with one group per row of x[N, F] (channel = f mod C), eps 1e-5, then an optional
+// fused residual add and ReLU: y = act(x̂·γ + β [+ r]). The residual's backward is the ReLU mask
+// alone (dr = dy·[y > 0]), so the backward kernels need no residual input. One 64-thread workgroup per row; each thread sums a fixed strided subset and a fixed
 // shared-memory tree combines them, so results repeat bit for bit. dγ/dβ are a fixed-order
 // two-stage reduction: per-chunk partials over rows, then a sum over chunks in order.
 
@@ -10,6 +11,8 @@ struct Params {
     relu: u32,
     rows_per_chunk: u32,
     chunks: u32,
+    // 1: add r (binding 14) before the ReLU (forward kernels only).
+    has_res: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -26,6 +29,7 @@ struct Params {
 @group(0) @binding(11) var<storage, read> part: array<f32>;
 @group(0) @binding(12) var<storage, read_write> dgamma: array<f32>;
 @group(0) @binding(13) var<storage, read_write> dbeta: array<f32>;
+@group(0) @binding(14) var<storage, read> res: array<f32>;
 
 const WG: u32 = 64u;
 var<workgroup> red: array<f32, 64>;
@@ -83,10 +87,14 @@ fn masked_dy(i: u32) -> f32 {
     return dy[i];
 }
 
-// Output j of a row starting at `base`: x̂·γ + β, then ReLU if asked (both forward kernels).
+// Output j of a row starting at `base`: x̂·γ + β, + r if asked, then ReLU if asked (both
+// forward kernels).
 fn gn_out(base: u32, j: u32, mean: f32, rstd: f32) -> f32 {
     let ch = j % P.c;
     var h = (x[base + j] - mean) * rstd * gamma[ch] + beta[ch];
+    if P.has_res != 0u {
+        h = h + res[base + j];
+    }
     if P.relu != 0u {
         h = max(h, 0.0);
     }

@@ -150,9 +150,10 @@ fn group_norm_on_rows_and_on_conv_maps_with_and_without_relu() {
             let gam = rand_t(&mut g, &[c]);
             let bet = rand_t(&mut g, &[c]);
             let r = rand_t(&mut g, &shape);
-            let (y, st) = cpu::group_norm_forward(&x, &gam, &bet, relu);
+            let (y, st) = cpu::group_norm_forward(&x, &gam, &bet, None, relu);
             let (dx, dg, db) = cpu::group_norm_backward(&x, &gam, &st, &y, &r, relu);
-            let f = |x: &T, gm: &T, bt: &T| dot(&cpu::group_norm_forward(x, gm, bt, relu).0, &r);
+            let f =
+                |x: &T, gm: &T, bt: &T| dot(&cpu::group_norm_forward(x, gm, bt, None, relu).0, &r);
             check("gn dx", &x, &dx, &|x| f(x, &gam, &bet), 1e-6);
             check("gn dgamma", &gam, &dg, &|gm| f(&x, gm, &bet), 1e-6);
             check("gn dbeta", &bet, &db, &|bt| f(&x, &gam, bt), 1e-6);
@@ -162,11 +163,50 @@ fn group_norm_on_rows_and_on_conv_maps_with_and_without_relu() {
     let x = rand_t(&mut g, &[2, 5, 4]);
     let one = Tensor::new(vec![1.0; 4], &[4]);
     let zero = Tensor::new(vec![0.0; 4], &[4]);
-    let (y, _) = cpu::group_norm_forward(&x, &one, &zero, false);
+    let (y, _) = cpu::group_norm_forward(&x, &one, &zero, None, false);
     for row in y.data.chunks(20) {
         let m: f64 = row.iter().sum::<f64>() / 20.0;
         let v: f64 = row.iter().map(|a| (a - m) * (a - m)).sum::<f64>() / 20.0;
         assert!(m.abs() < 1e-12 && (v - 1.0 / (1.0 + 1e-5 / v.max(1e-9))).abs() < 1e-4);
+    }
+}
+
+#[test]
+fn group_norm_with_fused_residual_and_relu() {
+    // y = act(GN(x)·γ + β + res): the backward the tape uses (mask once, the residual takes
+    // the masked dy, the norm's backward runs unmasked) against finite differences, and the
+    // forward against the unfused add(gn(x), res) bit for bit.
+    let mut g = rng(14);
+    for (shape, c) in [(vec![6, 8], 8), (vec![3, 5, 4], 4)] {
+        for relu in [false, true] {
+            let x = rand_t(&mut g, &shape);
+            let gam = rand_t(&mut g, &[c]);
+            let bet = rand_t(&mut g, &[c]);
+            let res = rand_t(&mut g, &shape);
+            let w = rand_t(&mut g, &shape);
+            let (y, st) = cpu::group_norm_forward(&x, &gam, &bet, Some(&res), relu);
+            let plain = cpu::group_norm_forward(&x, &gam, &bet, None, false).0;
+            assert_eq!(y.data, cpu::add_forward(&plain, &res, relu).data);
+            let d = if relu {
+                cpu::relu_backward(&y, &w)
+            } else {
+                w.clone()
+            };
+            let (dx, dg, db) = cpu::group_norm_backward(&x, &gam, &st, &y, &d, false);
+            let f = |x: &T, gm: &T, bt: &T, rs: &T| {
+                dot(&cpu::group_norm_forward(x, gm, bt, Some(rs), relu).0, &w)
+            };
+            check("gn+res dx", &x, &dx, &|x| f(x, &gam, &bet, &res), 1e-6);
+            check(
+                "gn+res dgamma",
+                &gam,
+                &dg,
+                &|gm| f(&x, gm, &bet, &res),
+                1e-6,
+            );
+            check("gn+res dbeta", &bet, &db, &|bt| f(&x, &gam, bt, &res), 1e-6);
+            check("gn+res dres", &res, &d, &|rs| f(&x, &gam, &bet, rs), 1e-6);
+        }
     }
 }
 

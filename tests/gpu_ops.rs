@@ -200,9 +200,23 @@ fn gn_case<B: Backend>(be: &mut B, n: usize, l: usize, c: usize, relu: bool) -> 
     let gm = be.upload(&rnd(s + 1, c, 0.5, 1.5), &[c]);
     let bt = be.upload(&rnd(s + 2, c, -0.5, 0.5), &[c]);
     let dy = be.upload(&rnd(s + 3, n * l * c, -1.0, 1.0), &[n, l * c]);
-    let (y, st) = be.group_norm_forward(&x, &gm, &bt, relu);
+    let (y, st) = be.group_norm_forward(&x, &gm, &bt, None, relu);
     let (dx, dg, db) = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu);
     let mut v = Vec::new();
+    // The fused residual epilogue, and its backward as the tape runs it.
+    let r = be.upload(&rnd(s + 4, n * l * c, -1.5, 1.5), &[n, l * c]);
+    let (yr, str_) = be.group_norm_forward(&x, &gm, &bt, Some(&r), relu);
+    let dr = if relu {
+        be.relu_backward(&yr, &dy)
+    } else {
+        dy.clone()
+    };
+    let (dxr, dgr, dbr) = be.group_norm_backward(&x, &gm, &str_, &yr, &dr, false);
+    out(be, &mut v, "y+res", &yr, Tol::Elem(2e-5));
+    out(be, &mut v, "dres", &dr, Tol::Elem(2e-5));
+    out(be, &mut v, "dx (res)", &dxr, Tol::Rel(5e-5));
+    out(be, &mut v, "dgamma (res)", &dgr, Tol::Rel(5e-5));
+    out(be, &mut v, "dbeta (res)", &dbr, Tol::Rel(5e-5));
     out(be, &mut v, "y", &y, Tol::Elem(2e-5));
     out(be, &mut v, "stats", &st, Tol::Elem(2e-5));
     out(be, &mut v, "dx", &dx, Tol::Rel(5e-5));

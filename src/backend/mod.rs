@@ -142,13 +142,17 @@ pub trait Backend {
     ) -> (Option<Self::T>, Self::T);
 
     /// GroupNorm with one group: each row of x[N, F] (F = L·C, channel = f mod C) is
-    /// normalised over all F values, then y = x̂·γ[c] + β[c], then ReLU if `relu`.
-    /// Returns (y, stats[N, 2] = (mean, rstd)).
+    /// normalised over all F values, then y = x̂·γ[c] + β[c], plus the residual `res` (same
+    /// shape as x) if given, then ReLU if `relu`: the residual block's epilogue in one pass.
+    /// Returns (y, stats[N, 2] = (mean, rstd)). The residual's gradient is
+    /// `relu_backward(y, dy)` (or dy), and `group_norm_backward` with that and `relu = false`
+    /// gives the rest.
     fn group_norm_forward(
         &mut self,
         x: &Self::T,
         gamma: &Self::T,
         beta: &Self::T,
+        res: Option<&Self::T>,
         relu: bool,
     ) -> (Self::T, Self::T);
     /// Returns (dx, dγ, dβ). `y` is the forward output (for the ReLU mask when `relu`).

@@ -206,22 +206,45 @@ impl<B: Backend> LaneGcn<B> {
     }
     /// GroupNorm(1) with affine `{p}.weight`/`{p}.bias`, optional ReLU.
     fn gn(&self, be: &mut B, t: &mut Tape<B>, p: &str, x: Var, relu: bool) -> Var {
+        self.gn_add(be, t, p, x, None, relu)
+    }
+    /// GN, then `+ res`, then (ReLU): the end of a residual block, in one kernel.
+    fn gn_add(
+        &self,
+        be: &mut B,
+        t: &mut Tape<B>,
+        p: &str,
+        x: Var,
+        res: Option<Var>,
+        relu: bool,
+    ) -> Var {
         let g = self.p(t, &format!("{p}.weight"));
         let b = self.p(t, &format!("{p}.bias"));
-        t.group_norm(be, x, g, b, relu)
+        t.group_norm_add(be, x, g, b, res, relu)
     }
     /// `Lin`: linear without bias → GN → (ReLU).
     fn lin(&self, be: &mut B, t: &mut Tape<B>, p: &str, x: Var, relu: bool) -> Var {
+        self.lin_add(be, t, p, x, None, relu)
+    }
+    /// `Lin`, then `+ res`, then (ReLU).
+    fn lin_add(
+        &self,
+        be: &mut B,
+        t: &mut Tape<B>,
+        p: &str,
+        x: Var,
+        res: Option<Var>,
+        relu: bool,
+    ) -> Var {
         let h = self.linear(be, t, &format!("{p}.linear"), x, false);
-        self.gn(be, t, &format!("{p}.norm"), h, relu)
+        self.gn_add(be, t, &format!("{p}.norm"), h, res, relu)
     }
     /// LinearRes(C): linear → GN → ReLU → linear → GN, + x, ReLU.
     fn linear_res(&self, be: &mut B, t: &mut Tape<B>, p: &str, x: Var) -> Var {
         let h = self.linear(be, t, &format!("{p}.linear1"), x, false);
         let h = self.gn(be, t, &format!("{p}.norm1"), h, true);
         let h = self.linear(be, t, &format!("{p}.linear2"), h, false);
-        let h = self.gn(be, t, &format!("{p}.norm2"), h, false);
-        t.add(be, h, x, true)
+        self.gn_add(be, t, &format!("{p}.norm2"), h, Some(x), true)
     }
     /// Res1d on [N, T, C]: conv → GN → ReLU → conv → GN, + shortcut, ReLU.
     fn res1d(&self, be: &mut B, t: &mut Tape<B>, p: &str, x: Var, stride: usize) -> Var {
@@ -230,7 +253,6 @@ impl<B: Backend> LaneGcn<B> {
         let h = self.gn(be, t, &format!("{p}.bn1"), h, true);
         let w2 = self.p(t, &format!("{p}.conv2.weight"));
         let h = t.conv1d(be, h, w2, 1);
-        let h = self.gn(be, t, &format!("{p}.bn2"), h, false);
         let sc = if self.index.contains_key(&format!("{p}.downsample.0.weight")) {
             let wd = self.p(t, &format!("{p}.downsample.0.weight"));
             let s = t.conv1d(be, x, wd, stride);
@@ -238,7 +260,7 @@ impl<B: Backend> LaneGcn<B> {
         } else {
             x
         };
-        t.add(be, h, sc, true)
+        self.gn_add(be, t, &format!("{p}.bn2"), h, Some(sc), true)
     }
 
     fn actor_net(&self, be: &mut B, t: &mut Tape<B>, x: Var) -> Var {
@@ -250,27 +272,29 @@ impl<B: Backend> LaneGcn<B> {
             h = self.res1d(be, t, &format!("actor_net.groups.{g}.1"), h, 1);
             outs.push(h);
         }
-        let lateral = |s: &Self, be: &mut B, t: &mut Tape<B>, g: usize, x: Var| {
+        // lateral_g(x) [+ res]: the lateral's GroupNorm takes the upsampled coarser level as
+        // its fused residual.
+        let lateral = |s: &Self, be: &mut B, t: &mut Tape<B>, g: usize, x: Var, res| {
             let w = s.p(t, &format!("actor_net.lateral.{g}.conv.weight"));
             let y = t.conv1d(be, x, w, 1);
-            s.gn(be, t, &format!("actor_net.lateral.{g}.norm"), y, false)
+            s.gn_add(be, t, &format!("actor_net.lateral.{g}.norm"), y, res, false)
         };
         let last = outs.len() - 1;
-        let mut o = lateral(self, be, t, last, outs[last]);
+        let mut o = lateral(self, be, t, last, outs[last], None);
         for g in (0..last).rev() {
             let mut up = t.upsample2(be, o);
-            let l = lateral(self, be, t, g, outs[g]);
             // An odd length (AV2: 50 → 25 → 13 steps) upsamples to one step more than the
             // lateral has: keep the first steps, which sit on the same half-pixel grid as in
-            // the even case (AV1's 20 → 10 → 5 never needs this).
-            let (lu, ll) = (be.shape(t.val(up))[1], be.shape(t.val(l))[1]);
+            // the even case (AV1's 20 → 10 → 5 never needs this). The lateral conv keeps the
+            // length of its input.
+            let (lu, ll) = (be.shape(t.val(up))[1], be.shape(t.val(outs[g]))[1]);
             if lu != ll {
                 let (n, c) = (be.shape(t.val(up))[0], be.shape(t.val(up))[2]);
                 let flat = t.reshape(be, up, &[n, lu * c]);
                 let keep = t.split(be, flat, &[ll * c, (lu - ll) * c])[0];
                 up = t.reshape(be, keep, &[n, ll, c]);
             }
-            o = t.add(be, up, l, false);
+            o = lateral(self, be, t, g, outs[g], Some(up));
         }
         let o = self.res1d(be, t, "actor_net.output", o, 1);
         t.last_step(be, o)
@@ -287,8 +311,7 @@ impl<B: Backend> LaneGcn<B> {
             }
             let y = t.lane_conv(be, feat, &ws, &bt.rels);
             let y = self.gn(be, t, &format!("{p}.norm.{i}"), y, true);
-            let y = self.lin(be, t, &format!("{p}.ctr2.{i}"), y, false);
-            feat = t.add(be, y, feat, true);
+            feat = self.lin_add(be, t, &format!("{p}.ctr2.{i}"), y, Some(feat), true);
         }
         feat
     }
@@ -328,8 +351,7 @@ impl<B: Backend> LaneGcn<B> {
         let a = self.linear(be, t, &format!("{p}.agt"), x, false);
         let a = t.add(be, a, msg, false);
         let y = self.gn(be, t, &format!("{p}.norm"), a, true);
-        let y = self.lin(be, t, &format!("{p}.linear"), y, false);
-        t.add(be, y, x, true)
+        self.lin_add(be, t, &format!("{p}.linear"), y, Some(x), true)
     }
 
     /// Forward pass over a batch; records everything the backward needs.
@@ -399,8 +421,7 @@ impl<B: Backend> LaneGcn<B> {
         let a = self.lin(be, tt, "map_net.input.2", a, false);
         let s = self.linear(be, tt, "map_net.seg.0", segs, true);
         let s = tt.relu(be, s);
-        let s = self.lin(be, tt, "map_net.seg.2", s, false);
-        let x = tt.add(be, a, s, true);
+        let x = self.lin_add(be, tt, "map_net.seg.2", s, Some(a), true);
         let nodes = self.lane_blocks(be, tt, "map_net.fuse", x, bt);
         stages.push(("map_net.out", nodes));
         mark(be, "map_net");

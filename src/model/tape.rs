@@ -25,10 +25,12 @@ pub enum Op<B: Backend> {
         w: Var,
         stride: usize,
     },
+    /// y = act(GN(x)·γ + β [+ res]): the residual block's epilogue fused.
     GroupNorm {
         x: Var,
         g: Var,
         b: Var,
+        res: Option<Var>,
         relu: bool,
         stats: B::T,
     },
@@ -134,13 +136,36 @@ impl<B: Backend> Tape<B> {
         self.push(Op::Conv1d { x, w, stride }, y, ng)
     }
     pub fn group_norm(&mut self, be: &mut B, x: Var, g: Var, b: Var, relu: bool) -> Var {
-        let (y, stats) = be.group_norm_forward(&self.vals[x], &self.vals[g], &self.vals[b], relu);
-        let ng = self.ng(&[x, g, b]);
+        self.group_norm_add(be, x, g, b, None, relu)
+    }
+    /// GroupNorm, then `+ res` if given, then ReLU if `relu`, in one kernel: the end of every
+    /// residual block (`add(gn(x), res, relu)` in one pass instead of two).
+    pub fn group_norm_add(
+        &mut self,
+        be: &mut B,
+        x: Var,
+        g: Var,
+        b: Var,
+        res: Option<Var>,
+        relu: bool,
+    ) -> Var {
+        let (y, stats) = be.group_norm_forward(
+            &self.vals[x],
+            &self.vals[g],
+            &self.vals[b],
+            res.map(|r| &self.vals[r]),
+            relu,
+        );
+        let ng = match res {
+            Some(r) => self.ng(&[x, g, b, r]),
+            None => self.ng(&[x, g, b]),
+        };
         self.push(
             Op::GroupNorm {
                 x,
                 g,
                 b,
+                res,
                 relu,
                 stats,
             },
@@ -310,17 +335,28 @@ impl<B: Backend> Tape<B> {
                     x,
                     g,
                     b,
+                    res,
                     relu,
                     stats,
                 } => {
+                    // With a residual, the ReLU mask is applied once, here: the residual's
+                    // gradient is the masked dy, and the norm's backward takes it unmasked.
+                    let (d, relu) = match res {
+                        Some(_) if *relu => (be.relu_backward(&self.vals[i], &dy), false),
+                        Some(_) => (dy, false),
+                        None => (dy, *relu),
+                    };
                     let (dx, dg, db) = be.group_norm_backward(
                         &self.vals[*x],
                         &self.vals[*g],
                         stats,
                         &self.vals[i],
-                        &dy,
-                        *relu,
+                        &d,
+                        relu,
                     );
+                    if let Some(r) = res {
+                        acc(be, &mut grads, *r, d);
+                    }
                     acc(be, &mut grads, *x, dx);
                     acc(be, &mut grads, *g, dg);
                     acc(be, &mut grads, *b, db);

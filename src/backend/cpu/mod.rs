@@ -379,9 +379,10 @@ impl<R: Real> Backend for CpuBackend<R> {
         x: &Tensor<R>,
         gamma: &Tensor<R>,
         beta: &Tensor<R>,
+        res: Option<&Tensor<R>>,
         relu: bool,
     ) -> (Tensor<R>, Tensor<R>) {
-        group_norm_forward(x, gamma, beta, relu)
+        group_norm_forward(x, gamma, beta, res, relu)
     }
     fn group_norm_backward(
         &mut self,

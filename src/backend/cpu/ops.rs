@@ -293,16 +293,21 @@ pub fn conv1d_backward<R: Real>(
 }
 
 /// GroupNorm(1 group) over each row of x[N, F], channel = f mod C (C = γ.len()), eps 1e-5,
-/// optional fused ReLU. Returns (y[N, F], stats[N, 2] = (mean, rstd)).
+/// then the residual `res` (same shape) added if given, then ReLU if `relu`.
+/// Returns (y[N, F], stats[N, 2] = (mean, rstd)).
 pub fn group_norm_forward<R: Real>(
     x: &Tensor<R>,
     gamma: &Tensor<R>,
     beta: &Tensor<R>,
+    res: Option<&Tensor<R>>,
     relu: bool,
 ) -> (Tensor<R>, Tensor<R>) {
     let (n, f) = (x.rows(), x.cols());
     let c = gamma.len();
     assert_eq!(f % c, 0, "group_norm: row of {f} values, {c} channels");
+    if let Some(r) = res {
+        assert_eq!(r.len(), x.len(), "group_norm: residual of another size");
+    }
     let eps = R::c(1e-5);
     let nf = R::c(f as f64);
     let mut stats = vec![R::zero(); n * 2];
@@ -320,15 +325,35 @@ pub fn group_norm_forward<R: Real>(
                     let mean = lane_sum(xr, |_, v| v) / nf;
                     let var = lane_sum(xr, |_, v| (v - mean) * (v - mean)) / nf;
                     let rstd = R::one() / (var + eps).sqrt();
-                    for (yc, xc) in yr.chunks_mut(c).zip(xr.chunks(c)) {
-                        for (((o, &v), &g), &b) in yc
-                            .iter_mut()
-                            .zip(xc)
-                            .zip(&gamma.data[..])
-                            .zip(&beta.data[..])
-                        {
-                            let h = (v - mean) * rstd * g + b;
-                            o.write(if relu { h.max(R::zero()) } else { h });
+                    let act = |h: R| if relu { h.max(R::zero()) } else { h };
+                    match res {
+                        None => {
+                            for (yc, xc) in yr.chunks_mut(c).zip(xr.chunks(c)) {
+                                for (((o, &v), &g), &b) in yc
+                                    .iter_mut()
+                                    .zip(xc)
+                                    .zip(&gamma.data[..])
+                                    .zip(&beta.data[..])
+                                {
+                                    o.write(act((v - mean) * rstd * g + b));
+                                }
+                            }
+                        }
+                        Some(res) => {
+                            let rr = &res.data[r * f..(r + 1) * f];
+                            for ((yc, xc), rc) in
+                                yr.chunks_mut(c).zip(xr.chunks(c)).zip(rr.chunks(c))
+                            {
+                                for ((((o, &v), &g), &b), &q) in yc
+                                    .iter_mut()
+                                    .zip(xc)
+                                    .zip(&gamma.data[..])
+                                    .zip(&beta.data[..])
+                                    .zip(rc)
+                                {
+                                    o.write(act((v - mean) * rstd * g + b + q));
+                                }
+                            }
                         }
                     }
                     st[0] = mean;

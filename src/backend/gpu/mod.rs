@@ -1238,20 +1238,26 @@ impl Backend for GpuBackend {
         x: &GpuTensor,
         gamma: &GpuTensor,
         beta: &GpuTensor,
+        res: Option<&GpuTensor>,
         relu: bool,
     ) -> (GpuTensor, GpuTensor) {
         let (n, fw) = (x.rows(), x.cols());
         let c = gamma.len();
         assert_eq!(fw % c, 0, "group_norm: row of {fw} values, {c} channels");
+        if let Some(r) = res {
+            assert_eq!(r.len(), x.len(), "group_norm: residual of another size");
+        }
         let y = self.alloc(&x.shape, "group_norm output");
         let stats = self.alloc(&[n, 2], "group_norm stats");
-        let p = [n as u32, fw as u32, c as u32, relu as u32];
+        let p = [n, fw, c, relu as usize, 0, 0, res.is_some() as usize].map(|v| v as u32);
         let binds = [
             self.ro(1, x),
             self.ro(2, gamma),
             self.ro(3, beta),
             self.rw(4, &y),
             self.rw(5, &stats),
+            // Without a residual the kernel never reads it; x stands in for the binding.
+            self.ro(14, res.unwrap_or(x)),
         ];
         let (entry, grid) = gn_entry(n, fw, "group_norm_forward", "group_norm_forward_rows");
         self.launch(Shader::Norm, entry, &p, &binds, grid);
