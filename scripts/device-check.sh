@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# One-shot check on a lent real-GPU machine (issue 7's figures), in one short call:
+#   here:   scripts/device-prep.sh
+#   device: run(command="scripts/device-check.sh", carry=["dist"], timeout_s=540)
+# Everything goes to $OUT (the device tool's return folder; ./device-out when run by hand).
+# Each step has its own time limit, so one hang cannot eat the device budget, and a failing
+# step does not stop the others. Needs no data: the bench builds AV1-sized synthetic scenes.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+OUT=${OUT:-device-out}
+mkdir -p "$OUT"
+B=${LANEGCN_DIST:-dist}
+ADAPTER=${ADAPTER:-}
+aa=()
+[ -n "$ADAPTER" ] && aa=(--adapter "$ADAPTER")
+# The whole script stays within BUDGET seconds (default 500, under the device's 600 per call):
+# a step gets its own limit or what is left, whichever is less, and is skipped below 15 s.
+BUDGET=${BUDGET:-500}
+step() { # name, seconds, command...
+  local name=$1 secs=$2
+  shift 2
+  local left=$((BUDGET - SECONDS))
+  if [ "$left" -lt 15 ]; then
+    echo "$name: skipped (budget spent)" | tee -a "$OUT/summary.txt"
+    return
+  fi
+  [ "$secs" -gt "$left" ] && secs=$left
+  local t0=$SECONDS
+  timeout "$secs" "$@" >"$OUT/$name.txt" 2>&1
+  echo "$name: rc $? in $((SECONDS - t0)) s" | tee -a "$OUT/summary.txt"
+}
+cat "$B/COMMIT" >"$OUT/summary.txt" 2>/dev/null
+step nvidia-smi 20 nvidia-smi
+# Which Vulkan drivers the machine has (wgpu needs one for the GPU).
+step vulkan-icds 10 ls -la /usr/share/vulkan/icd.d /etc/vulkan/icd.d
+step info 60 "$B/lanegcn" info
+# Training and forward throughput: the issue's batch of 32 AV1-sized scenarios, and 4 / 8 / 64.
+step bench-bs32 150 "$B/lanegcn" bench --device gpu "${aa[@]}" --batch-size 32 --steps 10 --json
+step bench-bs32-table 120 "$B/lanegcn" bench --device gpu "${aa[@]}" --batch-size 32 --steps 5
+for bs in 4 64; do
+  step "bench-bs$bs" 120 "$B/lanegcn" bench --device gpu "${aa[@]}" --batch-size "$bs" --steps 5 --json
+done
+# The same on the CPU backend of that machine, for the side-by-side figure.
+step bench-cpu-bs32 150 "$B/lanegcn" bench --device cpu --batch-size 32 --steps 3 --json
+# Per-kernel GFLOP/s and GB/s (criterion; a per-kernel GPU-time table at the end).
+step gpu_kernels 200 "$B/gpu_kernels" --bench --noplot --warm-up-time 1 --measurement-time 2
+# The official fixture, if the shared folder came along.
+if [ -d ../shared/fixtures/official_lanegcn ]; then
+  step reference-check-gpu 120 "$B/lanegcn" reference-check --fixture ../shared/fixtures/official_lanegcn --device gpu "${aa[@]}"
+fi
+cat "$OUT/summary.txt"
