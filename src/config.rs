@@ -161,6 +161,27 @@ pub struct AugmentConfig {
     pub rot_deg: f32,
 }
 
+/// Which random generator draws the initial weights (the distribution is PyTorch's default
+/// either way: Linear/Conv1d weights and biases uniform in ±1/√fan_in, GroupNorm γ = 1, β = 0).
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, Default, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum InitRng {
+    /// ChaCha8 seeded with the seed, tensors in state_dict order (this project's own draws).
+    #[default]
+    Chacha,
+    /// PyTorch's CPU generator (MT19937) and construction order: seed S gives the weights of
+    /// `torch.manual_seed(S)` followed by the reference's `Net(config)`, bit for bit (seed 1
+    /// is the fixture's initial weights; the low 32 bits of the seed are used, as PyTorch does).
+    Torch,
+}
+
+/// How the initial weights are drawn.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct InitConfig {
+    pub rng: InitRng,
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]
 #[serde(default, deny_unknown_fields)]
 pub struct Config {
@@ -168,6 +189,7 @@ pub struct Config {
     pub loss: LossConfig,
     pub optim: OptimConfig,
     pub augment: AugmentConfig,
+    pub init: InitConfig,
 }
 
 /// Upper bounds accepted from outside files (a config or a checkpoint's metadata): far above

@@ -127,6 +127,11 @@ enum Cmd {
         /// fresh, at step 0.
         #[arg(long)]
         init: Option<PathBuf>,
+        /// Generator of the initial weights: `chacha` (default) or `torch` (PyTorch's MT19937
+        /// and module construction order: `--seed S` then gives exactly the weights of
+        /// `torch.manual_seed(S)` + the reference's `Net(config)`; config key init.rng).
+        #[arg(long, value_enum)]
+        init_rng: Option<lanegcn::config::InitRng>,
         /// Also checkpoint every N steps (0: at epoch ends only).
         #[arg(long, default_value_t = 0)]
         checkpoint_every: usize,
@@ -393,6 +398,7 @@ fn run() -> Result<()> {
             out,
             resume,
             init,
+            init_rng,
             checkpoint_every,
             log_every,
             on_nan,
@@ -411,6 +417,9 @@ fn run() -> Result<()> {
             }
             if let Some(r) = rot_aug {
                 cfg.augment.rot_deg = r;
+            }
+            if let Some(r) = init_rng {
+                cfg.init.rng = r;
             }
             let synthetic = data.data.starts_with("synthetic");
             // Defaults sized so the synthetic demo finishes in minutes.

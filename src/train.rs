@@ -300,12 +300,12 @@ pub fn train<B: Backend>(
                 Some(p) => {
                     // Only the tensors are taken; the shapes are checked against this
                     // run's model config, so a file of another model is a clear error.
-                    let mut ps = ParamSet::init(mc, opts.seed);
+                    let mut ps = ParamSet::init(mc, 0);
                     ps.load_safetensors(p)
                         .with_context(|| format!("--init {}", p.display()))?;
                     ps
                 }
-                None => ParamSet::init(mc, opts.seed),
+                None => crate::model::torch_init::init_params(mc, cfg.init.rng, opts.seed),
             },
             Vec::new(),
             Vec::new(),

@@ -4,6 +4,7 @@
 pub mod lanegcn;
 pub mod params;
 pub mod tape;
+pub mod torch_init;
 
 pub use lanegcn::{loss_params, DevBatch, Forward, LaneGcn};
 pub use params::{param_specs, ParamSet};

@@ -108,6 +108,11 @@ fn att_specs(add: &mut impl FnMut(String, &[usize]), p: &str, c: usize) {
     lin_specs(add, &format!("{p}.linear"), c, c);
 }
 
+/// GroupNorm parameters (γ = 1, β = 0 at initialisation; the rest are drawn).
+pub(crate) fn is_norm_param(name: &str) -> bool {
+    name.contains(".norm") || name.contains(".bn") || name.contains("downsample.1")
+}
+
 /// The LaneConv relation keys in parameter order (and in `Batch::relations` order).
 pub fn relation_keys(num_scales: usize) -> Vec<String> {
     let mut keys: Vec<String> = (0..num_scales).map(|k| format!("pre{k}")).collect();
@@ -179,11 +184,7 @@ impl ParamSet {
         let mut last_fan_in = 1usize;
         for (name, shape) in specs {
             let n: usize = shape.iter().product();
-            let is_norm = name.contains(".norm")
-                || name.contains(".bn")
-                || name.contains("downsample.1")
-                || (name.contains("fuse.norm"));
-            let vals = if is_norm {
+            let vals = if is_norm_param(&name) {
                 if name.ends_with(".weight") {
                     vec![1.0; n]
                 } else {
