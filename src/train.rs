@@ -287,6 +287,16 @@ pub fn train<B: Backend>(
     let (params, mut m_host, mut v_host, mut prog) = match &opts.resume {
         Some(p) => {
             let ck = Checkpoint::load(p, cfg)?;
+            if ck.m.is_empty() {
+                // No Adam state and no progress: there is no run to continue, and silently
+                // restarting it at step 0 under seed 0 would not be what was asked.
+                bail!(
+                    "{}: a plain weights file (no optimizer state, no progress), not a \
+                     checkpoint of a run: use --init {} to start a new run from these weights",
+                    p.display(),
+                    p.display()
+                );
+            }
             if ck.config.model != cfg.model {
                 bail!(
                     "{}: the checkpoint's model config differs from this run's",

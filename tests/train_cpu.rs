@@ -214,6 +214,15 @@ fn init_from_a_weights_file_starts_a_fresh_run_from_those_weights() {
         "{msg}"
     );
 
+    // --resume of a plain weights file is refused, with the advice to use --init.
+    ParamSet::init(&cfg.model, 7)
+        .save_safetensors(&weights)
+        .unwrap();
+    let mut r = opts(dir.join("resume-plain"), 2, 3);
+    r.resume = Some(weights.clone());
+    let e = train(&mut CpuBackend::<f32>::new(), &cfg, &r, &set, None).unwrap_err();
+    assert!(format!("{e}").contains("use --init"), "{e}");
+
     // --init with --resume is refused before anything is written.
     o.resume = Some(dir.join("seeded").join("last.safetensors"));
     o.out = dir.join("never");

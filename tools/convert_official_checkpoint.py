@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Turn a checkpoint of the official LaneGCN implementation (a torch pickle holding a
 `state_dict`) into a safetensors file with the official parameter names, which
-`lanegcn eval --checkpoint OUT.safetensors` and `--resume` read as they are.
+`lanegcn eval --checkpoint OUT.safetensors` reads as it is, and `lanegcn train --init
+OUT.safetensors` starts a new run (fine-tuning) from.
 
     pip install torch safetensors
     python3 tools/convert_official_checkpoint.py 36.000.ckpt official.safetensors
