@@ -97,7 +97,10 @@ fn main() {
     // The loss has kinks (ReLUs, the closest-mode argmin, the margin): with ~10⁸ ReLU units in
     // a batch this size some cross zero within ±h and the central difference picks up an
     // error of order h; H=1e-7 shrinks that (and the f64 rounding is still far below it).
-    let h: f64 = std::env::var("H").ok().and_then(|v| v.parse().ok()).unwrap_or(1e-5);
+    let h: f64 = std::env::var("H")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1e-5);
     let mut worst = 0f64;
     for name in families {
         let pi = model.names.iter().position(|n| n == name).expect(name);
@@ -109,7 +112,10 @@ fn main() {
         let scale = ga.data.iter().fold(1e-9f64, |m, v| m.max(v.abs()));
         let rel = (num - ga.data[i]).abs() / scale;
         worst = worst.max(rel);
-        println!("{name:45} [{i:6}] analytic {:+.6e} numeric {num:+.6e} rel {rel:.1e}", ga.data[i]);
+        println!(
+            "{name:45} [{i:6}] analytic {:+.6e} numeric {num:+.6e} rel {rel:.1e}",
+            ga.data[i]
+        );
     }
     println!("worst relative error {worst:.1e}");
 }

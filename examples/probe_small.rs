@@ -33,6 +33,8 @@ fn main() {
         ..Default::default()
     };
     let epochs = env("EPOCHS", 10.0) as usize;
+    // The e2e_lavapipe test's draws (ChaCha), so the probe sizes that test.
+    cfg.init.rng = lanegcn::config::InitRng::Chacha;
     cfg.optim.lr = vec![env("LR", 5e-3) as f32, env("LR2", 1e-3) as f32];
     cfg.optim.lr_epochs = vec![env("LRE", 8.0) as f32];
     let crop = env("CROP", 40.0);

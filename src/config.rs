@@ -166,13 +166,14 @@ pub struct AugmentConfig {
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, Default, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum InitRng {
-    /// ChaCha8 seeded with the seed, tensors in state_dict order (this project's own draws).
+    /// PyTorch's CPU generator (MT19937) and construction order, the default: seed S gives the
+    /// weights of `torch.manual_seed(S)` followed by the reference's `Net(config)`, bit for bit
+    /// (seed 1 is the fixture's initial weights; the low 32 bits of the seed are used, as
+    /// PyTorch does).
     #[default]
-    Chacha,
-    /// PyTorch's CPU generator (MT19937) and construction order: seed S gives the weights of
-    /// `torch.manual_seed(S)` followed by the reference's `Net(config)`, bit for bit (seed 1
-    /// is the fixture's initial weights; the low 32 bits of the seed are used, as PyTorch does).
     Torch,
+    /// ChaCha8 seeded with the seed, tensors in state_dict order (the draws of sessions 1–4).
+    Chacha,
 }
 
 /// How the initial weights are drawn.

@@ -127,9 +127,10 @@ enum Cmd {
         /// fresh, at step 0.
         #[arg(long)]
         init: Option<PathBuf>,
-        /// Generator of the initial weights: `chacha` (default) or `torch` (PyTorch's MT19937
-        /// and module construction order: `--seed S` then gives exactly the weights of
-        /// `torch.manual_seed(S)` + the reference's `Net(config)`; config key init.rng).
+        /// Generator of the initial weights: `torch` (default: PyTorch's MT19937 and module
+        /// construction order, so `--seed S` gives exactly the weights of
+        /// `torch.manual_seed(S)` + the reference's `Net(config)`) or `chacha` (the draws of
+        /// earlier versions); config key init.rng.
         #[arg(long, value_enum)]
         init_rng: Option<lanegcn::config::InitRng>,
         /// Also checkpoint every N steps (0: at epoch ends only).

@@ -34,6 +34,8 @@ fn trains_on_the_gpu_backend_like_the_cpu_backend() {
         },
         ..Default::default()
     };
+    // The draws this test was sized with (its figures in the README); any draw trains.
+    cfg.init.rng = lanegcn::config::InitRng::Chacha;
     cfg.optim.lr = vec![5e-3, 1e-3];
     cfg.optim.lr_epochs = vec![4.0];
     // Small scenes (4–8 actors, an 80 m map crop) keep a lavapipe step near a second.

@@ -20,6 +20,8 @@ fn trains_on_synthetic_and_beats_both_baselines() {
         },
         ..Default::default()
     };
+    // The draws this test was sized with (its figures in the README); any draw trains.
+    cfg.init.rng = lanegcn::config::InitRng::Chacha;
     cfg.optim.lr = vec![3e-3, 1e-3];
     cfg.optim.lr_epochs = vec![10.0];
     let load = |n, seed| {

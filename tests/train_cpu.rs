@@ -167,14 +167,15 @@ fn resume_matches(cfg: &Config, tag: &str) -> ParamSet {
 #[test]
 fn init_from_a_weights_file_starts_a_fresh_run_from_those_weights() {
     // A plain weights file (official names, no Adam state, no progress) holding exactly the
-    // seed-7 initialisation: `--init FILE --seed 7` must then retrace the seed-7 run bit for
-    // bit (same weights, Adam from zero, step 0, the same shuffling).
+    // seed-7 initialisation (of the configured generator): `--init FILE --seed 7` must then
+    // retrace the seed-7 run bit for bit (same weights, Adam from zero, step 0, the same
+    // shuffling).
     let cfg = tiny_config();
     let set = toy_set(10, &cfg.model);
     let dir = tmp("init");
     std::fs::create_dir_all(&dir).unwrap();
     let weights = dir.join("init.safetensors");
-    ParamSet::init(&cfg.model, 7)
+    lanegcn::model::torch_init::init_params(&cfg.model, cfg.init.rng, 7)
         .save_safetensors(&weights)
         .unwrap();
     let full = train(
