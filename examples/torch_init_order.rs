@@ -26,7 +26,7 @@ fn main() {
     let fx = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../shared/fixtures/official_lanegcn/weights.safetensors");
     let mc = ModelConfig::default();
-    let mut ps = ParamSet::init(&mc, 0);
+    let mut ps = ParamSet::zeros(&mc);
     ps.load_safetensors(&fx).expect("fixture weights");
     let bounds = draw_bounds(&ps.names, &ps.shapes);
     let total: usize = ps.num_elements() + 1000;

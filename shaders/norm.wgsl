@@ -1,7 +1,8 @@
 // GroupNorm with one group per row of x[N, F] (channel = f mod C), eps 1e-5, then an optional
 // fused residual add and ReLU: y = act(x̂·γ + β [+ r]). The residual's backward is the ReLU mask
-// alone (dr = dy·[y > 0]), so the backward kernels need no residual input. One 64-thread workgroup per row; each thread sums a fixed strided subset and a fixed
-// shared-memory tree combines them, so results repeat bit for bit. dγ/dβ are a fixed-order
+// alone (dr = dy·[y > 0]), so the backward kernels need no residual input. One 64-thread
+// workgroup per row; each thread sums a fixed strided subset and a fixed shared-memory tree
+// combines them, so results repeat bit for bit. dγ/dβ are a fixed-order
 // two-stage reduction: per-chunk partials over rows, then a sum over chunks in order.
 
 struct Params {

@@ -77,7 +77,7 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
     let (scenarios, ps, source) = match &opt.fixture {
         Some(dir) => {
             let sc = crate::data::fixture::load_fixture_scenarios(dir)?;
-            let mut ps = ParamSet::init(&cfg.model, 0);
+            let mut ps = ParamSet::zeros(&cfg.model);
             ps.load_safetensors(&dir.join("weights.safetensors"))?;
             (sc, ps, "fixture")
         }

@@ -163,7 +163,7 @@ impl Checkpoint {
                 bytes.len()
             );
         }
-        let mut params = ParamSet::init(&config.model, 0);
+        let mut params = ParamSet::zeros(&config.model);
         params.load_from(&st, path)?;
         let mut m = Vec::new();
         let mut v = Vec::new();

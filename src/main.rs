@@ -340,7 +340,7 @@ fn run() -> Result<()> {
     match cli.cmd {
         Cmd::Info { config } => {
             let cfg = load_config(config.as_ref())?;
-            let ps = lanegcn::model::ParamSet::init(&cfg.model, 0);
+            let ps = lanegcn::model::ParamSet::zeros(&cfg.model);
             println!("parameters: {}", ps.num_elements());
             for (m, c) in ps.module_counts() {
                 println!("  {m:<10} {c:>9}");

@@ -109,7 +109,7 @@ pub fn check_model<B: Backend>(
     let cfg = Config::default();
     let mc: &ModelConfig = &cfg.model;
     let mut items = Vec::new();
-    let mut ps = ParamSet::init(mc, 0);
+    let mut ps = ParamSet::zeros(mc);
     ps.load_safetensors(&dir.join("weights.safetensors"))?;
     let refs: Vec<&Scenario> = scenarios.iter().collect();
     let batch = Batch::new(&refs, mc);

@@ -310,7 +310,7 @@ pub fn train<B: Backend>(
                 Some(p) => {
                     // Only the tensors are taken; the shapes are checked against this
                     // run's model config, so a file of another model is a clear error.
-                    let mut ps = ParamSet::init(mc, 0);
+                    let mut ps = ParamSet::zeros(mc);
                     ps.load_safetensors(p)
                         .with_context(|| format!("--init {}", p.display()))?;
                     ps

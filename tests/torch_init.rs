@@ -20,7 +20,7 @@ fn fixture_weights() -> std::path::PathBuf {
 #[test]
 fn torch_seed_1_is_the_fixture_initialisation_bit_for_bit() {
     let mc = ModelConfig::default();
-    let mut want = ParamSet::init(&mc, 0);
+    let mut want = ParamSet::zeros(&mc);
     want.load_safetensors(&fixture_weights()).unwrap();
     let got = init_torch(&mc, 1);
     assert_eq!(got.names, want.names);

@@ -172,6 +172,17 @@ impl ParamSet {
         }
     }
 
+    /// Every parameter of `cfg` at zero: the names and shapes for callers that overwrite all
+    /// values (loading a weights file, drawing another initialisation).
+    pub fn zeros(cfg: &ModelConfig) -> Self {
+        let (names, shapes): (Vec<String>, Vec<Vec<usize>>) = param_specs(cfg).into_iter().unzip();
+        let values = shapes
+            .iter()
+            .map(|s| vec![0.0; s.iter().product()])
+            .collect();
+        Self::from_parts(names, shapes, values)
+    }
+
     /// PyTorch's default initialisation, seeded: Linear/Conv1d weights and biases uniform in
     /// ±1/√fan_in (kaiming_uniform with a = √5 gives exactly that bound), GroupNorm γ = 1, β = 0.
     pub fn init(cfg: &ModelConfig, seed: u64) -> Self {

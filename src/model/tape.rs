@@ -135,9 +135,6 @@ impl<B: Backend> Tape<B> {
         let ng = self.ng(&[x, w]);
         self.push(Op::Conv1d { x, w, stride }, y, ng)
     }
-    pub fn group_norm(&mut self, be: &mut B, x: Var, g: Var, b: Var, relu: bool) -> Var {
-        self.group_norm_add(be, x, g, b, None, relu)
-    }
     /// GroupNorm, then `+ res` if given, then ReLU if `relu`, in one kernel: the end of every
     /// residual block (`add(gn(x), res, relu)` in one pass instead of two).
     pub fn group_norm_add(

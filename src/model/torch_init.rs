@@ -139,7 +139,7 @@ pub fn construction_order(cfg: &ModelConfig) -> Vec<usize> {
 /// The reference's initialisation for `torch.manual_seed(seed)` (seeds of PyTorch's 32-bit
 /// range; a larger `seed` is reduced to its low 32 bits, as `init_genrand` takes them).
 pub fn init_torch(cfg: &ModelConfig, seed: u64) -> ParamSet {
-    let mut ps = ParamSet::init(cfg, 0);
+    let mut ps = ParamSet::zeros(cfg);
     let bounds = draw_bounds(&ps.names, &ps.shapes);
     let mut mt = Mt19937::new(seed as u32);
     for i in construction_order(cfg) {
