@@ -10,6 +10,8 @@ struct Params {
     stride: u32,
     pad: u32,
     to: u32,
+    // col2im: 1 adds dx to the gradient already in `out` (old + dx, as a separate add would).
+    acc: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -53,7 +55,7 @@ fn col2im(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     let c = i % P.ci;
     let t = (i / P.ci) % P.t;
     let s = i / (P.ci * P.t);
-    var acc = 0.0;
+    var sum = 0.0;
     // Descending k is ascending t' for a fixed input step.
     for (var kk = i32(P.k) - 1; kk >= 0; kk--) {
         let num = i32(t + P.pad) - kk;
@@ -64,7 +66,11 @@ fn col2im(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
         if tt >= P.to {
             continue;
         }
-        acc = acc + x[(s * P.to + tt) * w + c * P.k + u32(kk)];
+        sum = sum + x[(s * P.to + tt) * w + c * P.k + u32(kk)];
     }
-    out[i] = acc;
+    if P.acc != 0u {
+        out[i] = out[i] + sum;
+    } else {
+        out[i] = sum;
+    }
 }

@@ -14,6 +14,9 @@ struct Params {
     chunks: u32,
     // 1: add r (binding 14) before the ReLU (forward kernels only).
     has_res: u32,
+    // 1: add dx to the gradient already in binding 9 (backward kernels only): the
+    // accumulation of a gradient whose input has several uses, without an add dispatch.
+    acc_dx: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -109,6 +112,15 @@ fn gn_dx(base: u32, j: u32, mean: f32, rstd: f32, mg: f32, mgx: f32) -> f32 {
     return rstd * (g - mg - xh * mgx);
 }
 
+// Store dx (or add it to the gradient already there: old + dx, as a separate add would).
+fn store_dx(i: u32, v: f32) {
+    if P.acc_dx != 0u {
+        dx[i] = dx[i] + v;
+    } else {
+        dx[i] = v;
+    }
+}
+
 // dx = rstd·(g − mean(g) − x̂·mean(g·x̂)), g = dy·γ.
 @compute @workgroup_size(64, 1, 1)
 fn group_norm_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
@@ -132,7 +144,7 @@ fn group_norm_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workg
     let mg = wg_sum(sg, lid) / nf;
     let mgx = wg_sum(sgx, lid) / nf;
     for (var j = lid; j < f; j += WG) {
-        dx[base + j] = gn_dx(base, j, mean, rstd, mg, mgx);
+        store_dx(base + j, gn_dx(base, j, mean, rstd, mg, mgx));
     }
 }
 
@@ -188,7 +200,7 @@ fn group_norm_backward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_
     let mg = sg / nf;
     let mgx = sgx / nf;
     for (var j = 0u; j < f; j++) {
-        dx[base + j] = gn_dx(base, j, mean, rstd, mg, mgx);
+        store_dx(base + j, gn_dx(base, j, mean, rstd, mg, mgx));
     }
 }
 

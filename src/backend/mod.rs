@@ -128,6 +128,22 @@ pub trait Backend {
         need_dx: bool,
         bias: bool,
     ) -> (Option<Self::T>, Self::T, Option<Self::T>);
+    /// `linear_backward` with dx added to the gradient `acc` accumulated so far: returns
+    /// (acc + dx, dw, db), bit for bit what `add_n(&[acc, dx])` gives. A backend may add in the
+    /// product's epilogue, in place, when it holds the only reference to `acc` (the GPU does,
+    /// saving the add dispatch and a tensor); the default adds afterwards.
+    fn linear_backward_add(
+        &mut self,
+        x: &Self::T,
+        w: &Self::T,
+        dy: &Self::T,
+        acc: Self::T,
+        bias: bool,
+    ) -> (Self::T, Self::T, Option<Self::T>) {
+        let (dx, dw, db) = self.linear_backward(x, w, dy, true, bias);
+        let dx = dx.expect("linear_backward gives dx when asked");
+        (self.add_n(&[&acc, &dx]), dw, db)
+    }
 
     /// y[N, T', Co] = conv1d(x[N, T, Ci], w[Co, Ci, K]), zero padding (K−1)/2, stride s, no bias.
     fn conv1d_forward(&mut self, x: &Self::T, w: &Self::T, stride: usize) -> Self::T;
@@ -140,6 +156,19 @@ pub trait Backend {
         stride: usize,
         need_dx: bool,
     ) -> (Option<Self::T>, Self::T);
+    /// `conv1d_backward` with dx added to `acc`: (acc + dx, dw), as `linear_backward_add`.
+    fn conv1d_backward_add(
+        &mut self,
+        x: &Self::T,
+        w: &Self::T,
+        dy: &Self::T,
+        stride: usize,
+        acc: Self::T,
+    ) -> (Self::T, Self::T) {
+        let (dx, dw) = self.conv1d_backward(x, w, dy, stride, true);
+        let dx = dx.expect("conv1d_backward gives dx when asked");
+        (self.add_n(&[&acc, &dx]), dw)
+    }
 
     /// GroupNorm with one group: each row of x[N, F] (F = L·C, channel = f mod C) is
     /// normalised over all F values, then y = x̂·γ[c] + β[c], plus the residual `res` (same
@@ -166,6 +195,22 @@ pub trait Backend {
         dy: &Self::T,
         relu: bool,
     ) -> (Self::T, Self::T, Self::T);
+    /// `group_norm_backward` with dx added to `acc`: (acc + dx, dγ, dβ), as
+    /// `linear_backward_add`.
+    #[allow(clippy::too_many_arguments)]
+    fn group_norm_backward_add(
+        &mut self,
+        x: &Self::T,
+        gamma: &Self::T,
+        stats: &Self::T,
+        y: &Self::T,
+        dy: &Self::T,
+        relu: bool,
+        acc: Self::T,
+    ) -> (Self::T, Self::T, Self::T) {
+        let (dx, dg, db) = self.group_norm_backward(x, gamma, stats, y, dy, relu);
+        (self.add_n(&[&acc, &dx]), dg, db)
+    }
 
     /// y = max(x, 0).
     fn relu_forward(&mut self, x: &Self::T) -> Self::T;
@@ -192,6 +237,19 @@ pub trait Backend {
         rows: usize,
         x: &Self::T,
     ) -> Self::T;
+    /// `acc + csr_gather_sum(…)`, bit for bit as `add_n`; a backend may add in place (see
+    /// `linear_backward_add`). The backward of a gather whose input already has a gradient.
+    fn csr_gather_sum_add(
+        &mut self,
+        offsets: &Self::I,
+        idx: &Self::I,
+        rows: usize,
+        x: &Self::T,
+        acc: Self::T,
+    ) -> Self::T {
+        let g = self.csr_gather_sum(offsets, idx, rows, x);
+        self.add_n(&[&acc, &g])
+    }
     /// y[P, C] = a[P, C] + b[ib[p]] + c[ic[p]]: the per-pair sum of the Att's 384-wide linear.
     fn pair_add(
         &mut self,
@@ -242,6 +300,19 @@ pub trait Backend {
         dy: &Self::T,
         need_dx: bool,
     ) -> (Option<Self::T>, Vec<Self::T>);
+    /// `lane_conv_backward` with dx added to `acc`: (acc + dx, dWs), as `linear_backward_add`.
+    fn lane_conv_backward_add(
+        &mut self,
+        x: &Self::T,
+        ws: &[&Self::T],
+        rels: &Self::R,
+        dy: &Self::T,
+        acc: Self::T,
+    ) -> (Self::T, Vec<Self::T>) {
+        let (dx, dws) = self.lane_conv_backward(x, ws, rels, dy, true);
+        let dx = dx.expect("lane_conv_backward gives dx when asked");
+        (self.add_n(&[&acc, &dx]), dws)
+    }
 
     /// The LaneGCN loss on off[N, K·T·2] (offsets, agent frame) and cls[N, K] (raw scores).
     /// Returns (terms[4] = (cls_sum, num_cls, reg_sum, num_reg), d_off, d_cls) where the

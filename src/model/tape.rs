@@ -286,11 +286,70 @@ impl<B: Backend> Tape<B> {
                 Some(old) => be.add_n(&[&old, &d]),
             });
         }
+        /// The gradient collected so far for `v`, if it needs one and has one.
+        fn take_acc<T>(g: &mut [Option<T>], v: Var, need: bool) -> Option<T> {
+            if need {
+                g[v].take()
+            } else {
+                None
+            }
+        }
+        /// The transposed gather of a gather-sum's backward, added to `v`'s gradient so far.
+        fn gather_acc<B: Backend>(
+            be: &mut B,
+            g: &mut [Option<B::T>],
+            v: Var,
+            csr: &DevCsr<B>,
+            dy: &B::T,
+        ) -> B::T {
+            match g[v].take() {
+                Some(old) => be.csr_gather_sum_add(&csr.0, &csr.1, csr.2, dy, old),
+                None => be.csr_gather_sum(&csr.0, &csr.1, csr.2, dy),
+            }
+        }
+        /// The gradient of a split's input from its parts' gradients (zero for parts without).
+        fn join_split<B: Backend>(
+            be: &mut B,
+            parts: &[Option<B::T>],
+            widths: &[usize],
+            rows: usize,
+        ) -> B::T {
+            let zs: Vec<Option<B::T>> = parts
+                .iter()
+                .zip(widths)
+                .map(|(p, &w)| p.is_none().then(|| be.zeros(&[rows, w])))
+                .collect();
+            let refs: Vec<&B::T> = parts
+                .iter()
+                .zip(&zs)
+                .map(|(p, z)| p.as_ref().or(z.as_ref()).expect("a part or its zeros"))
+                .collect();
+            be.concat_cols(&refs)
+        }
         for (v, d) in seeds {
             acc(be, &mut grads, v, d);
         }
         let mut pgrads: Vec<Option<B::T>> = (0..num_params).map(|_| None).collect();
+        // Gradients of the parts of a split, collected until its first part is reached (the
+        // parts are consecutive on the tape), then joined into one concatenation.
+        let mut split_grads: std::collections::HashMap<Var, Vec<Option<B::T>>> = Default::default();
         for i in (0..n).rev() {
+            if let Op::SplitPart { x, part, widths } = &self.ops[i] {
+                if self.needs_grad[i] {
+                    let parts = split_grads
+                        .entry(*x)
+                        .or_insert_with(|| (0..widths.len()).map(|_| None).collect());
+                    parts[*part] = grads[i].take();
+                    if *part == 0 {
+                        let parts = split_grads.remove(x).expect("collected above");
+                        if parts.iter().any(Option::is_some) {
+                            let dx = join_split(be, &parts, widths, be.shape(&self.vals[*x])[0]);
+                            acc(be, &mut grads, *x, dx);
+                        }
+                    }
+                }
+                continue;
+            }
             let Some(dy) = grads[i].take() else { continue };
             if !self.needs_grad[i] {
                 continue;
@@ -305,27 +364,40 @@ impl<B: Backend> Tape<B> {
                     })
                 }
                 Op::Linear { x, w, b } => {
-                    let (dx, dw, db) = be.linear_backward(
-                        &self.vals[*x],
-                        &self.vals[*w],
-                        &dy,
-                        ng(*x),
-                        b.is_some(),
-                    );
-                    if let Some(dx) = dx {
-                        acc(be, &mut grads, *x, dx);
-                    }
+                    let (xv, wv, bias) = (&self.vals[*x], &self.vals[*w], b.is_some());
+                    // A gradient already collected for x is handed to the backward, which
+                    // adds dx into it (on the GPU in the GEMM's epilogue, no add dispatch).
+                    let (dw, db) = match take_acc(&mut grads, *x, ng(*x)) {
+                        Some(old) => {
+                            let (dx, dw, db) = be.linear_backward_add(xv, wv, &dy, old, bias);
+                            grads[*x] = Some(dx);
+                            (dw, db)
+                        }
+                        None => {
+                            let (dx, dw, db) = be.linear_backward(xv, wv, &dy, ng(*x), bias);
+                            grads[*x] = dx;
+                            (dw, db)
+                        }
+                    };
                     acc(be, &mut grads, *w, dw);
                     if let (Some(b), Some(db)) = (b, db) {
                         acc(be, &mut grads, *b, db);
                     }
                 }
                 Op::Conv1d { x, w, stride } => {
-                    let (dx, dw) =
-                        be.conv1d_backward(&self.vals[*x], &self.vals[*w], &dy, *stride, ng(*x));
-                    if let Some(dx) = dx {
-                        acc(be, &mut grads, *x, dx);
-                    }
+                    let (xv, wv) = (&self.vals[*x], &self.vals[*w]);
+                    let dw = match take_acc(&mut grads, *x, ng(*x)) {
+                        Some(old) => {
+                            let (dx, dw) = be.conv1d_backward_add(xv, wv, &dy, *stride, old);
+                            grads[*x] = Some(dx);
+                            dw
+                        }
+                        None => {
+                            let (dx, dw) = be.conv1d_backward(xv, wv, &dy, *stride, ng(*x));
+                            grads[*x] = dx;
+                            dw
+                        }
+                    };
                     acc(be, &mut grads, *w, dw);
                 }
                 Op::GroupNorm {
@@ -343,18 +415,15 @@ impl<B: Backend> Tape<B> {
                         Some(_) => (dy, false),
                         None => (dy, *relu),
                     };
-                    let (dx, dg, db) = be.group_norm_backward(
-                        &self.vals[*x],
-                        &self.vals[*g],
-                        stats,
-                        &self.vals[i],
-                        &d,
-                        relu,
-                    );
+                    let (xv, gv, yv) = (&self.vals[*x], &self.vals[*g], &self.vals[i]);
+                    let (dx, dg, db) = match take_acc(&mut grads, *x, true) {
+                        Some(old) => be.group_norm_backward_add(xv, gv, stats, yv, &d, relu, old),
+                        None => be.group_norm_backward(xv, gv, stats, yv, &d, relu),
+                    };
+                    grads[*x] = Some(dx);
                     if let Some(r) = res {
                         acc(be, &mut grads, *r, d);
                     }
-                    acc(be, &mut grads, *x, dx);
                     acc(be, &mut grads, *g, dg);
                     acc(be, &mut grads, *b, db);
                 }
@@ -380,8 +449,8 @@ impl<B: Backend> Tape<B> {
                     acc(be, &mut grads, *x, dx);
                 }
                 Op::Gather { x, bwd } => {
-                    let dx = be.csr_gather_sum(&bwd.0, &bwd.1, bwd.2, &dy);
-                    acc(be, &mut grads, *x, dx);
+                    let dx = gather_acc(be, &mut grads, *x, bwd, &dy);
+                    grads[*x] = Some(dx);
                 }
                 Op::PairAdd {
                     a,
@@ -391,12 +460,12 @@ impl<B: Backend> Tape<B> {
                     csum,
                 } => {
                     if ng(*b) {
-                        let db = be.csr_gather_sum(&bsum.0, &bsum.1, bsum.2, &dy);
-                        acc(be, &mut grads, *b, db);
+                        let db = gather_acc(be, &mut grads, *b, bsum, &dy);
+                        grads[*b] = Some(db);
                     }
                     if ng(*c) {
-                        let dc = be.csr_gather_sum(&csum.0, &csum.1, csum.2, &dy);
-                        acc(be, &mut grads, *c, dc);
+                        let dc = gather_acc(be, &mut grads, *c, csum, &dy);
+                        grads[*c] = Some(dc);
                     }
                     acc(be, &mut grads, *a, dy);
                 }
@@ -415,19 +484,7 @@ impl<B: Backend> Tape<B> {
                         }
                     }
                 }
-                Op::SplitPart { x, part, widths } => {
-                    let rows = be.shape(&self.vals[*x])[0];
-                    let zs: Vec<B::T> = widths
-                        .iter()
-                        .enumerate()
-                        .filter(|(j, _)| j != part)
-                        .map(|(_, &w)| be.zeros(&[rows, w]))
-                        .collect();
-                    let mut refs: Vec<&B::T> = zs.iter().collect();
-                    refs.insert(*part, &dy);
-                    let dx = be.concat_cols(&refs);
-                    acc(be, &mut grads, *x, dx);
-                }
+                Op::SplitPart { .. } => unreachable!("split parts are handled above"),
                 Op::RepeatRows { x, k } => {
                     let dx = be.sum_row_groups(&dy, *k);
                     acc(be, &mut grads, *x, dx);
@@ -439,10 +496,19 @@ impl<B: Backend> Tape<B> {
                 }
                 Op::LaneConv { x, ws, rels } => {
                     let wt: Vec<&B::T> = ws.iter().map(|&w| &self.vals[w]).collect();
-                    let (dx, dws) = be.lane_conv_backward(&self.vals[*x], &wt, rels, &dy, ng(*x));
-                    if let Some(dx) = dx {
-                        acc(be, &mut grads, *x, dx);
-                    }
+                    let xv = &self.vals[*x];
+                    let dws = match take_acc(&mut grads, *x, ng(*x)) {
+                        Some(old) => {
+                            let (dx, dws) = be.lane_conv_backward_add(xv, &wt, rels, &dy, old);
+                            grads[*x] = Some(dx);
+                            dws
+                        }
+                        None => {
+                            let (dx, dws) = be.lane_conv_backward(xv, &wt, rels, &dy, ng(*x));
+                            grads[*x] = dx;
+                            dws
+                        }
+                    };
                     for (&w, dw) in ws.iter().zip(dws) {
                         acc(be, &mut grads, w, dw);
                     }

@@ -361,6 +361,18 @@ impl<R: Real> Backend for CpuBackend<R> {
     ) -> (Option<Tensor<R>>, Tensor<R>, Option<Tensor<R>>) {
         linear_backward(x, w, dy, need_dx, bias)
     }
+    fn linear_backward_add(
+        &mut self,
+        x: &Tensor<R>,
+        w: &Tensor<R>,
+        dy: &Tensor<R>,
+        mut acc: Tensor<R>,
+        bias: bool,
+    ) -> (Tensor<R>, Tensor<R>, Option<Tensor<R>>) {
+        let (dx, dw, db) = linear_backward(x, w, dy, true, bias);
+        add_assign(&mut acc, &dx.expect("dx asked"));
+        (acc, dw, db)
+    }
     fn conv1d_forward(&mut self, x: &Tensor<R>, w: &Tensor<R>, stride: usize) -> Tensor<R> {
         conv1d_forward(x, w, stride)
     }
@@ -373,6 +385,18 @@ impl<R: Real> Backend for CpuBackend<R> {
         need_dx: bool,
     ) -> (Option<Tensor<R>>, Tensor<R>) {
         conv1d_backward(x, w, dy, stride, need_dx)
+    }
+    fn conv1d_backward_add(
+        &mut self,
+        x: &Tensor<R>,
+        w: &Tensor<R>,
+        dy: &Tensor<R>,
+        stride: usize,
+        mut acc: Tensor<R>,
+    ) -> (Tensor<R>, Tensor<R>) {
+        let (dx, dw) = conv1d_backward(x, w, dy, stride, true);
+        add_assign(&mut acc, &dx.expect("dx asked"));
+        (acc, dw)
     }
     fn group_norm_forward(
         &mut self,
@@ -394,6 +418,20 @@ impl<R: Real> Backend for CpuBackend<R> {
         relu: bool,
     ) -> (Tensor<R>, Tensor<R>, Tensor<R>) {
         group_norm_backward(x, gamma, stats, y, dy, relu)
+    }
+    fn group_norm_backward_add(
+        &mut self,
+        x: &Tensor<R>,
+        gamma: &Tensor<R>,
+        stats: &Tensor<R>,
+        y: &Tensor<R>,
+        dy: &Tensor<R>,
+        relu: bool,
+        mut acc: Tensor<R>,
+    ) -> (Tensor<R>, Tensor<R>, Tensor<R>) {
+        let (dx, dg, db) = group_norm_backward(x, gamma, stats, y, dy, relu);
+        add_assign(&mut acc, &dx);
+        (acc, dg, db)
     }
     fn relu_forward(&mut self, x: &Tensor<R>) -> Tensor<R> {
         relu_forward(x)
@@ -424,6 +462,17 @@ impl<R: Real> Backend for CpuBackend<R> {
         x: &Tensor<R>,
     ) -> Tensor<R> {
         csr_gather_sum(offsets, idx, rows, x)
+    }
+    fn csr_gather_sum_add(
+        &mut self,
+        offsets: &Self::I,
+        idx: &Self::I,
+        rows: usize,
+        x: &Tensor<R>,
+        mut acc: Tensor<R>,
+    ) -> Tensor<R> {
+        add_assign(&mut acc, &csr_gather_sum(offsets, idx, rows, x));
+        acc
     }
     fn pair_add(
         &mut self,
@@ -478,6 +527,18 @@ impl<R: Real> Backend for CpuBackend<R> {
         need_dx: bool,
     ) -> (Option<Tensor<R>>, Vec<Tensor<R>>) {
         lane_conv_backward(x, ws, &rels.fwd, &rels.bwd, dy, need_dx)
+    }
+    fn lane_conv_backward_add(
+        &mut self,
+        x: &Tensor<R>,
+        ws: &[&Tensor<R>],
+        rels: &CpuRels,
+        dy: &Tensor<R>,
+        mut acc: Tensor<R>,
+    ) -> (Tensor<R>, Vec<Tensor<R>>) {
+        let (dx, dws) = lane_conv_backward(x, ws, &rels.fwd, &rels.bwd, dy, true);
+        add_assign(&mut acc, &dx.expect("dx asked"));
+        (acc, dws)
     }
     fn pred_loss(
         &mut self,

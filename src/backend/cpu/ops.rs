@@ -561,6 +561,17 @@ pub fn add_n<R: Real>(xs: &[&Tensor<R>]) -> Tensor<R> {
     Tensor::new(out, &xs[0].shape)
 }
 
+/// acc += x in place (a copy first if `acc` shares its data): the same sums as
+/// `add_n(&[acc, x])`, without the new tensor.
+pub fn add_assign<R: Real>(acc: &mut Tensor<R>, x: &Tensor<R>) {
+    assert_eq!(x.len(), acc.len(), "add_assign shapes");
+    std::sync::Arc::make_mut(&mut acc.data)
+        .par_iter_mut()
+        .zip(x.data.par_iter())
+        .with_min_len(ELEMS_PER_TASK)
+        .for_each(|(o, &v)| *o = *o + v);
+}
+
 /// Source index and weight pair of output step `o` in ×2 linear upsampling of length `t`
 /// (align_corners = false: src = (o + ½)/2 − ½, clamped at 0; right index clamped at t − 1).
 fn upsample_taps(o: usize, t: usize) -> (usize, usize, f64) {

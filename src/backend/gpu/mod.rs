@@ -98,6 +98,16 @@ impl GpuTensor {
     }
 }
 
+/// The GEMM kernel choice (`GpuBackend::set_gemm_kernel`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GemmChoice {
+    Auto,
+    /// The 64×64 workgroup-tiled `gemm`.
+    Tiled,
+    /// The barrier-free 4×4-per-invocation `gemm_small`.
+    Small,
+}
+
 /// A device u32 index buffer.
 #[derive(Clone)]
 pub struct GpuIdx {
@@ -176,6 +186,7 @@ pub struct GpuBackend {
     /// The element start of each tensor in the packed layout last used (arena views), and
     /// the same starts on the device for the packed non-finite check.
     arena_starts: Option<(Vec<usize>, GpuIdx)>,
+    gemm_choice: GemmChoice,
 }
 
 fn f(x: f32) -> u32 {
@@ -260,7 +271,14 @@ impl GpuBackend {
             n_dispatches: 0,
             host_ns: 0,
             arena_starts: None,
+            gemm_choice: GemmChoice::Auto,
         }
+    }
+
+    /// Which GEMM kernel products use (`Auto`: the shape and adapter decide, see `gemm`);
+    /// the others force one kernel, for benchmarks and experiments.
+    pub fn set_gemm_kernel(&mut self, k: GemmChoice) {
+        self.gemm_choice = k;
     }
 
     /// Refuse tensors above `bytes` (instead of the adapter's max_storage_buffer_binding_size,
@@ -753,7 +771,11 @@ impl GpuBackend {
             ]
         };
         // Thin products go to the barrier-free kernel (see matmul.wgsl).
-        let small = m.min(n) <= 32;
+        let small = match self.gemm_choice {
+            GemmChoice::Auto => m.min(n) <= 32,
+            GemmChoice::Tiled => false,
+            GemmChoice::Small => true,
+        };
         let (entry, grid) = if small {
             ("gemm_small", grid1(m.div_ceil(4) * n.div_ceil(4)))
         } else {
@@ -1006,6 +1028,173 @@ impl GpuBackend {
         let binds = [self.ro(1, x), self.rw(3, acc)];
         self.ew(Shader::Elementwise, "add_acc", acc.len(), &[], &binds);
     }
+
+    /// The gradient accumulated so far for input `x`, ready to be added into in place: the
+    /// backward's epilogue writes old + new there (a copy first if another tensor shares it).
+    fn grad_acc(&mut self, mut acc: GpuTensor, x: &GpuTensor) -> GpuTensor {
+        assert_eq!(acc.len(), x.len(), "gradient accumulator of another size");
+        self.make_unique(&mut acc);
+        acc.shape = x.shape.clone();
+        acc
+    }
+
+    /// linear_backward with dx written to (or, with `add`, added into) the given tensor.
+    fn linear_bwd(
+        &mut self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        dy: &GpuTensor,
+        dx: Option<GpuTensor>,
+        add: bool,
+        bias: bool,
+    ) -> (Option<GpuTensor>, GpuTensor, Option<GpuTensor>) {
+        let (n, i) = (x.rows(), x.cols());
+        let o = w.shape[0];
+        assert_eq!(dy.len(), n * o, "linear_backward: dy shape {:?}", dy.shape);
+        if let Some(dx) = dx.as_ref() {
+            self.gemm((n, i, o), dy, (o, 1), w, (i, 1), dx, add, None);
+        }
+        let dw = self.alloc(&w.shape, "linear dw");
+        self.gemm((o, i, n), dy, (1, o), x, (i, 1), &dw, false, None);
+        let db = bias.then(|| self.col_sums(dy, n, o));
+        (dx, dw, db)
+    }
+
+    /// conv1d_backward with dx written to (or, with `add`, added into) the given tensor.
+    fn conv1d_bwd(
+        &mut self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        dy: &GpuTensor,
+        stride: usize,
+        dx: Option<GpuTensor>,
+        add: bool,
+    ) -> (Option<GpuTensor>, GpuTensor) {
+        let (co, ci, k) = (w.shape[0], w.shape[1], w.shape[2]);
+        let (n, t) = (x.shape[0], x.shape[1]);
+        let (cols, to) = self.im2col(x, k, stride);
+        let kk = ci * k;
+        let m = n * to;
+        let dw = self.alloc(&w.shape, "conv1d dw");
+        self.gemm((co, kk, m), dy, (1, co), &cols, (kk, 1), &dw, false, None);
+        drop(cols);
+        if let Some(dx) = dx.as_ref() {
+            let dcols = self.alloc(&[m, kk], "conv1d column gradient");
+            self.gemm((m, kk, co), dy, (co, 1), w, (kk, 1), &dcols, false, None);
+            let p = [t, ci, k, stride, (k - 1) / 2, to, add as usize].map(|v| v as u32);
+            let binds = [self.ro(1, &dcols), self.rw(3, dx)];
+            self.ew(Shader::Conv1d, "col2im", n * t * ci, &p, &binds);
+        }
+        (dx, dw)
+    }
+
+    /// group_norm_backward with dx written to (or, with `add`, added into) the given tensor.
+    #[allow(clippy::too_many_arguments)]
+    fn group_norm_bwd(
+        &mut self,
+        x: &GpuTensor,
+        gamma: &GpuTensor,
+        stats: &GpuTensor,
+        y: &GpuTensor,
+        dy: &GpuTensor,
+        relu: bool,
+        dx: GpuTensor,
+        add: bool,
+    ) -> (GpuTensor, GpuTensor, GpuTensor) {
+        let (n, fw) = (x.rows(), x.cols());
+        let c = gamma.len();
+        let rpc = n.div_ceil(1024).max(32);
+        let chunks = n.div_ceil(rpc);
+        let p = [n, fw, c, relu as usize, rpc, chunks, 0, add as usize].map(|v| v as u32);
+        let binds = [
+            self.ro(1, x),
+            self.ro(2, gamma),
+            self.ro(6, stats),
+            self.ro(7, y),
+            self.ro(8, dy),
+            self.rw(9, &dx),
+        ];
+        let (entry, grid) = gn_entry(n, fw, "group_norm_backward", "group_norm_backward_rows");
+        self.launch(Shader::Norm, entry, &p, &binds, grid);
+        let part = self.alloc(&[chunks.max(1), 2 * c], "group_norm dγ/dβ partials");
+        let binds = [
+            self.ro(1, x),
+            self.ro(6, stats),
+            self.ro(7, y),
+            self.ro(8, dy),
+            self.rw(10, &part),
+        ];
+        let cg = c.div_ceil(64) as u32;
+        self.launch(
+            Shader::Norm,
+            "group_norm_backward_params",
+            &p,
+            &binds,
+            [cg, chunks as u32, 1],
+        );
+        let dg = self.alloc(&gamma.shape, "group_norm dγ");
+        let db = self.alloc(&gamma.shape, "group_norm dβ");
+        let binds = [self.ro(11, &part), self.rw(12, &dg), self.rw(13, &db)];
+        let g2 = (2 * c).div_ceil(64) as u32;
+        self.launch(
+            Shader::Norm,
+            "group_norm_backward_reduce",
+            &p,
+            &binds,
+            [g2, 1, 1],
+        );
+        (dx, dg, db)
+    }
+
+    /// lane_conv_backward with dx written to (or, with `add`, added into) the given tensor.
+    fn lane_conv_bwd(
+        &mut self,
+        x: &GpuTensor,
+        ws: &[&GpuTensor],
+        rels: &GpuRels,
+        dy: &GpuTensor,
+        dx: Option<GpuTensor>,
+        add: bool,
+    ) -> (Option<GpuTensor>, Vec<GpuTensor>) {
+        let (m, c) = (x.rows(), x.cols());
+        let o = ws[0].shape[0];
+        rels.check(m, o, ws.len());
+        if m == 0 {
+            return (dx, ws.iter().map(|w| self.zeros(&w.shape)).collect());
+        }
+        let mut dws: Vec<Option<GpuTensor>> = vec![None; ws.len()];
+        for (ci, ch) in rels.chunks.iter().enumerate() {
+            let g = ch.ws.len();
+            let go = g * o;
+            let dz = self.alloc(&[m, go], "lane_conv stacked gradients");
+            self.gather_into(&ch.bwd.0, &ch.bwd.1, m * g, o, dy, &dz, false);
+            if let Some(dx) = dx.as_ref() {
+                let wl: Vec<&GpuTensor> = ch.ws.iter().map(|&r| ws[r]).collect();
+                let w = self.stack_rows(&wl);
+                self.gemm(
+                    (m, c, go),
+                    &dz,
+                    (go, 1),
+                    &w,
+                    (c, 1),
+                    dx,
+                    add || ci > 0,
+                    None,
+                );
+            }
+            let dw = self.alloc(&[go, c], "lane_conv stacked weight gradients");
+            self.gemm((go, c, m), &dz, (1, go), x, (c, 1), &dw, false, None);
+            for (&r, d) in ch.ws.iter().zip(self.split_rows(&dw, g)) {
+                dws[r] = Some(d);
+            }
+        }
+        let dws = dws
+            .into_iter()
+            .zip(ws)
+            .map(|(d, w)| d.unwrap_or_else(|| self.zeros(&w.shape)))
+            .collect();
+        (dx, dws)
+    }
 }
 
 /// The LaneConv relations of a batch in stacked form: the centre (the identity relation) and
@@ -1172,18 +1361,20 @@ impl Backend for GpuBackend {
         need_dx: bool,
         bias: bool,
     ) -> (Option<GpuTensor>, GpuTensor, Option<GpuTensor>) {
-        let (n, i) = (x.rows(), x.cols());
-        let o = w.shape[0];
-        assert_eq!(dy.len(), n * o, "linear_backward: dy shape {:?}", dy.shape);
-        let dx = need_dx.then(|| {
-            let dx = self.alloc(&x.shape, "linear dx");
-            self.gemm((n, i, o), dy, (o, 1), w, (i, 1), &dx, false, None);
-            dx
-        });
-        let dw = self.alloc(&w.shape, "linear dw");
-        self.gemm((o, i, n), dy, (1, o), x, (i, 1), &dw, false, None);
-        let db = bias.then(|| self.col_sums(dy, n, o));
-        (dx, dw, db)
+        let dx = need_dx.then(|| self.alloc(&x.shape, "linear dx"));
+        self.linear_bwd(x, w, dy, dx, false, bias)
+    }
+    fn linear_backward_add(
+        &mut self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        dy: &GpuTensor,
+        acc: GpuTensor,
+        bias: bool,
+    ) -> (GpuTensor, GpuTensor, Option<GpuTensor>) {
+        let acc = self.grad_acc(acc, x);
+        let (dx, dw, db) = self.linear_bwd(x, w, dy, Some(acc), true, bias);
+        (dx.expect("dx given"), dw, db)
     }
 
     fn conv1d_forward(&mut self, x: &GpuTensor, w: &GpuTensor, stride: usize) -> GpuTensor {
@@ -1213,24 +1404,20 @@ impl Backend for GpuBackend {
         stride: usize,
         need_dx: bool,
     ) -> (Option<GpuTensor>, GpuTensor) {
-        let (co, ci, k) = (w.shape[0], w.shape[1], w.shape[2]);
-        let (n, t) = (x.shape[0], x.shape[1]);
-        let (cols, to) = self.im2col(x, k, stride);
-        let kk = ci * k;
-        let m = n * to;
-        let dw = self.alloc(&w.shape, "conv1d dw");
-        self.gemm((co, kk, m), dy, (1, co), &cols, (kk, 1), &dw, false, None);
-        drop(cols);
-        let dx = need_dx.then(|| {
-            let dcols = self.alloc(&[m, kk], "conv1d column gradient");
-            self.gemm((m, kk, co), dy, (co, 1), w, (kk, 1), &dcols, false, None);
-            let dx = self.alloc(&x.shape, "conv1d dx");
-            let p = [t, ci, k, stride, (k - 1) / 2, to].map(|v| v as u32);
-            let binds = [self.ro(1, &dcols), self.rw(3, &dx)];
-            self.ew(Shader::Conv1d, "col2im", n * t * ci, &p, &binds);
-            dx
-        });
-        (dx, dw)
+        let dx = need_dx.then(|| self.alloc(&x.shape, "conv1d dx"));
+        self.conv1d_bwd(x, w, dy, stride, dx, false)
+    }
+    fn conv1d_backward_add(
+        &mut self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        dy: &GpuTensor,
+        stride: usize,
+        acc: GpuTensor,
+    ) -> (GpuTensor, GpuTensor) {
+        let acc = self.grad_acc(acc, x);
+        let (dx, dw) = self.conv1d_bwd(x, w, dy, stride, Some(acc), true);
+        (dx.expect("dx given"), dw)
     }
 
     fn group_norm_forward(
@@ -1272,50 +1459,21 @@ impl Backend for GpuBackend {
         dy: &GpuTensor,
         relu: bool,
     ) -> (GpuTensor, GpuTensor, GpuTensor) {
-        let (n, fw) = (x.rows(), x.cols());
-        let c = gamma.len();
         let dx = self.alloc(&x.shape, "group_norm dx");
-        let rpc = n.div_ceil(1024).max(32);
-        let chunks = n.div_ceil(rpc);
-        let p = [n, fw, c, relu as usize, rpc, chunks].map(|v| v as u32);
-        let binds = [
-            self.ro(1, x),
-            self.ro(2, gamma),
-            self.ro(6, stats),
-            self.ro(7, y),
-            self.ro(8, dy),
-            self.rw(9, &dx),
-        ];
-        let (entry, grid) = gn_entry(n, fw, "group_norm_backward", "group_norm_backward_rows");
-        self.launch(Shader::Norm, entry, &p, &binds, grid);
-        let part = self.alloc(&[chunks.max(1), 2 * c], "group_norm dγ/dβ partials");
-        let binds = [
-            self.ro(1, x),
-            self.ro(6, stats),
-            self.ro(7, y),
-            self.ro(8, dy),
-            self.rw(10, &part),
-        ];
-        let cg = c.div_ceil(64) as u32;
-        self.launch(
-            Shader::Norm,
-            "group_norm_backward_params",
-            &p,
-            &binds,
-            [cg, chunks as u32, 1],
-        );
-        let dg = self.alloc(&gamma.shape, "group_norm dγ");
-        let db = self.alloc(&gamma.shape, "group_norm dβ");
-        let binds = [self.ro(11, &part), self.rw(12, &dg), self.rw(13, &db)];
-        let g2 = (2 * c).div_ceil(64) as u32;
-        self.launch(
-            Shader::Norm,
-            "group_norm_backward_reduce",
-            &p,
-            &binds,
-            [g2, 1, 1],
-        );
-        (dx, dg, db)
+        self.group_norm_bwd(x, gamma, stats, y, dy, relu, dx, false)
+    }
+    fn group_norm_backward_add(
+        &mut self,
+        x: &GpuTensor,
+        gamma: &GpuTensor,
+        stats: &GpuTensor,
+        y: &GpuTensor,
+        dy: &GpuTensor,
+        relu: bool,
+        acc: GpuTensor,
+    ) -> (GpuTensor, GpuTensor, GpuTensor) {
+        let acc = self.grad_acc(acc, x);
+        self.group_norm_bwd(x, gamma, stats, y, dy, relu, acc, true)
     }
 
     fn relu_forward(&mut self, x: &GpuTensor) -> GpuTensor {
@@ -1409,6 +1567,24 @@ impl Backend for GpuBackend {
         let y = self.alloc(&shape, "csr_gather_sum output");
         self.gather_into(offsets, idx, rows, x.cols(), x, &y, false);
         y
+    }
+    fn csr_gather_sum_add(
+        &mut self,
+        offsets: &GpuIdx,
+        idx: &GpuIdx,
+        rows: usize,
+        x: &GpuTensor,
+        acc: GpuTensor,
+    ) -> GpuTensor {
+        let mut acc = acc;
+        self.make_unique(&mut acc);
+        assert_eq!(
+            acc.len(),
+            rows * x.cols(),
+            "csr_gather_sum_add: accumulator size"
+        );
+        self.gather_into(offsets, idx, rows, x.cols(), x, &acc, true);
+        acc
     }
     fn pair_add(
         &mut self,
@@ -1612,37 +1788,27 @@ impl Backend for GpuBackend {
         dy: &GpuTensor,
         need_dx: bool,
     ) -> (Option<GpuTensor>, Vec<GpuTensor>) {
-        let (m, c) = (x.rows(), x.cols());
-        let o = ws[0].shape[0];
-        rels.check(m, o, ws.len());
-        if m == 0 {
-            let dx = need_dx.then(|| self.alloc(&[0, c], "lane_conv dx"));
-            return (dx, ws.iter().map(|w| self.zeros(&w.shape)).collect());
+        let dx = need_dx.then(|| self.alloc(&x.shape, "lane_conv dx"));
+        self.lane_conv_bwd(x, ws, rels, dy, dx, false)
+    }
+    fn lane_conv_backward_add(
+        &mut self,
+        x: &GpuTensor,
+        ws: &[&GpuTensor],
+        rels: &GpuRels,
+        dy: &GpuTensor,
+        acc: GpuTensor,
+    ) -> (GpuTensor, Vec<GpuTensor>) {
+        let acc = self.grad_acc(acc, x);
+        if rels.chunks.len() > 1 {
+            // Chunks add in turn (acc + c₀ + c₁ would round unlike acc + (c₀ + c₁)): sum the
+            // chunks first, then add them to the gradient in place.
+            let (dx, dws) = self.lane_conv_backward(x, ws, rels, dy, true);
+            self.add_acc(&acc, &dx.expect("dx asked"));
+            return (acc, dws);
         }
-        let dx = need_dx.then(|| self.alloc(&[m, c], "lane_conv dx"));
-        let mut dws: Vec<Option<GpuTensor>> = vec![None; ws.len()];
-        for (ci, ch) in rels.chunks.iter().enumerate() {
-            let g = ch.ws.len();
-            let go = g * o;
-            let dz = self.alloc(&[m, go], "lane_conv stacked gradients");
-            self.gather_into(&ch.bwd.0, &ch.bwd.1, m * g, o, dy, &dz, false);
-            if let Some(dx) = dx.as_ref() {
-                let wl: Vec<&GpuTensor> = ch.ws.iter().map(|&r| ws[r]).collect();
-                let w = self.stack_rows(&wl);
-                self.gemm((m, c, go), &dz, (go, 1), &w, (c, 1), dx, ci > 0, None);
-            }
-            let dw = self.alloc(&[go, c], "lane_conv stacked weight gradients");
-            self.gemm((go, c, m), &dz, (1, go), x, (c, 1), &dw, false, None);
-            for (&r, d) in ch.ws.iter().zip(self.split_rows(&dw, g)) {
-                dws[r] = Some(d);
-            }
-        }
-        let dws = dws
-            .into_iter()
-            .zip(ws)
-            .map(|(d, w)| d.unwrap_or_else(|| self.zeros(&w.shape)))
-            .collect();
-        (dx, dws)
+        let (dx, dws) = self.lane_conv_bwd(x, ws, rels, dy, Some(acc), true);
+        (dx.expect("dx given"), dws)
     }
 
     fn pred_loss(

@@ -1,0 +1,67 @@
+//! The two GPU GEMM kernels side by side on LaneGCN's product shapes, timed with timestamp
+//! queries: `cargo run --release --example gemm_kernels [-- ROWS]` (default 4000 rows, the
+//! lavapipe size of `benches/gpu_kernels.rs`). For each shape: the GFLOP/s of the 64×64-tiled
+//! `gemm` and of the barrier-free `gemm_small`, and which one `Auto` picks.
+use lanegcn::backend::gpu::{GemmChoice, GpuBackend};
+use lanegcn::backend::Backend;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn rnd(seed: u64, n: usize) -> Vec<f32> {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    (0..n).map(|_| r.gen_range(-1.0..1.0)).collect()
+}
+
+fn main() {
+    let rows: usize = std::env::args()
+        .nth(1)
+        .and_then(|a| a.parse().ok())
+        .unwrap_or(4000);
+    let mut g = GpuBackend::new().expect("a wgpu adapter");
+    println!("adapter: {}", g.name());
+    let c = 128;
+    // (label, M, N, K, lhs, rhs): y = x·wᵀ, the stacked LaneConv Z, dx = dy·w, dw = dyᵀ·x.
+    let shapes: Vec<(&str, usize, usize)> = vec![
+        ("linear N×128·128×128", rows, c),
+        ("stacked LaneConv N×128·128×1920", rows, 15 * c),
+    ];
+    for (label, n, o) in shapes {
+        let x = g.upload(&rnd(1, n * c), &[n, c]);
+        let w = g.upload(&rnd(2, o * c), &[o, c]);
+        let dy = g.upload(&rnd(3, n * o), &[n, o]);
+        for (kind, choice) in [
+            ("auto", GemmChoice::Auto),
+            ("tiled", GemmChoice::Tiled),
+            ("small", GemmChoice::Small),
+        ] {
+            g.set_gemm_kernel(choice);
+            // Warm-up (pipelines, pool), then timed.
+            let _ = g.linear_forward(&x, &w, None);
+            let _ = g.linear_backward(&x, &w, &dy, true, false);
+            g.sync();
+            if !g.set_timing(true) {
+                println!("no timestamp queries on this adapter");
+                return;
+            }
+            g.reset_timings();
+            let reps = 3;
+            for _ in 0..reps {
+                let _ = g.linear_forward(&x, &w, None);
+                let _ = g.linear_backward(&x, &w, &dy, true, false);
+            }
+            let ms: f64 = g
+                .kernel_timings()
+                .iter()
+                .filter(|k| k.kernel.starts_with("gemm"))
+                .map(|k| k.total_ms)
+                .sum::<f64>()
+                / reps as f64;
+            g.set_timing(false);
+            let flop = 3.0 * 2.0 * (n * o * c) as f64;
+            println!(
+                "{label:34} {kind:5}: forward + dx + dw {ms:9.2} ms  {:7.2} GFLOP/s",
+                flop / ms * 1e-6
+            );
+        }
+    }
+}
