@@ -25,7 +25,11 @@ fn main() {
         ("linear N×128·128×128", rows, c),
         ("stacked LaneConv N×128·128×1920", rows, 15 * c),
     ];
+    let max_bytes = g.context().limits.max_storage_buffer_binding_size as usize;
     for (label, n, o) in shapes {
+        // The N × 1920 product must fit one storage binding.
+        let n = n.min(max_bytes / (4 * o));
+        let label = format!("{label} (N = {n})");
         let x = g.upload(&rnd(1, n * c), &[n, c]);
         let w = g.upload(&rnd(2, o * c), &[o, c]);
         let dy = g.upload(&rnd(3, n * o), &[n, o]);
@@ -59,7 +63,7 @@ fn main() {
             g.set_timing(false);
             let flop = 3.0 * 2.0 * (n * o * c) as f64;
             println!(
-                "{label:34} {kind:5}: forward + dx + dw {ms:9.2} ms  {:7.2} GFLOP/s",
+                "{label:46} {kind:5}: forward + dx + dw {ms:9.2} ms  {:7.2} GFLOP/s",
                 flop / ms * 1e-6
             );
         }

@@ -37,6 +37,9 @@ step info 60 "$B/lanegcn" info
 # Training and forward throughput: the issue's batch of 32 AV1-sized scenarios, and 4 / 8 / 64.
 step bench-bs32 150 "$B/lanegcn" bench --device gpu "${aa[@]}" --batch-size 32 --steps 10 --json
 step bench-bs32-table 120 "$B/lanegcn" bench --device gpu "${aa[@]}" --batch-size 32 --steps 5
+# The big matmuls' GFLOP/s, both GEMM kernels, at batch-32 sizes (48,000 rows): against the
+# chip's fp32 peak (H100 SXM ~67 TFLOP/s, PCIe ~51) for the issue's 40% target.
+step gemm-kernels 60 "$B/gemm_kernels" 48000
 for bs in 4 64; do
   step "bench-bs$bs" 120 "$B/lanegcn" bench --device gpu "${aa[@]}" --batch-size "$bs" --steps 5 --json
 done

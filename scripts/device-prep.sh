@@ -4,9 +4,10 @@
 # carried with the run (`carry: ["dist"]`, well under the 64 MiB limit).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-cargo build --release --bin lanegcn
+cargo build --release --bin lanegcn --example gemm_kernels
 mkdir -p dist
 strip -o dist/lanegcn target/release/lanegcn
+strip -o dist/gemm_kernels target/release/examples/gemm_kernels
 # The criterion GPU kernel benchmarks: cargo prints the executable's path.
 bench=$(cargo bench --bench gpu_kernels --no-run --message-format=json 2>/dev/null |
   python3 -c 'import sys, json

@@ -37,8 +37,8 @@ pub struct BenchReport {
     /// One profiled training step (the backend synced at each boundary), milliseconds per stage.
     pub stages_ms: Vec<(String, f64)>,
     /// GPU: compute dispatches per training step, and the host milliseconds per step spent
-    /// recording and submitting them (bind groups, encoding): the CPU-side floor of a step
-    /// on any adapter.
+    /// recording them (bind groups, encoding, parameter upload; not the submit call, inside
+    /// which lavapipe runs the work): the CPU-side floor of a step on any adapter.
     pub dispatches_per_step: Option<u64>,
     pub host_record_ms_per_step: Option<f64>,
 }
@@ -234,8 +234,8 @@ impl BenchReport {
         }
         if let (Some(d), Some(h)) = (self.dispatches_per_step, self.host_record_ms_per_step) {
             s += &format!(
-                "host: {d} dispatches per training step, {h:.1} ms recording and submitting them \
-                 ({:.1} µs per dispatch)\n",
+                "host: {d} dispatches per training step, {h:.1} ms recording them \
+                 ({:.1} µs per dispatch; submits every 256)\n",
                 1e3 * h / d.max(1) as f64
             );
         }

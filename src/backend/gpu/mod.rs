@@ -161,8 +161,12 @@ type Bind<'a> = (u32, &'a wgpu::Buffer, u64, u64, bool);
 /// Uniform parameters per dispatch: 16 words in a 256-byte slot of the arena.
 const PARAM_WORDS: usize = 16;
 const PARAM_STRIDE: u64 = 256;
-/// Dispatches per submission (arena of 1 MiB); also bounds the pending work.
+/// Parameter slots in the uniform arena (1 MiB), used as a ring by successive submissions.
 const MAX_SLOTS: usize = 4096;
+/// Dispatches per submission: the host submits while it records, so the GPU starts on the
+/// first 256 dispatches of a step instead of idling until the whole step is recorded (the
+/// recording costs ~10 µs per dispatch, ~10 ms per default-model training step).
+const FLUSH_EVERY: usize = 256;
 /// With timing, one timestamp pair per dispatch: 4096 queries per set.
 const MAX_TIMED: usize = 2048;
 
@@ -179,14 +183,17 @@ pub struct GpuBackend {
     timings: HashMap<&'static str, (u64, f64)>,
     /// A lower binding limit than the adapter's, if set (`set_binding_limit`).
     binding_limit: Option<u64>,
-    /// Dispatches recorded and host nanoseconds spent recording and submitting them
-    /// (`dispatch_stats`): the CPU-side cost a step pays on any adapter.
+    /// Dispatches recorded and host nanoseconds spent recording them (bind groups, encoding,
+    /// parameter upload; not the submit call) (`dispatch_stats`): the CPU-side cost a step
+    /// pays on any adapter.
     n_dispatches: u64,
     host_ns: u64,
     /// The element start of each tensor in the packed layout last used (arena views), and
     /// the same starts on the device for the packed non-finite check.
     arena_starts: Option<(Vec<usize>, GpuIdx)>,
     gemm_choice: GemmChoice,
+    /// First slot of the parameter arena that the pending submission uses.
+    param_base: usize,
 }
 
 fn f(x: f32) -> u32 {
@@ -272,6 +279,7 @@ impl GpuBackend {
             host_ns: 0,
             arena_starts: None,
             gemm_choice: GemmChoice::Auto,
+            param_base: 0,
         }
     }
 
@@ -466,13 +474,14 @@ impl GpuBackend {
         if groups.contains(&0) {
             return;
         }
-        let t0 = std::time::Instant::now();
-        let cap = if self.timing { MAX_TIMED } else { MAX_SLOTS };
-        if self.params.len() / PARAM_WORDS >= cap {
+        let cap = if self.timing { MAX_TIMED } else { FLUSH_EVERY };
+        let used = self.params.len() / PARAM_WORDS;
+        if used >= cap || self.param_base + used >= MAX_SLOTS {
             self.flush();
         }
+        let t0 = std::time::Instant::now();
         let pipe = self.pipe(sh, entry, binds);
-        let slot = self.params.len() / PARAM_WORDS;
+        let slot = self.param_base + self.params.len() / PARAM_WORDS;
         let mut words = [0u32; PARAM_WORDS];
         words[..params.len()].copy_from_slice(params);
         self.params.extend_from_slice(&words);
@@ -531,7 +540,8 @@ impl GpuBackend {
         let q = &self.ctx.queue;
         if !staged.is_empty() {
             // Applied before this submission's commands, after the previous submissions.
-            q.write_buffer(&self.param_buf, 0, bytemuck::cast_slice(&staged));
+            let off = self.param_base as u64 * PARAM_STRIDE;
+            q.write_buffer(&self.param_buf, off, bytemuck::cast_slice(&staged));
         }
         let dev = &self.ctx.device;
         let mut enc = dev.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
@@ -613,10 +623,18 @@ impl GpuBackend {
             enc.copy_buffer_to_buffer(&rb, 0, &read, 0, bytes);
             read
         });
-        q.submit([enc.finish()]);
-        self.cmds.clear();
-        self.params.clear();
+        let cb = enc.finish();
+        // The submit call is not counted as recording: lavapipe executes the work inside it.
         self.host_ns += t0.elapsed().as_nanos() as u64;
+        q.submit([cb]);
+        self.cmds.clear();
+        // The next submission takes the next region of the ring, so its parameters never
+        // overwrite those of a submission the GPU may still be running.
+        self.param_base += self.params.len() / PARAM_WORDS;
+        if self.param_base + MAX_TIMED > MAX_SLOTS {
+            self.param_base = 0;
+        }
+        self.params.clear();
         if let Some(read) = resolve {
             let ticks: Vec<u64> =
                 bytemuck::cast_slice(&self.map_read(&read, 16 * labels.len() as u64)).to_vec();
@@ -743,10 +761,13 @@ impl GpuBackend {
             "GPU backend: a {m}×{n} matrix product has more than 65535 row or column tiles"
         );
         let mut splits = 1;
-        if k >= 2048 && tm * tn < 128 {
-            // ~1k rows per split: dw of a 48k-row batch gets ~190 workgroups, not 4.
+        if k >= 2048 && tm * tn < 256 {
+            // A long reduction into few tiles (dw = dyᵀ·x over all rows of a batch): split K so
+            // that ~1,024 workgroups share it (a 128 × 128 dw of a 48k-row batch had 4 tiles,
+            // and 4 × 47 splits of ~1k rows left most of a large GPU idle), each summing at
+            // least 256 rows, with the partials within 64 MiB.
             let cap = (64 << 20) / (m * n * 4).max(1);
-            splits = k.div_ceil(1024).min(64).min(cap).max(1);
+            splits = 1024usize.div_ceil(tm * tn).min(k / 256).min(cap).max(1);
         }
         let kchunk = k.div_ceil(splits).div_ceil(16).max(1) * 16;
         let splits = k.div_ceil(kchunk).max(1);
