@@ -328,7 +328,19 @@ fn load(src: &DataSource, limit: Option<usize>, cfg: &Config) -> Result<Vec<Scen
     Ok(sc)
 }
 
+/// `mi_option_purge_delay` in the bundled mimalloc (v3 `mimalloc.h`, `mi_option_e`).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
 fn main() {
+    // mimalloc hands freed memory back to the OS 10 ms after it is freed (its purge delay), and
+    // the next training step faults it back in, a transparent huge page of 2 MiB cleared per
+    // fault: perf put `clear_page_erms` at 16% of a CPU training step on the fixture batch.
+    // A trainer allocates the same sizes every step, so the freed memory is kept for reuse
+    // (a few % faster per step, ~3% more peak memory). MIMALLOC_PURGE_DELAY=N overrides it.
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: sets a plain integer option of the allocator; no memory is involved.
+        unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+    }
     if let Err(e) = run() {
         eprintln!("error: {e:#}");
         std::process::exit(1);
