@@ -8,7 +8,7 @@
 //! Run: `cargo bench --bench gpu_kernels` (`WGPU_ADAPTER_NAME=llvmpipe` to pick lavapipe).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use lanegcn::backend::gpu::GpuBackend;
+use lanegcn::backend::gpu::{GpuBackend, NormChoice};
 use lanegcn::backend::{AdamParams, Backend, Csr, LossInputs, LossParams};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -108,16 +108,25 @@ fn bench(c: &mut Criterion) {
     // GroupNorm(+ReLU) forward + backward on [nodes, 128]: ~7 tensor passes of N·C floats.
     let gm = g.upload(&vec![1.0; C], &[C]);
     grp.throughput(Throughput::Bytes((7 * n * C * 4) as u64));
-    grp.bench_function(
-        BenchmarkId::new("group_norm_fwd_bwd", format!("{n}x{C}")),
-        |bn| {
-            bn.iter(|| {
-                let (y, st) = g.group_norm_forward(&x, &gm, &b, None, true);
-                let _d = g.group_norm_backward(&x, &gm, &st, &y, &dy, true);
-                g.sync();
-            })
-        },
-    );
+    // Both kernel forms (Auto takes one thread per row at C = 128): which suits a hardware
+    // GPU is for the device run to say.
+    for (form, choice) in [
+        ("", NormChoice::Auto),
+        (" workgroup-per-row", NormChoice::WorkgroupPerRow),
+    ] {
+        g.set_norm_kernel(choice);
+        grp.bench_function(
+            BenchmarkId::new(format!("group_norm_fwd_bwd{form}"), format!("{n}x{C}")),
+            |bn| {
+                bn.iter(|| {
+                    let (y, st) = g.group_norm_forward(&x, &gm, &b, None, true);
+                    let _d = g.group_norm_backward(&x, &gm, &st, &y, &dy, true);
+                    g.sync();
+                })
+            },
+        );
+    }
+    g.set_norm_kernel(NormChoice::Auto);
 
     // Element-wise: residual add + ReLU and its backward mask (3 + 3 passes).
     grp.throughput(Throughput::Bytes((6 * n * C * 4) as u64));

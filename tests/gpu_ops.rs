@@ -10,7 +10,7 @@
 //! With no adapter the tests fail (CI installs Mesa lavapipe): they never skip.
 
 use lanegcn::backend::cpu::CpuBackend;
-use lanegcn::backend::gpu::GpuBackend;
+use lanegcn::backend::gpu::{GemmChoice, GpuBackend, NormChoice};
 use lanegcn::backend::{AdamParams, Backend, Csr, LossInputs, LossParams};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -154,6 +154,27 @@ fn linear_forward_backward() {
             bias
         );
     }
+    // Each GEMM kernel forced on shapes Auto gives to the other (thin to tiled, wide to
+    // barrier-free), with and without split-K.
+    for choice in [GemmChoice::Tiled, GemmChoice::Small] {
+        g.set_gemm_kernel(choice);
+        for &(n, i, o, bias) in &[
+            (37, 13, 29, true),
+            (130, 128, 128, true),
+            (4100, 33, 17, true),
+        ] {
+            check!(
+                g,
+                format!("linear {choice:?} n={n} i={i} o={o} bias={bias}"),
+                linear_case,
+                n,
+                i,
+                o,
+                bias
+            );
+        }
+    }
+    g.set_gemm_kernel(GemmChoice::Auto);
 }
 
 // ---------------------------------------------------------------- conv1d
@@ -247,6 +268,23 @@ fn group_norm_forward_backward() {
             relu
         );
     }
+    // Both kernel forms on every shape (Auto picks by row length): one thread per row, and a
+    // workgroup per row.
+    for choice in [NormChoice::ThreadPerRow, NormChoice::WorkgroupPerRow] {
+        g.set_norm_kernel(choice);
+        for &(n, l, c, relu) in &[(33, 1, 128, true), (7, 20, 32, false), (5, 3, 3, true)] {
+            check!(
+                g,
+                format!("group_norm {choice:?} n={n} l={l} c={c} relu={relu}"),
+                gn_case,
+                n,
+                l,
+                c,
+                relu
+            );
+        }
+    }
+    g.set_norm_kernel(NormChoice::Auto);
 }
 
 // ---------------------------------------------------------------- element-wise family

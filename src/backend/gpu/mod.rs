@@ -108,6 +108,17 @@ pub enum GemmChoice {
     Small,
 }
 
+/// The GroupNorm kernel choice (`GpuBackend::set_norm_kernel`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NormChoice {
+    Auto,
+    /// One invocation per row, no workgroup memory (fast on lavapipe; its reads are strided
+    /// across a warp on a hardware GPU).
+    ThreadPerRow,
+    /// A 64-invocation workgroup per row with a fixed tree sum (coalesced reads).
+    WorkgroupPerRow,
+}
+
 /// A device u32 index buffer.
 #[derive(Clone)]
 pub struct GpuIdx {
@@ -192,6 +203,7 @@ pub struct GpuBackend {
     /// the same starts on the device for the packed non-finite check.
     arena_starts: Option<(Vec<usize>, GpuIdx)>,
     gemm_choice: GemmChoice,
+    norm_choice: NormChoice,
     /// First slot of the parameter arena that the pending submission uses.
     param_base: usize,
 }
@@ -217,19 +229,6 @@ const GN_ROW_MAX: usize = 256;
 
 /// The GroupNorm kernel and grid for `n` rows of `f` values: `rows` (one invocation per row)
 /// for short rows, else `per_wg` (one workgroup per row).
-fn gn_entry(
-    n: usize,
-    f: usize,
-    per_wg: &'static str,
-    rows: &'static str,
-) -> (&'static str, [u32; 3]) {
-    if f <= GN_ROW_MAX {
-        (rows, grid1(n))
-    } else {
-        (per_wg, grid_rows(n))
-    }
-}
-
 fn grid_rows(n: usize) -> [u32; 3] {
     if n == 0 {
         return [0, 0, 0];
@@ -279,7 +278,34 @@ impl GpuBackend {
             host_ns: 0,
             arena_starts: None,
             gemm_choice: GemmChoice::Auto,
+            norm_choice: NormChoice::Auto,
             param_base: 0,
+        }
+    }
+
+    /// Which GroupNorm kernels rows use (`Auto`: one thread per row up to GN_ROW_MAX values,
+    /// else a workgroup per row); the others force one form, for benchmarks and experiments.
+    pub fn set_norm_kernel(&mut self, k: NormChoice) {
+        self.norm_choice = k;
+    }
+
+    /// The GroupNorm entry point and grid for n rows of f values.
+    fn gn_entry(
+        &self,
+        n: usize,
+        f: usize,
+        per_wg: &'static str,
+        rows: &'static str,
+    ) -> (&'static str, [u32; 3]) {
+        let per_row = match self.norm_choice {
+            NormChoice::Auto => f <= GN_ROW_MAX,
+            NormChoice::ThreadPerRow => true,
+            NormChoice::WorkgroupPerRow => false,
+        };
+        if per_row {
+            (rows, grid1(n))
+        } else {
+            (per_wg, grid_rows(n))
         }
     }
 
@@ -1135,7 +1161,7 @@ impl GpuBackend {
             self.ro(8, dy),
             self.rw(9, &dx),
         ];
-        let (entry, grid) = gn_entry(n, fw, "group_norm_backward", "group_norm_backward_rows");
+        let (entry, grid) = self.gn_entry(n, fw, "group_norm_backward", "group_norm_backward_rows");
         self.launch(Shader::Norm, entry, &p, &binds, grid);
         let part = self.alloc(&[chunks.max(1), 2 * c], "group_norm dγ/dβ partials");
         let binds = [
@@ -1467,7 +1493,7 @@ impl Backend for GpuBackend {
             // Without a residual the kernel never reads it; x stands in for the binding.
             self.ro(14, res.unwrap_or(x)),
         ];
-        let (entry, grid) = gn_entry(n, fw, "group_norm_forward", "group_norm_forward_rows");
+        let (entry, grid) = self.gn_entry(n, fw, "group_norm_forward", "group_norm_forward_rows");
         self.launch(Shader::Norm, entry, &p, &binds, grid);
         (y, stats)
     }
