@@ -37,6 +37,20 @@ fn main() {
         .map(|r| r.offsets.windows(2).filter(|w| w[1] > w[0]).count())
         .sum();
     let flop = 2.0 * (m + active) as f64 * (c * c) as f64;
+    // The GPU's stacked form multiplies every node by every non-empty relation's weight; only
+    // the senders of a relation need it (the rows a sender-compacted GEMM would do).
+    let nonempty = b.relations.iter().filter(|r| r.nnz() > 0).count();
+    let senders: usize = b
+        .relations_t
+        .iter()
+        .map(|r| r.offsets.windows(2).filter(|w| w[1] > w[0]).count())
+        .sum();
+    println!(
+        "GPU stacked rows {} (centre + {nonempty} relations × {m} nodes), sender rows {} ({:.0}%)",
+        m * (1 + nonempty),
+        m + senders,
+        100.0 * (m + senders) as f64 / (m * (1 + nonempty)) as f64
+    );
     let mut times = vec![];
     for _ in 0..30 {
         let t = Instant::now();
