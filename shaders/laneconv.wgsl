@@ -3,16 +3,20 @@
 // no scatter and no float atomic. Each output element sums its row's sources in CSR order.
 //
 // lane_conv_forward / lane_conv_backward (src/backend/gpu/mod.rs) are composed on the host
-// from this gather and the GEMM in matmul.wgsl, in the stacked-relation form:
-//   forward   Z = x · [W_0; W_1; …]ᵀ  (one GEMM, N × R·C),  y_u = Σ_{(r,v) ∈ row u} Z[v, r]
-//   backward  dZ[v, r] = Σ_{u ∈ row (v,r)} dy_u  (this gather on the transposed CSR),
-//             dx = dZ · [W_0; W_1; …],  d[W_0; W_1; …] = dZᵀ · x  (two GEMMs)
-// where the centre weight W_0 is the identity relation and Z is read as (N·R) rows of C.
+// from this gather and the grouped GEMM modes in matmul.wgsl, in a sender-compacted stacked
+// form: block j of Z has one row q per sender v = ridx[q] of relation j (the centre, j = 0:
+// every node), so only the products that some receiver reads are computed (81% of N·R rows on
+// the fixture batch):
+//   forward   Z[q] = x[ridx[q]] · W_jᵀ  (one grouped GEMM),  y_u = Σ_{q ∈ row u} Z[q]
+//   backward  dZ[q] = Σ_{u ∈ row q} dy_u  (this gather on the transposed CSR),
+//             T[q] = dZ[q] · W_j (grouped GEMM), dx_v = Σ_{q ∈ row v} T[q] (this gather),
+//             dW_j = Σ_{q ∈ block j} dZ[q]ᵀ · x[ridx[q]]  (GEMM over K ranges, then a sum)
+// where the centre weight W_0 is the identity relation.
 
 struct Params {
     n: u32,
     c: u32,
-    // 1: add to out instead of overwriting it (the chunks of a stacked LaneConv).
+    // 1: add to out instead of overwriting it (the chunks of a LaneConv, a gradient so far).
     acc: u32,
 }
 

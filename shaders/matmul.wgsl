@@ -14,6 +14,12 @@ struct Params {
     rsb: u32,
     csb: u32,
     // bit 0: add bias, bit 1: accumulate into C, bit 2: write split partial [split, M, N].
+    // `gemm` only, the grouped products of the sender-compacted LaneConv (see laneconv.wgsl):
+    // bit 3: row tiles from `table` (per tile y: first row, end row of its block, and the
+    //        element offset of the block's B), instead of 64·y and M;
+    // bit 4: A's rows through `ridx` (A(m, k) = A[ridx[m]·rsa + k·csa]);
+    // bit 5: K ranges from `table` (per z: begin, end) instead of split z of `kchunk`, and
+    //        B's rows through `ridx` (B(k, n) = B[ridx[k]·rsb + n·csb]).
     flags: u32,
     kchunk: u32,
     splits: u32,
@@ -25,6 +31,8 @@ struct Params {
 @group(0) @binding(3) var<storage, read_write> C: array<f32>;
 @group(0) @binding(4) var<storage, read> bias: array<f32>;
 @group(0) @binding(5) var<storage, read> part: array<f32>;
+@group(0) @binding(6) var<storage, read> ridx: array<u32>;
+@group(0) @binding(7) var<storage, read> table: array<u32>;
 
 const TM: u32 = 64u;
 const TN: u32 = 64u;
@@ -59,10 +67,21 @@ fn gemm(
     @builtin(local_invocation_id) lid3: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
-    let m0 = wid.y * TM;
+    var m0 = wid.y * TM;
+    var mend = P.m;
+    var boff = 0u;
+    if (P.flags & 8u) != 0u {
+        m0 = table[3u * wid.y];
+        mend = table[3u * wid.y + 1u];
+        boff = table[3u * wid.y + 2u];
+    }
     let n0 = wid.x * TN;
-    let kbeg = wid.z * P.kchunk;
-    let kend = min(P.k, kbeg + P.kchunk);
+    var kbeg = wid.z * P.kchunk;
+    var kend = min(P.k, kbeg + P.kchunk);
+    if (P.flags & 32u) != 0u {
+        kbeg = table[2u * wid.z];
+        kend = table[2u * wid.z + 1u];
+    }
     let tx = lid3.x;
     let ty = lid3.y;
     // acc[2i + h] holds row ty·8 + i, columns tx·8 + 4h .. + 4.
@@ -90,8 +109,12 @@ fn gemm(
             let gm = m0 + mm;
             let gk = k0 + kk;
             var v = 0.0;
-            if gm < P.m && gk < kend {
-                v = A[gm * P.rsa + gk * P.csa];
+            if gm < mend && gk < kend {
+                var ar = gm;
+                if (P.flags & 16u) != 0u {
+                    ar = ridx[gm];
+                }
+                v = A[ar * P.rsa + gk * P.csa];
             }
             As[kk * 16u + mm / 4u][mm % 4u] = v;
         }
@@ -110,7 +133,11 @@ fn gemm(
             let gk = k0 + kk;
             var v = 0.0;
             if gn < P.n && gk < kend {
-                v = B[gk * P.rsb + gn * P.csb];
+                var br = gk;
+                if (P.flags & 32u) != 0u {
+                    br = ridx[gk];
+                }
+                v = B[boff + br * P.rsb + gn * P.csb];
             }
             Bs[kk * 16u + nn / 4u][nn % 4u] = v;
         }
@@ -131,7 +158,7 @@ fn gemm(
     }
     for (var i = 0u; i < 8u; i++) {
         let gm = m0 + ty * 8u + i;
-        if gm >= P.m {
+        if gm >= mend {
             continue;
         }
         for (var j = 0u; j < 8u; j++) {
@@ -222,6 +249,28 @@ fn gemm_reduce(
     }
     if (P.flags & 1u) != 0u {
         v = v + bias[i % P.n];
+    }
+    C[i] = v;
+}
+
+// Second stage of the grouped weight gradient: C[g·M, N] with block j = row / M summing the
+// K-range partials part[z, M, N] of its own ranges z ∈ table[j] .. table[j + 1], in order.
+@compute @workgroup_size(256, 1, 1)
+fn gemm_reduce_grouped(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let i = gidx(wid, nwg, lid);
+    let mn = P.m * P.n;
+    if i >= P.splits * mn {
+        return;
+    }
+    let j = i / mn;
+    let e = i % mn;
+    var v = 0.0;
+    for (var z = table[j]; z < table[j + 1u]; z++) {
+        v = v + part[z * mn + e];
     }
     C[i] = v;
 }

@@ -254,8 +254,9 @@ impl BenchReport {
 /// Forward GEMM FLOPs of a batch, counted from the shapes: 2·rows·in·out per linear, conv and
 /// LaneConv relation. The training step is counted as 3× the forward (backward = 2 GEMMs each).
 /// It is the dense-equivalent work: every lane node counted in every relation and every target
-/// and context in its Att block, although the CPU backend skips the rows without a sender or a
-/// pair; the GFLOP/s derived from it are comparable across backends and versions.
+/// and context in its Att block, although both backends skip the LaneConv rows without a
+/// sender and the Att rows without a pair; the GFLOP/s derived from it are comparable across
+/// backends and versions.
 pub fn forward_flops(cfg: &Config, b: &Batch) -> f64 {
     let c = cfg.model.channels as f64;
     let n = b.num_actors() as f64;

@@ -278,8 +278,8 @@ pub trait Backend {
     /// The relations of a batch for LaneConv, prepared once per batch: `rels[r]` is the CSR
     /// of relation r (receiver rows, sender indices), `rels_t[r]` its transpose, over
     /// `num_nodes` nodes, for LaneConvs `channels` wide. The CPU keeps the per-relation CSRs;
-    /// the GPU builds the stacked form (centre plus all relations in one CSR, see
-    /// `lane_conv_forward` in src/backend/gpu/mod.rs).
+    /// the GPU builds the sender-compacted stacked form (centre plus all relations in one CSR
+    /// over the rows each relation's senders need, see shaders/laneconv.wgsl).
     fn lane_relations(
         &mut self,
         rels: &[Csr],

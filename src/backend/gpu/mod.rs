@@ -829,7 +829,14 @@ impl GpuBackend {
             ("gemm", [tn as u32, tm as u32, 1])
         };
         if splits == 1 {
-            let binds = [self.ro(1, a), self.ro(2, b), self.rw(3, c), bias_bind];
+            let binds = [
+                self.ro(1, a),
+                self.ro(2, b),
+                self.rw(3, c),
+                bias_bind,
+                (6, &dummy, 0, 16, true),
+                (7, &dummy, 0, 16, true),
+            ];
             self.launch(Shader::Matmul, entry, &p(flags), &binds, grid);
         } else {
             let part = self.alloc(&[splits, m, n], "split-K partials");
@@ -838,6 +845,8 @@ impl GpuBackend {
                 self.ro(2, b),
                 self.rw(3, &part),
                 (4, &dummy, 0, 16, true),
+                (6, &dummy, 0, 16, true),
+                (7, &dummy, 0, 16, true),
             ];
             self.launch(
                 Shader::Matmul,
@@ -855,6 +864,40 @@ impl GpuBackend {
                 grid1(m * n),
             );
         }
+    }
+
+    /// One launch of the tiled `gemm` in a grouped mode (matmul.wgsl flags 8, 16, 32): `table`
+    /// holds its row tiles or K ranges, `ridx` the compact rows' source nodes; C[M, N] with
+    /// (grid y, grid z) given by the table.
+    #[allow(clippy::too_many_arguments)]
+    fn gemm_grouped(
+        &mut self,
+        (m, n, k): (usize, usize, usize),
+        a: &GpuTensor,
+        sa: (usize, usize),
+        b: &GpuTensor,
+        sb: (usize, usize),
+        c: &GpuTensor,
+        flags: u32,
+        (ridx, table): (&GpuIdx, &GpuIdx),
+        grid_yz: (usize, usize),
+    ) {
+        let p = [m, n, k, sa.0, sa.1, sb.0, sb.1, flags as usize, k.max(1), 1].map(|v| v as u32);
+        let dummy = self.dummy.clone();
+        let binds = [
+            self.ro(1, a),
+            self.ro(2, b),
+            self.rw(3, c),
+            (4, &dummy, 0, 16, true),
+            self.roi(6, ridx),
+            self.roi(7, table),
+        ];
+        assert!(
+            grid_yz.0 <= 65535 && grid_yz.1 <= 65535,
+            "GPU backend: a grouped product of {m}×{n} has more than 65535 row tiles or K ranges"
+        );
+        let grid = [n.div_ceil(64) as u32, grid_yz.0 as u32, grid_yz.1 as u32];
+        self.launch(Shader::Matmul, "gemm", &p, &binds, grid);
     }
 
     /// db[C] = column sums of dy[N, C]: chunk partials, then a sum over chunks in order.
@@ -1212,25 +1255,51 @@ impl GpuBackend {
         let mut dws: Vec<Option<GpuTensor>> = vec![None; ws.len()];
         for (ci, ch) in rels.chunks.iter().enumerate() {
             let g = ch.ws.len();
-            let go = g * o;
-            let dz = self.alloc(&[m, go], "lane_conv stacked gradients");
-            self.gather_into(&ch.bwd.0, &ch.bwd.1, m * g, o, dy, &dz, false);
+            // dZ[q] = Σ of dy over the receivers of compact row q (the transposed gather).
+            let dz = self.alloc(&[ch.rows, o], "lane_conv compact gradients");
+            self.gather_into(&ch.bwd.0, &ch.bwd.1, ch.rows, o, dy, &dz, false);
+            let wl: Vec<&GpuTensor> = ch.ws.iter().map(|&r| ws[r]).collect();
+            let w = self.stack_rows(&wl);
             if let Some(dx) = dx.as_ref() {
-                let wl: Vec<&GpuTensor> = ch.ws.iter().map(|&r| ws[r]).collect();
-                let w = self.stack_rows(&wl);
-                self.gemm(
-                    (m, c, go),
+                // T[q] = dZ[q] · W_j, then dx[v] = Σ of T over v's compact rows, block order.
+                let t = self.alloc(&[ch.rows, c], "lane_conv compact dx terms");
+                self.gemm_grouped(
+                    (ch.rows, c, o),
                     &dz,
-                    (go, 1),
+                    (o, 1),
                     &w,
                     (c, 1),
-                    dx,
-                    add || ci > 0,
-                    None,
+                    &t,
+                    8,
+                    (&ch.ridx, &ch.tiles),
+                    (ch.n_tiles, 1),
                 );
+                self.gather_into(&ch.smap.0, &ch.smap.1, m, c, &t, dx, add || ci > 0);
             }
-            let dw = self.alloc(&[go, c], "lane_conv stacked weight gradients");
-            self.gemm((go, c, m), &dz, (1, go), x, (c, 1), &dw, false, None);
+            // dW_j = Σ over block j's rows q of dZ[q]ᵀ · x[ridx[q]]: K ranges within blocks
+            // (grid z), then each block sums its own ranges in order.
+            let part = self.alloc(&[ch.n_kranges, o, c], "lane_conv dW partials");
+            self.gemm_grouped(
+                (o, c, ch.rows),
+                &dz,
+                (1, o),
+                x,
+                (c, 1),
+                &part,
+                4 | 32,
+                (&ch.ridx, &ch.kranges),
+                (o.div_ceil(64), ch.n_kranges),
+            );
+            let dw = self.alloc(&[g * o, c], "lane_conv stacked weight gradients");
+            let p = [o, c, 0, 0, 0, 0, 0, 0, 0, g].map(|v| v as u32);
+            let binds = [self.rw(3, &dw), self.ro(5, &part), self.roi(7, &ch.kstart)];
+            self.launch(
+                Shader::Matmul,
+                "gemm_reduce_grouped",
+                &p,
+                &binds,
+                grid1(g * o * c),
+            );
             for (&r, d) in ch.ws.iter().zip(self.split_rows(&dw, g)) {
                 dws[r] = Some(d);
             }
@@ -1244,9 +1313,9 @@ impl GpuBackend {
     }
 }
 
-/// The LaneConv relations of a batch in stacked form: the centre (the identity relation) and
-/// every non-empty relation in one CSR per chunk of relations, chunked so that the stacked
-/// products Z = N × (chunk·C) fit one storage binding.
+/// The LaneConv relations of a batch in sender-compacted stacked form (see laneconv.wgsl): the
+/// centre (the identity relation) and every non-empty relation, in chunks of relations so that
+/// the products Z (at most N × chunk·C) and the weight-gradient partials fit one binding.
 #[derive(Clone)]
 pub struct GpuRels {
     rows: usize,
@@ -1256,14 +1325,31 @@ pub struct GpuRels {
     chunks: Vec<RelChunk>,
 }
 
+/// One chunk of relations in sender-compacted form: block j (relation ws[j]) holds one row per
+/// sender of that relation (the centre: every node), so Z has `rows` = Σ_j |senders_j| rows of C
+/// instead of N·g.
 #[derive(Clone)]
 struct RelChunk {
     /// The weight index of each stacked relation j of the chunk (0 = the centre).
     ws: Vec<usize>,
-    /// Receiver rows u → entries v·g + j (g = ws.len()).
+    /// Compact rows of Z.
+    rows: usize,
+    /// Source node of each compact row (the senders of block 0, then of block 1, …).
+    ridx: GpuIdx,
+    /// Per row tile of the compact rows: (first row, end row of its block, weight offset j·C·C).
+    tiles: GpuIdx,
+    n_tiles: usize,
+    /// K ranges of the weight gradient (each within one block): (begin, end) per range, and the
+    /// first range of each block (g + 1 entries).
+    kranges: GpuIdx,
+    n_kranges: usize,
+    kstart: GpuIdx,
+    /// Receiver rows u → compact rows, relation by relation in order.
     fwd: (GpuIdx, GpuIdx),
-    /// Rows v·g + j → receivers u.
+    /// Compact rows → receivers u.
     bwd: (GpuIdx, GpuIdx),
+    /// Nodes v → the compact rows of v (dx gathers them).
+    smap: (GpuIdx, GpuIdx),
 }
 
 impl GpuRels {
@@ -1758,49 +1844,107 @@ impl Backend for GpuBackend {
     ) -> GpuRels {
         // Stacked relations: the centre (weight 0, the identity), then the non-empty rels in
         // order (an empty relation contributes nothing; its weight gradient is zero). As many
-        // per chunk as keep Z = N × (chunk·C) within one binding.
+        // per chunk as keep Z within one binding (and the weight-gradient partials too).
         let n = num_nodes;
+        let c = channels.max(1);
         let kept: Vec<usize> = std::iter::once(0)
             .chain((1..=rels.len()).filter(|&r| !rels[r - 1].idx.is_empty()))
             .collect();
-        let per_rel = (n.max(1) * channels.max(1) * 4) as u64;
-        let g = ((self.max_binding() / per_rel) as usize).clamp(1, kept.len());
-        // Senders of node u in relation r ≥ 1 (the centre, r = 0, is handled inline).
-        fn senders(r: usize, cs: &[Csr], u: usize) -> &[u32] {
+        let per_rel = (n.max(1) * c * 4) as u64;
+        let max_parts = (self.max_binding() / (c * c * 4) as u64) as usize;
+        let g = ((self.max_binding() / per_rel) as usize)
+            .min(max_parts)
+            .clamp(1, kept.len());
+        // Row r of `cs` (relation r ≥ 1 as a CSR, or its transpose).
+        fn row(r: usize, cs: &[Csr], u: usize) -> &[u32] {
             let c = &cs[r - 1];
             &c.idx[c.offsets[u] as usize..c.offsets[u + 1] as usize]
         }
         let mut chunks = Vec::new();
         for ws in kept.chunks(g) {
-            let gc = ws.len() as u32;
-            // Forward: row u lists (v·gc + j) over the chunk's relations j, in order.
+            // Compact rows: block j = the senders of relation ws[j] (nodes with a receiver).
+            let mut ridx: Vec<u32> = Vec::new();
+            let mut starts = Vec::new();
+            // pos[j][v]: compact row of node v in block j (u32::MAX: not a sender).
+            let mut pos = vec![vec![u32::MAX; n]; ws.len()];
+            for (j, &r) in ws.iter().enumerate() {
+                starts.push(ridx.len());
+                for (v, p) in pos[j].iter_mut().enumerate() {
+                    if r == 0 || !row(r, rels_t, v).is_empty() {
+                        *p = ridx.len() as u32;
+                        ridx.push(v as u32);
+                    }
+                }
+            }
+            let rows = ridx.len();
+            starts.push(rows);
+            // Row tiles of 64 within each block (the GEMM's tile height).
+            let mut tiles = Vec::new();
+            for j in 0..ws.len() {
+                for t0 in (starts[j]..starts[j + 1]).step_by(64) {
+                    tiles.extend([t0, starts[j + 1], j * c * c].map(|v| v as u32));
+                }
+            }
+            // K ranges of dW: ~256 in all (enough workgroups on a large GPU), each ≥ 256 rows,
+            // their partials within one binding.
+            let mut kch = (rows.div_ceil(256)).max(256);
+            let ranges = |kch: usize| -> usize {
+                (0..ws.len())
+                    .map(|j| (starts[j + 1] - starts[j]).div_ceil(kch))
+                    .sum()
+            };
+            while ranges(kch) > max_parts.max(1) && kch < rows {
+                kch *= 2;
+            }
+            let (mut kr, mut ks) = (Vec::new(), vec![0u32]);
+            for j in 0..ws.len() {
+                for k0 in (starts[j]..starts[j + 1]).step_by(kch) {
+                    kr.extend([k0 as u32, (k0 + kch).min(starts[j + 1]) as u32]);
+                }
+                ks.push((kr.len() / 2) as u32);
+            }
+            // Forward: row u lists its senders' compact rows, relation by relation in order.
             let (mut fo, mut fi) = (vec![0u32], Vec::new());
             for u in 0..n {
                 for (j, &r) in ws.iter().enumerate() {
                     if r == 0 {
-                        fi.push(u as u32 * gc + j as u32);
+                        fi.push(pos[j][u]);
                     } else {
-                        fi.extend(senders(r, rels, u).iter().map(|&v| v * gc + j as u32));
+                        fi.extend(row(r, rels, u).iter().map(|&v| pos[j][v as usize]));
                     }
                 }
                 fo.push(fi.len() as u32);
             }
-            // Backward: row (v·gc + j) lists the receivers u of v in relation ws[j].
+            // Backward: compact row (j, v) lists the receivers of v in relation ws[j].
             let (mut bo, mut bi) = (vec![0u32], Vec::new());
-            for v in 0..n {
-                for &r in ws {
+            for (j, &r) in ws.iter().enumerate() {
+                for &v in &ridx[starts[j]..starts[j + 1]] {
                     if r == 0 {
-                        bi.push(v as u32);
+                        bi.push(v);
                     } else {
-                        bi.extend_from_slice(senders(r, rels_t, v));
+                        bi.extend_from_slice(row(r, rels_t, v as usize));
                     }
                     bo.push(bi.len() as u32);
                 }
             }
+            // dx: node v gathers its compact rows, block by block.
+            let (mut so, mut si) = (vec![0u32], Vec::new());
+            for v in 0..n {
+                si.extend(pos.iter().map(|p| p[v]).filter(|&q| q != u32::MAX));
+                so.push(si.len() as u32);
+            }
             chunks.push(RelChunk {
                 ws: ws.to_vec(),
+                rows,
+                ridx: self.upload_idx(&ridx),
+                n_tiles: tiles.len() / 3,
+                tiles: self.upload_idx(&tiles),
+                n_kranges: kr.len() / 2,
+                kranges: self.upload_idx(&kr),
+                kstart: self.upload_idx(&ks),
                 fwd: (self.upload_idx(&fo), self.upload_idx(&fi)),
                 bwd: (self.upload_idx(&bo), self.upload_idx(&bi)),
+                smap: (self.upload_idx(&so), self.upload_idx(&si)),
             });
         }
         GpuRels {
@@ -1815,13 +1959,27 @@ impl Backend for GpuBackend {
         let (m, c) = (x.rows(), x.cols());
         let o = ws[0].shape[0];
         rels.check(m, o, ws.len());
+        assert!(
+            o == c || m == 0,
+            "lane_conv: {c} → {o} channels (square weights expected)"
+        );
         let y = self.alloc(&[m, o], "lane_conv output");
         for (ci, ch) in rels.chunks.iter().enumerate() {
-            let g = ch.ws.len();
             let wl: Vec<&GpuTensor> = ch.ws.iter().map(|&r| ws[r]).collect();
             let w = self.stack_rows(&wl);
-            let z = self.alloc(&[m, g * o], "lane_conv stacked products");
-            self.gemm((m, g * o, c), x, (c, 1), &w, (1, c), &z, false, None);
+            // Z[q] = x[ridx[q]] · W_jᵀ for the compact rows q of block j: one grouped GEMM.
+            let z = self.alloc(&[ch.rows, o], "lane_conv compact products");
+            self.gemm_grouped(
+                (ch.rows, o, c),
+                x,
+                (c, 1),
+                &w,
+                (1, c),
+                &z,
+                8 | 16,
+                (&ch.ridx, &ch.tiles),
+                (ch.n_tiles, 1),
+            );
             self.gather_into(&ch.fwd.0, &ch.fwd.1, m, o, &z, &y, ci > 0);
         }
         y
