@@ -491,6 +491,17 @@ fn lane_conv_forward_backward() {
             4
         );
     }
+    // A narrow model (C < 64) keeps the dense stacked layout; its chunks too: 500 nodes × 32
+    // channels × 4 B = 62.5 KiB per relation, so 200 KiB gives chunks of 3 of the 15.
+    g.set_binding_limit(Some(200 << 10));
+    check!(
+        g,
+        "lane_conv m=500 c=32 rels=14, binding limit 200 KiB (dense layout)".to_string(),
+        lane_conv_case,
+        500,
+        32,
+        14
+    );
     g.set_binding_limit(None);
 }
 

@@ -900,6 +900,42 @@ impl GpuBackend {
         self.launch(Shader::Matmul, "gemm", &p, &binds, grid);
     }
 
+    /// The dense layout of a chunk of relations (see `RelChunk`): Z row v·g + j.
+    fn dense_chunk(&mut self, ws: &[usize], rels: &[Csr], rels_t: &[Csr], n: usize) -> RelChunk {
+        let gc = ws.len() as u32;
+        // Forward: row u lists (v·gc + j) over the chunk's relations j, in order.
+        let (mut fo, mut fi) = (vec![0u32], Vec::new());
+        for u in 0..n {
+            for (j, &r) in ws.iter().enumerate() {
+                if r == 0 {
+                    fi.push(u as u32 * gc + j as u32);
+                } else {
+                    fi.extend(rel_row(r, rels, u).iter().map(|&v| v * gc + j as u32));
+                }
+            }
+            fo.push(fi.len() as u32);
+        }
+        // Backward: row (v·gc + j) lists the receivers u of v in relation ws[j].
+        let (mut bo, mut bi) = (vec![0u32], Vec::new());
+        for v in 0..n {
+            for &r in ws {
+                if r == 0 {
+                    bi.push(v as u32);
+                } else {
+                    bi.extend_from_slice(rel_row(r, rels_t, v));
+                }
+                bo.push(bi.len() as u32);
+            }
+        }
+        RelChunk {
+            ws: ws.to_vec(),
+            rows: n * ws.len(),
+            fwd: (self.upload_idx(&fo), self.upload_idx(&fi)),
+            bwd: (self.upload_idx(&bo), self.upload_idx(&bi)),
+            compact: None,
+        }
+    }
+
     /// db[C] = column sums of dy[N, C]: chunk partials, then a sum over chunks in order.
     fn col_sums(&mut self, dy: &GpuTensor, n: usize, c: usize) -> GpuTensor {
         let db = self.alloc(&[c], "bias gradient");
@@ -1255,13 +1291,35 @@ impl GpuBackend {
         let mut dws: Vec<Option<GpuTensor>> = vec![None; ws.len()];
         for (ci, ch) in rels.chunks.iter().enumerate() {
             let g = ch.ws.len();
-            // dZ[q] = Σ of dy over the receivers of compact row q (the transposed gather).
-            let dz = self.alloc(&[ch.rows, o], "lane_conv compact gradients");
+            // dZ[q] = Σ of dy over the receivers of row q of Z (the transposed gather).
+            let dz = self.alloc(&[ch.rows, o], "lane_conv stacked gradients");
             self.gather_into(&ch.bwd.0, &ch.bwd.1, ch.rows, o, dy, &dz, false);
             let wl: Vec<&GpuTensor> = ch.ws.iter().map(|&r| ws[r]).collect();
             let w = self.stack_rows(&wl);
+            let dw = self.alloc(&[g * o, c], "lane_conv stacked weight gradients");
+            let Some(k) = &ch.compact else {
+                // Dense: dx = dZ · [W…] (N × g·C by g·C × C), d[W…] = dZᵀ · x.
+                if let Some(dx) = dx.as_ref() {
+                    let go = g * o;
+                    self.gemm(
+                        (m, c, go),
+                        &dz,
+                        (go, 1),
+                        &w,
+                        (c, 1),
+                        dx,
+                        add || ci > 0,
+                        None,
+                    );
+                }
+                self.gemm((g * o, c, m), &dz, (1, g * o), x, (c, 1), &dw, false, None);
+                for (&r, d) in ch.ws.iter().zip(self.split_rows(&dw, g)) {
+                    dws[r] = Some(d);
+                }
+                continue;
+            };
             if let Some(dx) = dx.as_ref() {
-                // T[q] = dZ[q] · W_j, then dx[v] = Σ of T over v's compact rows, block order.
+                // T[q] = dZ[q] · W_j, then dx[v] = Σ of T over v's rows, block order.
                 let t = self.alloc(&[ch.rows, c], "lane_conv compact dx terms");
                 self.gemm_grouped(
                     (ch.rows, c, o),
@@ -1271,14 +1329,14 @@ impl GpuBackend {
                     (c, 1),
                     &t,
                     8,
-                    (&ch.ridx, &ch.tiles),
-                    (ch.n_tiles, 1),
+                    (&k.ridx, &k.tiles),
+                    (k.n_tiles, 1),
                 );
-                self.gather_into(&ch.smap.0, &ch.smap.1, m, c, &t, dx, add || ci > 0);
+                self.gather_into(&k.smap.0, &k.smap.1, m, c, &t, dx, add || ci > 0);
             }
             // dW_j = Σ over block j's rows q of dZ[q]ᵀ · x[ridx[q]]: K ranges within blocks
             // (grid z), then each block sums its own ranges in order.
-            let part = self.alloc(&[ch.n_kranges, o, c], "lane_conv dW partials");
+            let part = self.alloc(&[k.n_kranges, o, c], "lane_conv dW partials");
             self.gemm_grouped(
                 (o, c, ch.rows),
                 &dz,
@@ -1287,12 +1345,11 @@ impl GpuBackend {
                 (c, 1),
                 &part,
                 4 | 32,
-                (&ch.ridx, &ch.kranges),
-                (o.div_ceil(64), ch.n_kranges),
+                (&k.ridx, &k.kranges),
+                (o.div_ceil(64), k.n_kranges),
             );
-            let dw = self.alloc(&[g * o, c], "lane_conv stacked weight gradients");
             let p = [o, c, 0, 0, 0, 0, 0, 0, 0, g].map(|v| v as u32);
-            let binds = [self.rw(3, &dw), self.ro(5, &part), self.roi(7, &ch.kstart)];
+            let binds = [self.rw(3, &dw), self.ro(5, &part), self.roi(7, &k.kstart)];
             self.launch(
                 Shader::Matmul,
                 "gemm_reduce_grouped",
@@ -1325,18 +1382,37 @@ pub struct GpuRels {
     chunks: Vec<RelChunk>,
 }
 
-/// One chunk of relations in sender-compacted form: block j (relation ws[j]) holds one row per
-/// sender of that relation (the centre: every node), so Z has `rows` = Σ_j |senders_j| rows of C
-/// instead of N·g.
+/// Row u of relation r ≥ 1 of `cs` (the relations' CSRs, or their transposes).
+fn rel_row(r: usize, cs: &[Csr], u: usize) -> &[u32] {
+    let c = &cs[r - 1];
+    &c.idx[c.offsets[u] as usize..c.offsets[u + 1] as usize]
+}
+
+/// One chunk of relations, in one of two layouts of the products Z (rows of C):
+/// - sender-compacted (C ≥ 64): block j (relation ws[j]) holds one row per sender of that
+///   relation (the centre: every node), Σ_j |senders_j| rows in all;
+/// - dense (C < 64): row v·g + j for every node v and relation j, as one N × g·C product. A
+///   narrow model's grouped products would fill only C of the GEMM's 64 tile columns, which
+///   costs more than the compaction saves.
 #[derive(Clone)]
 struct RelChunk {
     /// The weight index of each stacked relation j of the chunk (0 = the centre).
     ws: Vec<usize>,
-    /// Compact rows of Z.
+    /// Rows of Z.
     rows: usize,
-    /// Source node of each compact row (the senders of block 0, then of block 1, …).
+    /// Receiver rows u → rows of Z, relation by relation in order.
+    fwd: (GpuIdx, GpuIdx),
+    /// Rows of Z → receivers u.
+    bwd: (GpuIdx, GpuIdx),
+    /// The tables of the compacted layout (None: dense).
+    compact: Option<Compact>,
+}
+
+#[derive(Clone)]
+struct Compact {
+    /// Source node of each row of Z (the senders of block 0, then of block 1, …).
     ridx: GpuIdx,
-    /// Per row tile of the compact rows: (first row, end row of its block, weight offset j·C·C).
+    /// Per row tile of Z: (first row, end row of its block, weight offset j·C·C).
     tiles: GpuIdx,
     n_tiles: usize,
     /// K ranges of the weight gradient (each within one block): (begin, end) per range, and the
@@ -1344,11 +1420,7 @@ struct RelChunk {
     kranges: GpuIdx,
     n_kranges: usize,
     kstart: GpuIdx,
-    /// Receiver rows u → compact rows, relation by relation in order.
-    fwd: (GpuIdx, GpuIdx),
-    /// Compact rows → receivers u.
-    bwd: (GpuIdx, GpuIdx),
-    /// Nodes v → the compact rows of v (dx gathers them).
+    /// Nodes v → the rows of v in Z (dx gathers them).
     smap: (GpuIdx, GpuIdx),
 }
 
@@ -1855,13 +1927,12 @@ impl Backend for GpuBackend {
         let g = ((self.max_binding() / per_rel) as usize)
             .min(max_parts)
             .clamp(1, kept.len());
-        // Row r of `cs` (relation r ≥ 1 as a CSR, or its transpose).
-        fn row(r: usize, cs: &[Csr], u: usize) -> &[u32] {
-            let c = &cs[r - 1];
-            &c.idx[c.offsets[u] as usize..c.offsets[u + 1] as usize]
-        }
         let mut chunks = Vec::new();
         for ws in kept.chunks(g) {
+            if channels < 64 {
+                chunks.push(self.dense_chunk(ws, rels, rels_t, n));
+                continue;
+            }
             // Compact rows: block j = the senders of relation ws[j] (nodes with a receiver).
             let mut ridx: Vec<u32> = Vec::new();
             let mut starts = Vec::new();
@@ -1870,7 +1941,7 @@ impl Backend for GpuBackend {
             for (j, &r) in ws.iter().enumerate() {
                 starts.push(ridx.len());
                 for (v, p) in pos[j].iter_mut().enumerate() {
-                    if r == 0 || !row(r, rels_t, v).is_empty() {
+                    if r == 0 || !rel_row(r, rels_t, v).is_empty() {
                         *p = ridx.len() as u32;
                         ridx.push(v as u32);
                     }
@@ -1910,7 +1981,7 @@ impl Backend for GpuBackend {
                     if r == 0 {
                         fi.push(pos[j][u]);
                     } else {
-                        fi.extend(row(r, rels, u).iter().map(|&v| pos[j][v as usize]));
+                        fi.extend(rel_row(r, rels, u).iter().map(|&v| pos[j][v as usize]));
                     }
                 }
                 fo.push(fi.len() as u32);
@@ -1922,7 +1993,7 @@ impl Backend for GpuBackend {
                     if r == 0 {
                         bi.push(v);
                     } else {
-                        bi.extend_from_slice(row(r, rels_t, v as usize));
+                        bi.extend_from_slice(rel_row(r, rels_t, v as usize));
                     }
                     bo.push(bi.len() as u32);
                 }
@@ -1933,18 +2004,21 @@ impl Backend for GpuBackend {
                 si.extend(pos.iter().map(|p| p[v]).filter(|&q| q != u32::MAX));
                 so.push(si.len() as u32);
             }
-            chunks.push(RelChunk {
-                ws: ws.to_vec(),
-                rows,
+            let compact = Compact {
                 ridx: self.upload_idx(&ridx),
                 n_tiles: tiles.len() / 3,
                 tiles: self.upload_idx(&tiles),
                 n_kranges: kr.len() / 2,
                 kranges: self.upload_idx(&kr),
                 kstart: self.upload_idx(&ks),
+                smap: (self.upload_idx(&so), self.upload_idx(&si)),
+            };
+            chunks.push(RelChunk {
+                ws: ws.to_vec(),
+                rows,
                 fwd: (self.upload_idx(&fo), self.upload_idx(&fi)),
                 bwd: (self.upload_idx(&bo), self.upload_idx(&bi)),
-                smap: (self.upload_idx(&so), self.upload_idx(&si)),
+                compact: Some(compact),
             });
         }
         GpuRels {
@@ -1967,19 +2041,26 @@ impl Backend for GpuBackend {
         for (ci, ch) in rels.chunks.iter().enumerate() {
             let wl: Vec<&GpuTensor> = ch.ws.iter().map(|&r| ws[r]).collect();
             let w = self.stack_rows(&wl);
-            // Z[q] = x[ridx[q]] · W_jᵀ for the compact rows q of block j: one grouped GEMM.
-            let z = self.alloc(&[ch.rows, o], "lane_conv compact products");
-            self.gemm_grouped(
-                (ch.rows, o, c),
-                x,
-                (c, 1),
-                &w,
-                (1, c),
-                &z,
-                8 | 16,
-                (&ch.ridx, &ch.tiles),
-                (ch.n_tiles, 1),
-            );
+            let z = self.alloc(&[ch.rows, o], "lane_conv stacked products");
+            match &ch.compact {
+                // Z[q] = x[ridx[q]] · W_jᵀ for the rows q of block j: one grouped GEMM.
+                Some(k) => self.gemm_grouped(
+                    (ch.rows, o, c),
+                    x,
+                    (c, 1),
+                    &w,
+                    (1, c),
+                    &z,
+                    8 | 16,
+                    (&k.ridx, &k.tiles),
+                    (k.n_tiles, 1),
+                ),
+                // Z = x · [W…]ᵀ, N × g·C.
+                None => {
+                    let g = ch.ws.len();
+                    self.gemm((m, g * o, c), x, (c, 1), &w, (1, c), &z, false, None)
+                }
+            }
             self.gather_into(&ch.fwd.0, &ch.fwd.1, m, o, &z, &y, ci > 0);
         }
         y
