@@ -139,6 +139,9 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
                         .backward(be, vec![(fw.off, d_off), (fw.cls, d_cls)], n_params);
                     be.sync();
                     out.push(("backward".into(), t.elapsed().as_secs_f64() * 1e3));
+                    // As in training: the tape goes before Adam (it shares the parameters'
+                    // storage, so the CPU's in-place update would copy every tensor first).
+                    drop(fw);
                     let t = Instant::now();
                     let grads = model.complete_grads(be, g);
                     be.adam_step_all(&mut model.params, &grads, &mut m, &mut v, &ap);
