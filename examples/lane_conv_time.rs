@@ -37,8 +37,8 @@ fn main() {
         .map(|r| r.offsets.windows(2).filter(|w| w[1] > w[0]).count())
         .sum();
     let flop = 2.0 * (m + active) as f64 * (c * c) as f64;
-    // The GPU's stacked form multiplies every node by every non-empty relation's weight; only
-    // the senders of a relation need it (the rows a sender-compacted GEMM would do).
+    // The dense stacked form multiplies every node by every non-empty relation's weight; only
+    // the senders of a relation need it (the rows the GPU's compacted form multiplies).
     let nonempty = b.relations.iter().filter(|r| r.nnz() > 0).count();
     let senders: usize = b
         .relations_t
@@ -46,7 +46,7 @@ fn main() {
         .map(|r| r.offsets.windows(2).filter(|w| w[1] > w[0]).count())
         .sum();
     println!(
-        "GPU stacked rows {} (centre + {nonempty} relations × {m} nodes), sender rows {} ({:.0}%)",
+        "dense stacked rows {} (centre + {nonempty} relations × {m} nodes), sender rows {} ({:.0}%)",
         m * (1 + nonempty),
         m + senders,
         100.0 * (m + senders) as f64 / (m * (1 + nonempty)) as f64
