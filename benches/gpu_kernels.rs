@@ -108,10 +108,11 @@ fn bench(c: &mut Criterion) {
     // GroupNorm(+ReLU) forward + backward on [nodes, 128]: ~7 tensor passes of N·C floats.
     let gm = g.upload(&vec![1.0; C], &[C]);
     grp.throughput(Throughput::Bytes((7 * n * C * 4) as u64));
-    // Both kernel forms (Auto takes one thread per row at C = 128): which suits a hardware
-    // GPU is for the device run to say.
+    // Both kernel forms (Auto takes thread-per-row on software adapters, workgroup-per-row on
+    // hardware): the device run says whether that is the right call there.
     for (form, choice) in [
         ("", NormChoice::Auto),
+        (" thread-per-row", NormChoice::ThreadPerRow),
         (" workgroup-per-row", NormChoice::WorkgroupPerRow),
     ] {
         g.set_norm_kernel(choice);

@@ -13,7 +13,7 @@
 //! the same batch allocates no new buffers.
 
 use lanegcn::backend::cpu::CpuBackend;
-use lanegcn::backend::gpu::GpuBackend;
+use lanegcn::backend::gpu::{GpuBackend, NormChoice};
 use lanegcn::backend::{AdamParams, Backend};
 use lanegcn::config::{LossConfig, ModelConfig};
 use lanegcn::data::batch::Batch;
@@ -176,6 +176,20 @@ fn default_config_training_step_matches_cpu() {
     let mut g = gpu();
     let gs = train_step(&mut g, &cfg, &ps, &b);
     compare("default", &ps.names, &gs, &c);
+}
+
+/// The kernel forms a hardware adapter picks (workgroup-per-row GroupNorm), forced here where
+/// CI only has lavapipe (which picks thread-per-row), on the whole default-model step.
+#[test]
+fn default_config_training_step_matches_cpu_with_hardware_kernel_choices() {
+    let cfg = ModelConfig::default();
+    let ps = ParamSet::init(&cfg, 7);
+    let b = batch(&cfg, &[11, 12], 6, 6, 10);
+    let c = train_step(&mut CpuBackend::<f32>::new(), &cfg, &ps, &b);
+    let mut g = gpu();
+    g.set_norm_kernel(NormChoice::WorkgroupPerRow);
+    let gs = train_step(&mut g, &cfg, &ps, &b);
+    compare("default, workgroup-per-row GroupNorm", &ps.names, &gs, &c);
 }
 
 #[test]

@@ -108,7 +108,8 @@ pub enum GemmChoice {
     Small,
 }
 
-/// The GroupNorm kernel choice (`GpuBackend::set_norm_kernel`).
+/// The GroupNorm kernel choice (`GpuBackend::set_norm_kernel`). `Auto`: one thread per row
+/// on software adapters for rows of up to 256 values, else a workgroup per row.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum NormChoice {
     Auto,
@@ -283,8 +284,8 @@ impl GpuBackend {
         }
     }
 
-    /// Which GroupNorm kernels rows use (`Auto`: one thread per row up to GN_ROW_MAX values,
-    /// else a workgroup per row); the others force one form, for benchmarks and experiments.
+    /// Which GroupNorm kernels rows use (`Auto`: see `NormChoice`); the others force one form,
+    /// for benchmarks and experiments.
     pub fn set_norm_kernel(&mut self, k: NormChoice) {
         self.norm_choice = k;
     }
@@ -298,7 +299,12 @@ impl GpuBackend {
         rows: &'static str,
     ) -> (&'static str, [u32; 3]) {
         let per_row = match self.norm_choice {
-            NormChoice::Auto => f <= GN_ROW_MAX,
+            // One thread per row is 2.6× faster on lavapipe (16 against 42 ms, 4,000 × 128,
+            // forward + backward), where barriers are costly; on hardware its reads are strided
+            // across a warp (32 rows at once), so hardware adapters take the coalesced
+            // workgroup-per-row form. Not yet measured on a hardware GPU: the device check's
+            // gpu_kernels bench times both.
+            NormChoice::Auto => self.ctx.is_software && f <= GN_ROW_MAX,
             NormChoice::ThreadPerRow => true,
             NormChoice::WorkgroupPerRow => false,
         };
