@@ -1,7 +1,9 @@
 //! One training step on the GPU backend (as `train` runs it: loss and gradients, the
 //! non-finite guard, Adam on every parameter) with per-kernel timestamps (and the per-stage
-//! forward breakdown): `cargo run --release --example gpu_step_profile -- [channels] [batch]`.
-//! Uses small synthetic scenes (4–8 actors, an 80 m crop) so it also runs on lavapipe.
+//! forward breakdown): `cargo run --release --example gpu_step_profile -- [channels] [batch]
+//! [scales] [lane blocks] [att blocks] [av1]`. Uses small synthetic scenes (4–8 actors, an 80 m
+//! crop) so it also runs on lavapipe; with `av1` as the sixth argument, the AV1-sized scenes of
+//! `lanegcn bench` (~30 actors, ~1,100 lane nodes each), for a hardware GPU.
 use lanegcn::backend::gpu::GpuBackend;
 use lanegcn::backend::Backend;
 use lanegcn::config::{Config, ModelConfig};
@@ -39,8 +41,15 @@ fn main() {
         pred_range: [-40.0, 40.0, -40.0, 40.0],
         ..PreprocessConfig::av1()
     };
+    let av1 = std::env::args().nth(6).as_deref() == Some("av1");
     let sc: Vec<_> = (0..bs as u64)
-        .map(|i| world.scenario(i, &pc).unwrap())
+        .map(|i| {
+            if av1 {
+                lanegcn::data::toy::toy_scenario(1000 + i, 30, 55, 21, &cfg.model)
+            } else {
+                world.scenario(i, &pc).unwrap()
+            }
+        })
         .collect();
     let refs: Vec<_> = sc.iter().collect();
     let b = Batch::new(&refs, &cfg.model);
@@ -88,7 +97,7 @@ fn main() {
         "GPU time {total:.1} ms in {} kernels",
         k.iter().map(|k| k.calls).sum::<u64>()
     );
-    for k in k.iter().take(12) {
+    for k in k.iter().take(if av1 { 30 } else { 12 }) {
         println!(
             "  {:<28} {:5} calls {:9.2} ms",
             k.kernel, k.calls, k.total_ms

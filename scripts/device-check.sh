@@ -40,6 +40,8 @@ step bench-bs32-table 120 "$B/lanegcn" bench --device gpu "${aa[@]}" --batch-siz
 # The big matmuls' GFLOP/s, both GEMM kernels, at batch-32 sizes (48,000 rows): against the
 # chip's fp32 peak (H100 SXM ~67 TFLOP/s, PCIe ~51) for the issue's 40% target.
 step gemm-kernels 60 "$B/gemm_kernels" 48000
+# Where a batch-32 training step's GPU time goes, kernel by kernel (timestamp queries).
+step step-profile-bs32 90 "$B/gpu_step_profile" 128 32 6 4 2 av1
 for bs in 4 64; do
   step "bench-bs$bs" 120 "$B/lanegcn" bench --device gpu "${aa[@]}" --batch-size "$bs" --steps 5 --json
 done

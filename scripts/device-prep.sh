@@ -4,10 +4,11 @@
 # carried with the run (`carry: ["dist"]`, well under the 64 MiB limit).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-cargo build --release --bin lanegcn --example gemm_kernels
+cargo build --release --bin lanegcn --example gemm_kernels --example gpu_step_profile
 mkdir -p dist
 strip -o dist/lanegcn target/release/lanegcn
 strip -o dist/gemm_kernels target/release/examples/gemm_kernels
+strip -o dist/gpu_step_profile target/release/examples/gpu_step_profile
 # The criterion GPU kernel benchmarks: cargo prints the executable's path.
 bench=$(cargo bench --bench gpu_kernels --no-run --message-format=json 2>/dev/null |
   python3 -c 'import sys, json
