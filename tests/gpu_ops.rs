@@ -272,7 +272,19 @@ fn group_norm_forward_backward() {
     // workgroup per row.
     for choice in [NormChoice::ThreadPerRow, NormChoice::WorkgroupPerRow] {
         g.set_norm_kernel(choice);
-        for &(n, l, c, relu) in &[(33, 1, 128, true), (7, 20, 32, false), (5, 3, 3, true)] {
+        // 70,000 rows: past 65,535 workgroups, the grid's second dimension (the hardware
+        // default form at batch 64).
+        let big = if choice == NormChoice::WorkgroupPerRow {
+            70_000
+        } else {
+            1
+        };
+        for &(n, l, c, relu) in &[
+            (33, 1, 128, true),
+            (7, 20, 32, false),
+            (5, 3, 3, true),
+            (big, 1, 128, true),
+        ] {
             check!(
                 g,
                 format!("group_norm {choice:?} n={n} l={l} c={c} relu={relu}"),
