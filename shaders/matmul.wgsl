@@ -15,8 +15,9 @@ struct Params {
     csb: u32,
     // bit 0: add bias, bit 1: accumulate into C, bit 2: write split partial [split, M, N].
     // `gemm` only, the grouped products of the sender-compacted LaneConv (see laneconv.wgsl):
-    // bit 3: row tiles from `table` (per tile y: first row, end row of its block, and the
-    //        element offset of the block's B), instead of 64·y and M;
+    // bit 3: row tiles from `table` (per tile: first row, end row of its block, and the
+    //        element offset of the block's B; `splits` = the number of tiles), instead of
+    //        64·y and M;
     // bit 4: A's rows through `ridx` (A(m, k) = A[ridx[m]·rsa + k·csa]);
     // bit 5: K ranges from `table` (per z: begin, end) instead of split z of `kchunk`, and
     //        B's rows through `ridx` (B(k, n) = B[ridx[k]·rsb + n·csb]).
@@ -64,20 +65,28 @@ fn store(gm: u32, gn: u32, split: u32, v: f32) {
 @compute @workgroup_size(8, 8, 1)
 fn gemm(
     @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_id) lid3: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
     var m0 = wid.y * TM;
     var mend = P.m;
     var boff = 0u;
-    if (P.flags & 8u) != 0u {
-        m0 = table[3u * wid.y];
-        mend = table[3u * wid.y + 1u];
-        boff = table[3u * wid.y + 2u];
-    }
-    let n0 = wid.x * TN;
     var kbeg = wid.z * P.kchunk;
     var kend = min(P.k, kbeg + P.kchunk);
+    if (P.flags & 8u) != 0u {
+        // Row tile number wid.z·(grid y) + wid.y (more than 65,535 tiles use grid z), all of K.
+        let t = wid.z * nwg.y + wid.y;
+        if t >= P.splits {
+            return;
+        }
+        m0 = table[3u * t];
+        mend = table[3u * t + 1u];
+        boff = table[3u * t + 2u];
+        kbeg = 0u;
+        kend = P.k;
+    }
+    let n0 = wid.x * TN;
     if (P.flags & 32u) != 0u {
         kbeg = table[2u * wid.z];
         kend = table[2u * wid.z + 1u];

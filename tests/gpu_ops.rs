@@ -503,6 +503,18 @@ fn lane_conv_forward_backward() {
             4
         );
     }
+    // More row tiles than grid y holds (65,535 on a real batch of ~4M compact rows), here
+    // rehearsed with a limit of 3: the tiles continue in grid z.
+    g.set_grid_y_limit(Some(3));
+    check!(
+        g,
+        "lane_conv m=300 c=128 rels=4, row tiles in grid z".to_string(),
+        lane_conv_case,
+        300,
+        128,
+        4
+    );
+    g.set_grid_y_limit(None);
     // A narrow model (C < 64) keeps the dense stacked layout; its chunks too: 500 nodes × 32
     // channels × 4 B = 62.5 KiB per relation, so 200 KiB gives chunks of 3 of the 15.
     g.set_binding_limit(Some(200 << 10));

@@ -205,6 +205,7 @@ pub struct GpuBackend {
     arena_starts: Option<(Vec<usize>, GpuIdx)>,
     gemm_choice: GemmChoice,
     norm_choice: NormChoice,
+    grid_y_limit: Option<usize>,
     /// First slot of the parameter arena that the pending submission uses.
     param_base: usize,
 }
@@ -280,6 +281,7 @@ impl GpuBackend {
             arena_starts: None,
             gemm_choice: GemmChoice::Auto,
             norm_choice: NormChoice::Auto,
+            grid_y_limit: None,
             param_base: 0,
         }
     }
@@ -313,6 +315,12 @@ impl GpuBackend {
         } else {
             (per_wg, grid_rows(n))
         }
+    }
+
+    /// Fold the grouped GEMM's row tiles into grid z past `dim` tiles instead of past 65,535
+    /// (the WebGPU grid limit): to test that path on small problems. `None` restores it.
+    pub fn set_grid_y_limit(&mut self, dim: Option<usize>) {
+        self.grid_y_limit = dim;
     }
 
     /// Which GEMM kernel products use (`Auto`: the shape and adapter decide, see `gemm`);
@@ -888,7 +896,26 @@ impl GpuBackend {
         (ridx, table): (&GpuIdx, &GpuIdx),
         grid_yz: (usize, usize),
     ) {
-        let p = [m, n, k, sa.0, sa.1, sb.0, sb.1, flags as usize, k.max(1), 1].map(|v| v as u32);
+        // Row tiles (flag 8) may pass 65,535: they fill grid y, then z (`splits` = their count).
+        let (splits, grid_yz) = if flags & 8 != 0 {
+            let y = grid_yz.0.clamp(1, self.grid_y_limit.unwrap_or(65535));
+            (grid_yz.0, (y, grid_yz.0.div_ceil(y)))
+        } else {
+            (1, grid_yz)
+        };
+        let p = [
+            m,
+            n,
+            k,
+            sa.0,
+            sa.1,
+            sb.0,
+            sb.1,
+            flags as usize,
+            k.max(1),
+            splits,
+        ]
+        .map(|v| v as u32);
         let dummy = self.dummy.clone();
         let binds = [
             self.ro(1, a),
@@ -900,7 +927,7 @@ impl GpuBackend {
         ];
         assert!(
             grid_yz.0 <= 65535 && grid_yz.1 <= 65535,
-            "GPU backend: a grouped product of {m}×{n} has more than 65535 row tiles or K ranges"
+            "GPU backend: a grouped product of {m}×{n} has more than 65535 K ranges"
         );
         let grid = [n.div_ceil(64) as u32, grid_yz.0 as u32, grid_yz.1 as u32];
         self.launch(Shader::Matmul, "gemm", &p, &binds, grid);
