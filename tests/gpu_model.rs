@@ -12,8 +12,11 @@
 //! Also: two steps from the same state are bit-identical on the GPU, and a repeated step of
 //! the same batch allocates no new buffers.
 
+mod common;
+
+use common::gpu;
 use lanegcn::backend::cpu::CpuBackend;
-use lanegcn::backend::gpu::{GpuBackend, NormChoice};
+use lanegcn::backend::gpu::NormChoice;
 use lanegcn::backend::{AdamParams, Backend};
 use lanegcn::config::{LossConfig, ModelConfig};
 use lanegcn::data::batch::Batch;
@@ -139,12 +142,6 @@ fn compare(label: &str, names: &[String], g: &StepOut, c: &StepOut) {
         frac >= 0.99,
         "{label}: only {frac} of parameters agree after Adam"
     );
-}
-
-fn gpu() -> GpuBackend {
-    GpuBackend::new().unwrap_or_else(|e| {
-        panic!("the GPU tests need a wgpu adapter (CI installs Mesa lavapipe): {e:#}")
-    })
 }
 
 fn batch(cfg: &ModelConfig, seeds: &[u64], actors: usize, lanes: usize, nodes: usize) -> Batch {

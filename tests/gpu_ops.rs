@@ -9,9 +9,12 @@
 //! Each case also runs twice on the GPU and must repeat bit for bit.
 //! With no adapter the tests fail (CI installs Mesa lavapipe): they never skip.
 
+mod common;
+
+use common::{gpu, rand_csr, rnd};
 use lanegcn::backend::cpu::CpuBackend;
-use lanegcn::backend::gpu::{GemmChoice, GpuBackend, NormChoice};
-use lanegcn::backend::{AdamParams, Backend, Csr, LossInputs, LossParams};
+use lanegcn::backend::gpu::{GemmChoice, NormChoice};
+use lanegcn::backend::{AdamParams, Backend, LossInputs, LossParams};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -40,17 +43,6 @@ fn out<B: Backend>(be: &mut B, o: &mut Outs, name: &str, t: &B::T, tol: Tol) {
         data,
         tol,
     });
-}
-
-fn gpu() -> GpuBackend {
-    GpuBackend::new().unwrap_or_else(|e| {
-        panic!("the GPU tests need a wgpu adapter (CI installs Mesa lavapipe): {e:#}")
-    })
-}
-
-fn rnd(seed: u64, n: usize, lo: f32, hi: f32) -> Vec<f32> {
-    let mut r = ChaCha8Rng::seed_from_u64(seed);
-    (0..n).map(|_| r.gen_range(lo..hi)).collect()
 }
 
 fn compare(case: &str, cpu: &Outs, gpu: &Outs) {
@@ -377,18 +369,6 @@ fn elementwise_ops() {
 }
 
 // ---------------------------------------------------------------- gathers and LaneConv
-
-fn rand_csr(seed: u64, rows: usize, cols: usize, nnz: usize) -> Csr {
-    let mut r = ChaCha8Rng::seed_from_u64(seed);
-    let (mut u, mut v) = (Vec::new(), Vec::new());
-    if rows > 0 && cols > 0 {
-        for _ in 0..nnz {
-            u.push(r.gen_range(0..rows as u32));
-            v.push(r.gen_range(0..cols as u32));
-        }
-    }
-    Csr::from_edges(rows, &u, &v)
-}
 
 fn gather_case<B: Backend>(be: &mut B, rows: usize, src: usize, c: usize, nnz: usize) -> Outs {
     let s = (rows * 3 + src + c + nnz) as u64;

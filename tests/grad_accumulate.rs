@@ -6,32 +6,11 @@
 //! left untouched (copy on write). The GPU's results are also compared with the CPU's, element
 //! by element. With no adapter the tests fail (CI installs Mesa lavapipe): they never skip.
 
+mod common;
+
+use common::{gpu, rand_csr, rnd};
 use lanegcn::backend::cpu::CpuBackend;
-use lanegcn::backend::gpu::GpuBackend;
-use lanegcn::backend::{Backend, Csr};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-
-fn gpu() -> GpuBackend {
-    GpuBackend::new().unwrap_or_else(|e| {
-        panic!("the GPU tests need a wgpu adapter (CI installs Mesa lavapipe): {e:#}")
-    })
-}
-
-fn rnd(seed: u64, n: usize, lo: f32, hi: f32) -> Vec<f32> {
-    let mut r = ChaCha8Rng::seed_from_u64(seed);
-    (0..n).map(|_| r.gen_range(lo..hi)).collect()
-}
-
-fn rand_csr(seed: u64, rows: usize, cols: usize, nnz: usize) -> Csr {
-    let mut r = ChaCha8Rng::seed_from_u64(seed);
-    let (mut u, mut v) = (Vec::new(), Vec::new());
-    for _ in 0..nnz {
-        u.push(r.gen_range(0..rows as u32));
-        v.push(r.gen_range(0..cols as u32));
-    }
-    Csr::from_edges(rows, &u, &v)
-}
+use lanegcn::backend::Backend;
 
 /// One case's outputs: (name, fused result, unfused result, the shared accumulator's values
 /// read after the fused op, the accumulator's values before it).

@@ -1,6 +1,39 @@
 //! Helpers shared by several test binaries (`mod common;`).
 
+use lanegcn::backend::gpu::GpuBackend;
+use lanegcn::backend::Csr;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use std::path::Path;
+
+/// The GPU backend on the best adapter; with none, the test fails (it never skips).
+#[allow(dead_code)]
+pub fn gpu() -> GpuBackend {
+    GpuBackend::new().unwrap_or_else(|e| {
+        panic!("the GPU tests need a wgpu adapter (CI installs Mesa lavapipe): {e:#}")
+    })
+}
+
+/// `n` uniform values in [lo, hi) from a seeded ChaCha8.
+#[allow(dead_code)]
+pub fn rnd(seed: u64, n: usize, lo: f32, hi: f32) -> Vec<f32> {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    (0..n).map(|_| r.gen_range(lo..hi)).collect()
+}
+
+/// A random CSR of `nnz` (receiver, sender) edges over `rows` × `cols` (duplicates kept).
+#[allow(dead_code)]
+pub fn rand_csr(seed: u64, rows: usize, cols: usize, nnz: usize) -> Csr {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    let (mut u, mut v) = (Vec::new(), Vec::new());
+    if rows > 0 && cols > 0 {
+        for _ in 0..nnz {
+            u.push(r.gen_range(0..rows as u32));
+            v.push(r.gen_range(0..cols as u32));
+        }
+    }
+    Csr::from_edges(rows, &u, &v)
+}
 
 /// Asserts two parameter sets are bit-identical, naming the first tensor that differs.
 #[allow(dead_code)] // not every test binary that includes this module uses every helper
