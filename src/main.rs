@@ -328,7 +328,8 @@ fn load(src: &DataSource, limit: Option<usize>, cfg: &Config) -> Result<Vec<Scen
     Ok(sc)
 }
 
-/// `mi_option_purge_delay` in the bundled mimalloc (v3 `mimalloc.h`, `mi_option_e`).
+/// `mi_option_purge_delay` of the bundled mimalloc (`mi_option_e` in `mimalloc.h`: 15 in both
+/// v2 and v3); `libmimalloc-sys` does not export this one.
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
 fn main() {

@@ -550,15 +550,12 @@ pub fn add_forward<R: Real>(a: &Tensor<R>, b: &Tensor<R>, relu: bool) -> Tensor<
 
 /// Element-wise sum of equally shaped tensors, summed left to right.
 pub fn add_n<R: Real>(xs: &[&Tensor<R>]) -> Tensor<R> {
-    let mut out = (*xs[0].data).clone();
+    // The first add copies xs[0]'s shared data (copy on write); the rest add in place.
+    let mut out = xs[0].clone();
     for x in &xs[1..] {
-        assert_eq!(x.len(), out.len(), "add_n shapes");
-        out.par_iter_mut()
-            .zip(x.data.par_iter())
-            .with_min_len(ELEMS_PER_TASK)
-            .for_each(|(o, &v)| *o = *o + v);
+        add_assign(&mut out, x);
     }
-    Tensor::new(out, &xs[0].shape)
+    out
 }
 
 /// acc += x in place (a copy first if `acc` shares its data): the same sums as

@@ -173,6 +173,17 @@ type Bind<'a> = (u32, &'a wgpu::Buffer, u64, u64, bool);
 /// Uniform parameters per dispatch: 16 words in a 256-byte slot of the arena.
 const PARAM_WORDS: usize = 16;
 const PARAM_STRIDE: u64 = 256;
+/// `flags` bits of the GEMM kernels (matmul.wgsl `Params.flags`).
+const GEMM_BIAS: u32 = 1;
+const GEMM_ACCUMULATE: u32 = 2;
+/// Write split-K partials [split, M, N] instead of C.
+const GEMM_PARTIALS: u32 = 4;
+/// Grouped modes of the tiled kernel: row tiles from the table, A's rows through `ridx`, K
+/// ranges from the table with B's rows through `ridx`.
+const GEMM_ROW_TILES: u32 = 8;
+const GEMM_A_ROWS: u32 = 16;
+const GEMM_K_RANGES: u32 = 32;
+
 /// Parameter slots in the uniform arena (1 MiB), used as a ring by successive submissions.
 const MAX_SLOTS: usize = 4096;
 /// Dispatches per submission: the host submits while it records, so the GPU starts on the
@@ -811,7 +822,8 @@ impl GpuBackend {
         }
         let kchunk = k.div_ceil(splits).div_ceil(16).max(1) * 16;
         let splits = k.div_ceil(kchunk).max(1);
-        let flags = bias.is_some() as u32 | ((accumulate as u32) << 1);
+        let flags = if bias.is_some() { GEMM_BIAS } else { 0 }
+            | if accumulate { GEMM_ACCUMULATE } else { 0 };
         let dummy = self.dummy.clone();
         let bias_bind: Bind = match bias {
             Some(t) => self.ro(4, t),
@@ -865,7 +877,7 @@ impl GpuBackend {
             self.launch(
                 Shader::Matmul,
                 entry,
-                &p(4),
+                &p(GEMM_PARTIALS),
                 &binds,
                 [grid[0], grid[1], splits as u32],
             );
@@ -880,7 +892,8 @@ impl GpuBackend {
         }
     }
 
-    /// One launch of the tiled `gemm` in a grouped mode (matmul.wgsl flags 8, 16, 32): `table`
+    /// One launch of the tiled `gemm` in a grouped mode (GEMM_ROW_TILES, GEMM_A_ROWS,
+    /// GEMM_K_RANGES): `table`
     /// holds its row tiles or K ranges, `ridx` the compact rows' source nodes; C[M, N] with
     /// (grid y, grid z) given by the table.
     #[allow(clippy::too_many_arguments)]
@@ -897,7 +910,7 @@ impl GpuBackend {
         grid_yz: (usize, usize),
     ) {
         // Row tiles (flag 8) may pass 65,535: they fill grid y, then z (`splits` = their count).
-        let (splits, grid_yz) = if flags & 8 != 0 {
+        let (splits, grid_yz) = if flags & GEMM_ROW_TILES != 0 {
             let y = grid_yz.0.clamp(1, self.grid_y_limit.unwrap_or(65535));
             (grid_yz.0, (y, grid_yz.0.div_ceil(y)))
         } else {
@@ -1327,12 +1340,16 @@ impl GpuBackend {
             // dZ[q] = Σ of dy over the receivers of row q of Z (the transposed gather).
             let dz = self.alloc(&[ch.rows, o], "lane_conv stacked gradients");
             self.gather_into(&ch.bwd.0, &ch.bwd.1, ch.rows, o, dy, &dz, false);
-            let wl: Vec<&GpuTensor> = ch.ws.iter().map(|&r| ws[r]).collect();
-            let w = self.stack_rows(&wl);
+            // The chunk's weights stacked [W…] (only dx needs them).
+            let stacked = |be: &mut Self| {
+                let wl: Vec<&GpuTensor> = ch.ws.iter().map(|&r| ws[r]).collect();
+                be.stack_rows(&wl)
+            };
             let dw = self.alloc(&[g * o, c], "lane_conv stacked weight gradients");
             let Some(k) = &ch.compact else {
                 // Dense: dx = dZ · [W…] (N × g·C by g·C × C), d[W…] = dZᵀ · x.
                 if let Some(dx) = dx.as_ref() {
+                    let w = stacked(self);
                     let go = g * o;
                     self.gemm(
                         (m, c, go),
@@ -1353,6 +1370,7 @@ impl GpuBackend {
             };
             if let Some(dx) = dx.as_ref() {
                 // T[q] = dZ[q] · W_j, then dx[v] = Σ of T over v's rows, block order.
+                let w = stacked(self);
                 let t = self.alloc(&[ch.rows, c], "lane_conv compact dx terms");
                 self.gemm_grouped(
                     (ch.rows, c, o),
@@ -1361,7 +1379,7 @@ impl GpuBackend {
                     &w,
                     (c, 1),
                     &t,
-                    8,
+                    GEMM_ROW_TILES,
                     (&k.ridx, &k.tiles),
                     (k.n_tiles, 1),
                 );
@@ -1377,7 +1395,7 @@ impl GpuBackend {
                 x,
                 (c, 1),
                 &part,
-                4 | 32,
+                GEMM_PARTIALS | GEMM_K_RANGES,
                 (&k.ridx, &k.kranges),
                 (o.div_ceil(64), k.n_kranges),
             );
@@ -2084,7 +2102,7 @@ impl Backend for GpuBackend {
                     &w,
                     (1, c),
                     &z,
-                    8 | 16,
+                    GEMM_ROW_TILES | GEMM_A_ROWS,
                     (&k.ridx, &k.tiles),
                     (k.n_tiles, 1),
                 ),
