@@ -1,12 +1,13 @@
-//! Issue #9 check: the CPU backward at the recipe's real size (a batch of 32 real AV1 training
-//! sequences, the default 128-channel model, f64) against central differences, so that code
-//! paths that only large batches take (row blocks, GEMM row and k bands) are covered too; the
-//! test suite checks gradients on small configs only.
+//! Gradient check at training size: the CPU backward of the default 128-channel model on a
+//! batch of 32 real AV1 training sequences (f64) against central differences. It covers what
+//! only large batches reach (LaneConv row blocks, GEMM row and k bands); the test suite's
+//! gradient checks (`tests/cpu_gradcheck.rs`) use small configs. Rerun it after changing a
+//! backward or the GEMM thread split.
 //!
 //! `cargo run --release --example big_batch_gradcheck [-- CHECKPOINT]` (default weights:
-//! the ChaCha initialisation, seed 1). For each parameter family it checks the element with
-//! the largest gradient; prints the relative error against max |gradient| of the tensor.
-//! `H=1e-7` sets the difference step (default 1e-5).
+//! the ChaCha initialisation, seed 1; reads `../shared/data/argoverse1`). For each parameter
+//! family it checks the element with the largest gradient and prints the relative error
+//! against the tensor's largest |gradient|. `H=1e-7` sets the difference step (default 1e-5).
 use lanegcn::backend::cpu::{self, CpuBackend};
 use lanegcn::backend::Backend;
 use lanegcn::config::Config;

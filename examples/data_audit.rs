@@ -1,9 +1,11 @@
-//! Audit of the real AV1 training set, for issue #9 (why a whole training run ends behind the
-//! reference): relation and pair statistics over every sequence, how often the reference's
-//! Att offset quirk fires, and whether a batched forward equals each scenario run alone.
+//! Audit of a real AV1 split: relation and pair statistics over every sequence, how often the
+//! reference's Att offset quirk can fire (stages without a single pair), and whether a batched
+//! forward of 32 sequences equals each sequence run alone (it must: a difference is a
+//! batching bug).
 //!
-//! `cargo run --release --example data_audit [-- CHECKPOINT]` (weights: PyTorch-style init,
-//! seed 1, unless a checkpoint is given).
+//! `[SPLIT=train|val] cargo run --release --example data_audit [-- CHECKPOINT]` (reads
+//! `../shared/data/argoverse1/SPLIT`; weights: the ChaCha initialisation, seed 1, unless a
+//! checkpoint is given).
 use lanegcn::backend::cpu::CpuBackend;
 use lanegcn::backend::Backend;
 use lanegcn::config::Config;

@@ -1,5 +1,10 @@
-//! Time one LaneConv forward (and the 128×128 GEMM beside it) on the fixture batch, with the
-//! FLOPs it really does (centre rows + active receiver rows of each relation).
+//! Single-op times of the CPU backend on the official fixture's batch (median of 30): one
+//! LaneConv forward with the FLOPs it really does (centre rows + active receiver rows of each
+//! relation), and beside it a 128×128 linear, GroupNorm forward/backward and the residual add.
+//! Also counts the rows of the dense stacked LaneConv against the sender rows that the GPU's
+//! compacted form multiplies.
+//!
+//! `cargo run --release --example lane_conv_time` (reads `../shared/fixtures/official_lanegcn`).
 use lanegcn::backend::cpu::CpuBackend;
 use lanegcn::backend::Backend;
 use lanegcn::config::Config;

@@ -1,8 +1,9 @@
-//! Mode usage of a trained checkpoint, for issue #9: for every agent of a split, which of the
-//! K regression heads is closest at the endpoint (the head the loss would train) and which is
-//! top-scored. Dead heads (never closest) shrink K = 6 to fewer effective modes.
+//! Mode usage of a trained checkpoint: for every agent of an AV1 split, which of the K
+//! regression heads is closest at the endpoint (the head the loss trains) and which is
+//! top-scored. Heads that are never closest are dead: K = 6 then works with fewer modes.
 //!
-//! `cargo run --release --example mode_usage -- CHECKPOINT [train|val]`
+//! `cargo run --release --example mode_usage -- CHECKPOINT [train|val]` (reads
+//! `../shared/data/argoverse1`).
 use lanegcn::backend::cpu::CpuBackend;
 use lanegcn::backend::Backend;
 use lanegcn::checkpoint::Checkpoint;

@@ -1,10 +1,15 @@
 #!/usr/bin/env bash
-# One-shot check on a lent real-GPU machine (issue 7's figures), in one short call:
-#   here:   scripts/device-prep.sh
-#   device: run(command="scripts/device-check.sh", carry=["dist"], timeout_s=540)
-# Everything goes to $OUT (the device tool's return folder; ./device-out when run by hand).
-# Each step has its own time limit, so one hang cannot eat the device budget, and a failing
-# step does not stop the others. Needs no data: the bench builds AV1-sized synthetic scenes.
+# Measure this project on a real GPU in one short run (under 10 minutes):
+#   on the build machine:  scripts/device-prep.sh             (binaries into dist/)
+#   on the GPU machine:    scripts/device-check.sh            (from the repository root, dist/ beside it)
+# Writes one text file per step and summary.txt (the commit, each step's exit status and
+# time) to $OUT (default ./device-out): the GPU and its drivers, `lanegcn info`, `lanegcn bench`
+# at batch 4, 32 and 64 and on the CPU backend, the GEMM kernels' GFLOP/s, the per-kernel GPU
+# time of a batch-32 training step, the criterion kernel benchmarks and, when ../shared is
+# there, the official fixture check on the GPU. Each step has its own time limit, so one hang
+# cannot take the whole run, and a failing step does not stop the others. Needs no data: the
+# bench builds AV1-sized synthetic scenes. ADAPTER=NAME picks the adapter, LANEGCN_DIST=DIR
+# the binaries' folder, BUDGET=SECONDS the time limit of the whole run.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-device-out}
@@ -13,7 +18,7 @@ B=${LANEGCN_DIST:-dist}
 ADAPTER=${ADAPTER:-}
 aa=()
 [ -n "$ADAPTER" ] && aa=(--adapter "$ADAPTER")
-# The whole script stays within BUDGET seconds (default 500, under the device's 600 per call):
+# The whole script stays within BUDGET seconds (default 500):
 # a step gets its own limit or what is left, whichever is less, and is skipped below 15 s.
 BUDGET=${BUDGET:-500}
 step() { # name, seconds, command...
@@ -34,14 +39,15 @@ step nvidia-smi 20 nvidia-smi
 # Which Vulkan drivers the machine has (wgpu needs one for the GPU).
 step vulkan-icds 10 ls -la /usr/share/vulkan/icd.d /etc/vulkan/icd.d
 step info 60 "$B/lanegcn" info
-# Training and forward throughput: the issue's batch of 32 AV1-sized scenarios, and 4 / 8 / 64.
+# Training and forward throughput at batch 32 (the reference recipe's) of AV1-sized scenarios.
 step bench-bs32 150 "$B/lanegcn" bench --device gpu "${aa[@]}" --batch-size 32 --steps 10 --json
 step bench-bs32-table 120 "$B/lanegcn" bench --device gpu "${aa[@]}" --batch-size 32 --steps 5
-# The big matmuls' GFLOP/s, both GEMM kernels, at batch-32 sizes (48,000 rows): against the
-# chip's fp32 peak (H100 SXM ~67 TFLOP/s, PCIe ~51) for the issue's 40% target.
+# The big matmuls' GFLOP/s, both GEMM kernels, at batch-32 sizes (48,000 rows), to compare
+# with the chip's fp32 peak (e.g. H100 SXM ~67 TFLOP/s, PCIe ~51).
 step gemm-kernels 60 "$B/gemm_kernels" 48000
 # Where a batch-32 training step's GPU time goes, kernel by kernel (timestamp queries).
 step step-profile-bs32 90 "$B/gpu_step_profile" 128 32 6 4 2 av1
+# Smaller and larger batches.
 for bs in 4 64; do
   step "bench-bs$bs" 120 "$B/lanegcn" bench --device gpu "${aa[@]}" --batch-size "$bs" --steps 5 --json
 done

@@ -7,9 +7,9 @@
 //! Sizing (`examples/probe_small.rs`, settings by environment variable, `GPU=1` for this
 //! backend): 96 held-out scenes rather than 32, whose lane-following figure (3.26) was
 //! unrepresentatively good (4.01 on 96); 600 distinct training scenes so that 375 steps do not
-//! overfit; lr 5e-3 stepped to 1e-3 at epoch 4. On the CPU this reaches minFDE6 3.17, on
-//! lavapipe 3.28, against lane following 4.01 and constant velocity 8.34. About 5 minutes of
-//! lavapipe on the 2-core machine.
+//! overfit; lr 5e-3 stepped to 1e-3 at epoch 4. The figures it reaches (minFDE6 about 3.2 on
+//! lavapipe and on the CPU, against lane following 4.01 and constant velocity 8.34) and its
+//! run time (about 3 minutes on a 2-core CPU) are in docs/results.md.
 
 mod common;
 
@@ -34,7 +34,7 @@ fn trains_on_the_gpu_backend_like_the_cpu_backend() {
         },
         ..Default::default()
     };
-    // The draws this test was sized with (its figures in the README); any draw trains.
+    // The draws this test was sized with (its figures in docs/results.md); any draw trains.
     cfg.init.rng = lanegcn::config::InitRng::Chacha;
     cfg.optim.lr = vec![5e-3, 1e-3];
     cfg.optim.lr_epochs = vec![4.0];
