@@ -6,7 +6,7 @@
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use lanegcn::backend::cpu::{self, Tensor};
-use lanegcn::backend::{AdamParams, Csr};
+use lanegcn::backend::{AdamParams, Csr, DxInto};
 use rand::{Rng, SeedableRng};
 use std::sync::Arc;
 use std::time::Duration;
@@ -43,7 +43,7 @@ fn bench(c: &mut Criterion) {
     });
     g.throughput(Throughput::Elements((2.0 * mm) as u64));
     g.bench_function("linear_backward N4400x128x128 (FLOP)", |b| {
-        b.iter(|| cpu::linear_backward(&x, &w, &dy, true, false))
+        b.iter(|| cpu::linear_backward(&x, &w, &dy, DxInto::New, false))
     });
 
     // LaneConv: centre + 14 relations (dilated chains, left/right on a fifth of the nodes).
@@ -78,7 +78,7 @@ fn bench(c: &mut Criterion) {
     });
     g.throughput(Throughput::Elements((30.0 * mm) as u64));
     g.bench_function("lane_conv_backward 15 relations (FLOP)", |b| {
-        b.iter(|| cpu::lane_conv_backward(&x, &wr, &rels, &rels_t, &dy, true))
+        b.iter(|| cpu::lane_conv_backward(&x, &wr, &rels, &rels_t, &dy, DxInto::New))
     });
 
     let gam = rnd(4, &[C]);
@@ -91,13 +91,13 @@ fn bench(c: &mut Criterion) {
     let (y, st) = cpu::group_norm_forward(&x, &gam, &bet, None, true);
     g.throughput(Throughput::Bytes(bytes * 2));
     g.bench_function("group_norm_backward+relu (bytes)", |b| {
-        b.iter(|| cpu::group_norm_backward(&x, &gam, &st, &y, &dy, true))
+        b.iter(|| cpu::group_norm_backward(&x, &gam, &st, &y, &dy, true, None))
     });
 
     let (off, idx) = chain(m, 1);
     g.throughput(Throughput::Bytes(bytes));
     g.bench_function("csr_gather_sum (bytes)", |b| {
-        b.iter(|| cpu::csr_gather_sum(&off, &idx, m, &x))
+        b.iter(|| cpu::csr_gather_sum(&off, &idx, m, &x, None))
     });
 
     let xa = rnd(6, &[n, 20, 3]);
@@ -112,7 +112,7 @@ fn bench(c: &mut Criterion) {
     let dyc = rnd(11, &[n, 20, 128]);
     g.throughput(Throughput::Elements((2.0 * f) as u64));
     g.bench_function("conv1d_backward 128->128 k3 T20 (FLOP)", |b| {
-        b.iter(|| cpu::conv1d_backward(&xb, &wb, &dyc, 1, true))
+        b.iter(|| cpu::conv1d_backward(&xb, &wb, &dyc, 1, DxInto::New))
     });
     g.throughput(Throughput::Elements(1));
     g.bench_function("conv1d_forward 3->32 k3 T20", |b| {

@@ -9,7 +9,7 @@
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use lanegcn::backend::gpu::{GpuBackend, NormChoice};
-use lanegcn::backend::{AdamParams, Backend, Csr, LossInputs, LossParams};
+use lanegcn::backend::{AdamParams, Backend, Csr, DxInto, LossInputs, LossParams};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::time::Duration;
@@ -82,7 +82,7 @@ fn bench(c: &mut Criterion) {
         |bn| {
             bn.iter(|| {
                 let _y = g.linear_forward(&x, &w, Some(&b));
-                let _d = g.linear_backward(&x, &w, &dy, true, true);
+                let _d = g.linear_backward(&x, &w, &dy, DxInto::New, true);
                 g.sync();
             })
         },
@@ -99,7 +99,7 @@ fn bench(c: &mut Criterion) {
         |bn| {
             bn.iter(|| {
                 let _y = g.conv1d_forward(&xa, &wc, 1);
-                let _d = g.conv1d_backward(&xa, &wc, &dya, 1, true);
+                let _d = g.conv1d_backward(&xa, &wc, &dya, 1, DxInto::New);
                 g.sync();
             })
         },
@@ -121,7 +121,7 @@ fn bench(c: &mut Criterion) {
             |bn| {
                 bn.iter(|| {
                     let (y, st) = g.group_norm_forward(&x, &gm, &b, None, true);
-                    let _d = g.group_norm_backward(&x, &gm, &st, &y, &dy, true);
+                    let _d = g.group_norm_backward(&x, &gm, &st, &y, &dy, true, None);
                     g.sync();
                 })
             },
@@ -152,8 +152,8 @@ fn bench(c: &mut Criterion) {
         BenchmarkId::new("csr_gather_sum_fwd_bwd", format!("{n}x{C}")),
         |bn| {
             bn.iter(|| {
-                let _y = g.csr_gather_sum(&ro, &ri, n, &x);
-                let _d = g.csr_gather_sum(&to, &ti, n, &dy);
+                let _y = g.csr_gather_sum(&ro, &ri, n, &x, None);
+                let _d = g.csr_gather_sum(&to, &ti, n, &dy, None);
                 g.sync();
             })
         },
@@ -177,7 +177,7 @@ fn bench(c: &mut Criterion) {
         |bn| {
             bn.iter(|| {
                 let _y = g.lane_conv_forward(&x, &wr, &rels);
-                let _d = g.lane_conv_backward(&x, &wr, &rels, &dy, true);
+                let _d = g.lane_conv_backward(&x, &wr, &rels, &dy, DxInto::New);
                 g.sync();
             })
         },
@@ -307,13 +307,13 @@ fn bench(c: &mut Criterion) {
     if g.set_timing(true) {
         g.reset_timings();
         let _ = g.linear_forward(&x, &w, Some(&b));
-        let _ = g.linear_backward(&x, &w, &dy, true, true);
+        let _ = g.linear_backward(&x, &w, &dy, DxInto::New, true);
         let _ = g.conv1d_forward(&xa, &wc, 1);
-        let _ = g.conv1d_backward(&xa, &wc, &dya, 1, true);
+        let _ = g.conv1d_backward(&xa, &wc, &dya, 1, DxInto::New);
         let (y, st) = g.group_norm_forward(&x, &gm, &b, None, true);
-        let _ = g.group_norm_backward(&x, &gm, &st, &y, &dy, true);
+        let _ = g.group_norm_backward(&x, &gm, &st, &y, &dy, true, None);
         let _ = g.lane_conv_forward(&x, &wr, &rels);
-        let _ = g.lane_conv_backward(&x, &wr, &rels, &dy, true);
+        let _ = g.lane_conv_backward(&x, &wr, &rels, &dy, DxInto::New);
         let _ = g.pair_add(&pa, &x, &it, &xa, &ic);
         let _ = g.pred_loss(&off, &cls, &inp, &lp);
         g.adam_step(

@@ -3,7 +3,7 @@
 //! lavapipe size of `benches/gpu_kernels.rs`). For each shape: the GFLOP/s of the 64×64-tiled
 //! `gemm` and of the barrier-free `gemm_small`, and which one `Auto` picks.
 use lanegcn::backend::gpu::{GemmChoice, GpuBackend};
-use lanegcn::backend::Backend;
+use lanegcn::backend::{Backend, DxInto};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -41,7 +41,7 @@ fn main() {
             g.set_gemm_kernel(choice);
             // Warm-up (pipelines, pool), then timed.
             let _ = g.linear_forward(&x, &w, None);
-            let _ = g.linear_backward(&x, &w, &dy, true, false);
+            let _ = g.linear_backward(&x, &w, &dy, DxInto::New, false);
             g.sync();
             if !g.set_timing(true) {
                 println!("no timestamp queries on this adapter");
@@ -51,7 +51,7 @@ fn main() {
             let reps = 3;
             for _ in 0..reps {
                 let _ = g.linear_forward(&x, &w, None);
-                let _ = g.linear_backward(&x, &w, &dy, true, false);
+                let _ = g.linear_backward(&x, &w, &dy, DxInto::New, false);
             }
             let ms: f64 = g
                 .kernel_timings()

@@ -5,7 +5,10 @@
 //! stated per check: max |analytic − numeric| / max(1e-3, max |numeric|) over the tensor.
 
 use lanegcn::backend::cpu::{self, CpuBackend, Tensor};
-use lanegcn::backend::{Backend, Csr, LossInputs, LossParams};
+use lanegcn::backend::{
+    Backend, Conv1dGrads, Csr, DxInto, GroupNormGrads, LaneConvGrads, LinearGrads, LossInputs,
+    LossParams,
+};
 use lanegcn::config::{LossConfig, ModelConfig};
 use lanegcn::data::batch::Batch;
 use lanegcn::data::toy::toy_scenario;
@@ -62,7 +65,7 @@ fn linear_with_and_without_bias() {
     let r = rand_t(&mut g, &[7, 4]);
     for bias in [true, false] {
         let bo = bias.then_some(&b);
-        let (dx, dw, db) = cpu::linear_backward(&x, &w, &r, true, bias);
+        let LinearGrads { dx, dw, db } = cpu::linear_backward(&x, &w, &r, DxInto::New, bias);
         check(
             "linear dx",
             &x,
@@ -92,7 +95,7 @@ fn conv1d_all_kernel_and_stride_forms() {
         let w = rand_t(&mut g, &[5, 4, k]);
         let y = cpu::conv1d_forward(&x, &w, stride);
         let r = rand_t(&mut g, &y.shape);
-        let (dx, dw) = cpu::conv1d_backward(&x, &w, &r, stride, true);
+        let Conv1dGrads { dx, dw } = cpu::conv1d_backward(&x, &w, &r, stride, DxInto::New);
         let name = format!("conv1d k{k} s{stride} T{t}");
         check(
             &name,
@@ -151,7 +154,7 @@ fn group_norm_on_rows_and_on_conv_maps_with_and_without_relu() {
             let bet = rand_t(&mut g, &[c]);
             let r = rand_t(&mut g, &shape);
             let (y, st) = cpu::group_norm_forward(&x, &gam, &bet, None, relu);
-            let (dx, dg, db) = cpu::group_norm_backward(&x, &gam, &st, &y, &r, relu);
+            let GroupNormGrads { dx, dgamma: dg, dbeta: db } = cpu::group_norm_backward(&x, &gam, &st, &y, &r, relu, None);
             let f =
                 |x: &T, gm: &T, bt: &T| dot(&cpu::group_norm_forward(x, gm, bt, None, relu).0, &r);
             check("gn dx", &x, &dx, &|x| f(x, &gam, &bet), 1e-6);
@@ -192,7 +195,7 @@ fn group_norm_with_fused_residual_and_relu() {
             } else {
                 w.clone()
             };
-            let (dx, dg, db) = cpu::group_norm_backward(&x, &gam, &st, &y, &d, false);
+            let GroupNormGrads { dx, dgamma: dg, dbeta: db } = cpu::group_norm_backward(&x, &gam, &st, &y, &d, false, None);
             let f = |x: &T, gm: &T, bt: &T, rs: &T| {
                 dot(&cpu::group_norm_forward(x, gm, bt, Some(rs), relu).0, &w)
             };
@@ -284,8 +287,8 @@ fn csr_gather_sum_and_its_transpose() {
         let at = a.transpose(7);
         let x = rand_t(&mut g, &[7, 3]);
         let r = rand_t(&mut g, &[9, 3]);
-        let dx = cpu::csr_gather_sum(&at.offsets, &at.idx, 7, &r);
-        let f = |x: &T| dot(&cpu::csr_gather_sum(&a.offsets, &a.idx, 9, x), &r);
+        let dx = cpu::csr_gather_sum(&at.offsets, &at.idx, 7, &r, None);
+        let f = |x: &T| dot(&cpu::csr_gather_sum(&a.offsets, &a.idx, 9, x, None), &r);
         check("csr_gather_sum", &x, &dx, &f, 1e-7);
     }
 }
@@ -303,8 +306,8 @@ fn pair_add_concat_split_repeat() {
     let b = rand_t(&mut g, &[nb, 3]);
     let c = rand_t(&mut g, &[nc, 3]);
     let r = rand_t(&mut g, &[p, 3]);
-    let db = cpu::csr_gather_sum(&bsum.offsets, &bsum.idx, nb, &r);
-    let dc = cpu::csr_gather_sum(&csum.offsets, &csum.idx, nc, &r);
+    let db = cpu::csr_gather_sum(&bsum.offsets, &bsum.idx, nb, &r, None);
+    let dc = cpu::csr_gather_sum(&csum.offsets, &csum.idx, nc, &r, None);
     check(
         "pair_add a",
         &a,
@@ -367,7 +370,7 @@ fn lane_conv_all_relations() {
     let ws: Vec<T> = (0..5).map(|_| rand_t(&mut g, &[4, 4])).collect();
     let wr: Vec<&T> = ws.iter().collect();
     let r = rand_t(&mut g, &[m, 4]);
-    let (dx, dws) = cpu::lane_conv_backward(&x, &wr, &dev, &devt, &r, true);
+    let LaneConvGrads { dx, dws } = cpu::lane_conv_backward(&x, &wr, &dev, &devt, &r, DxInto::New);
     check(
         "lane_conv dx",
         &x,

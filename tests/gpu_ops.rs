@@ -14,7 +14,10 @@ mod common;
 use common::{gpu, rand_csr, rnd};
 use lanegcn::backend::cpu::CpuBackend;
 use lanegcn::backend::gpu::{GemmChoice, NormChoice};
-use lanegcn::backend::{AdamParams, Backend, LossInputs, LossParams};
+use lanegcn::backend::{
+    AdamParams, Backend, Conv1dGrads, DxInto, GroupNormGrads, LaneConvGrads, LinearGrads,
+    LossInputs, LossParams,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -109,8 +112,8 @@ fn linear_case<B: Backend>(be: &mut B, n: usize, i: usize, o: usize, bias: bool)
     let b = be.upload(&rnd(s + 2, o, -1.0, 1.0), &[o]);
     let dy = be.upload(&rnd(s + 3, n * o, -1.0, 1.0), &[n, o]);
     let y = be.linear_forward(&x, &w, bias.then_some(&b));
-    let (dx, dw, db) = be.linear_backward(&x, &w, &dy, true, bias);
-    let (dx2, _, _) = be.linear_backward(&x, &w, &dy, false, false);
+    let LinearGrads { dx, dw, db } = be.linear_backward(&x, &w, &dy, DxInto::New, bias);
+    let dx2 = be.linear_backward(&x, &w, &dy, DxInto::Skip, false).dx;
     assert!(dx2.is_none());
     let mut v = Vec::new();
     out(be, &mut v, "y", &y, Tol::Rel(1e-5));
@@ -179,7 +182,7 @@ fn conv_case<B: Backend>(be: &mut B, d: (usize, usize, usize, usize, usize, usiz
     let y = be.conv1d_forward(&x, &w, stride);
     let to = be.shape(&y)[1];
     let dy = be.upload(&rnd(s + 2, n * to * co, -1.0, 1.0), &[n, to, co]);
-    let (dx, dw) = be.conv1d_backward(&x, &w, &dy, stride, true);
+    let Conv1dGrads { dx, dw } = be.conv1d_backward(&x, &w, &dy, stride, DxInto::New);
     let mut v = Vec::new();
     out(be, &mut v, "y", &y, Tol::Rel(1e-5));
     out(be, &mut v, "dx", &dx.unwrap(), Tol::Rel(1e-5));
@@ -214,7 +217,7 @@ fn gn_case<B: Backend>(be: &mut B, n: usize, l: usize, c: usize, relu: bool) -> 
     let bt = be.upload(&rnd(s + 2, c, -0.5, 0.5), &[c]);
     let dy = be.upload(&rnd(s + 3, n * l * c, -1.0, 1.0), &[n, l * c]);
     let (y, st) = be.group_norm_forward(&x, &gm, &bt, None, relu);
-    let (dx, dg, db) = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu);
+    let GroupNormGrads { dx, dgamma: dg, dbeta: db } = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, None);
     let mut v = Vec::new();
     // The fused residual epilogue, and its backward as the tape runs it.
     let r = be.upload(&rnd(s + 4, n * l * c, -1.5, 1.5), &[n, l * c]);
@@ -224,7 +227,7 @@ fn gn_case<B: Backend>(be: &mut B, n: usize, l: usize, c: usize, relu: bool) -> 
     } else {
         dy.clone()
     };
-    let (dxr, dgr, dbr) = be.group_norm_backward(&x, &gm, &str_, &yr, &dr, false);
+    let GroupNormGrads { dx: dxr, dgamma: dgr, dbeta: dbr } = be.group_norm_backward(&x, &gm, &str_, &yr, &dr, false, None);
     out(be, &mut v, "y+res", &yr, Tol::Elem(2e-5));
     out(be, &mut v, "dres", &dr, Tol::Elem(2e-5));
     out(be, &mut v, "dx (res)", &dxr, Tol::Rel(5e-5));
@@ -376,10 +379,10 @@ fn gather_case<B: Backend>(be: &mut B, rows: usize, src: usize, c: usize, nnz: u
     let tr = csr.transpose(src);
     let x = be.upload(&rnd(s + 1, src * c, -1.0, 1.0), &[src, c]);
     let (o, i) = (be.upload_idx(&csr.offsets), be.upload_idx(&csr.idx));
-    let y = be.csr_gather_sum(&o, &i, rows, &x);
+    let y = be.csr_gather_sum(&o, &i, rows, &x, None);
     let dy = be.upload(&rnd(s + 2, rows * c, -1.0, 1.0), &[rows, c]);
     let (to, ti) = (be.upload_idx(&tr.offsets), be.upload_idx(&tr.idx));
-    let dx = be.csr_gather_sum(&to, &ti, src, &dy);
+    let dx = be.csr_gather_sum(&to, &ti, src, &dy, None);
     let mut v = Vec::new();
     // Same summation order as the CPU (CSR order from zero): equal up to FMA-free rounding.
     out(be, &mut v, "gather", &y, Tol::Elem(1e-6));
@@ -439,7 +442,7 @@ fn lane_conv_case<B: Backend>(be: &mut B, m: usize, c: usize, nrel: usize) -> Ou
     let wr: Vec<&B::T> = ws.iter().collect();
     let y = be.lane_conv_forward(&x, &wr, &rels);
     let dy = be.upload(&rnd(s + 1, m * c, -1.0, 1.0), &[m, c]);
-    let (dx, dws) = be.lane_conv_backward(&x, &wr, &rels, &dy, true);
+    let LaneConvGrads { dx, dws } = be.lane_conv_backward(&x, &wr, &rels, &dy, DxInto::New);
     let mut v = Vec::new();
     out(be, &mut v, "y", &y, Tol::Rel(1e-5));
     out(be, &mut v, "dx", &dx.unwrap(), Tol::Rel(1e-5));

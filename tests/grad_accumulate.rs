@@ -1,5 +1,6 @@
-//! The `*_backward_add` / `csr_gather_sum_add` ops: a backward that adds its input gradient
-//! into the gradient collected so far (the tape's accumulation for inputs with several uses).
+//! The backwards with an accumulator (`DxInto::Add`, and `acc` of `group_norm_backward` and
+//! `csr_gather_sum`): a backward that adds its input gradient into the gradient collected so
+//! far (the tape's accumulation for inputs with several uses).
 //! On every backend each must give exactly what the unfused form gives, `add_n(&[acc, dx])`,
 //! bit for bit, so folding the add into the GPU's GEMM, col2im, GroupNorm and gather
 //! epilogues changes no number. An accumulator that another tensor still references must be
@@ -10,7 +11,7 @@ mod common;
 
 use common::{gpu, rand_csr, rnd};
 use lanegcn::backend::cpu::CpuBackend;
-use lanegcn::backend::Backend;
+use lanegcn::backend::{Backend, DxInto};
 
 /// One case's outputs: (name, fused result, unfused result, the shared accumulator's values
 /// read after the fused op, the accumulator's values before it).
@@ -68,14 +69,15 @@ fn cases<B: Backend>(be: &mut B) -> Case {
             &[n, i],
             s + 3,
             &|be, acc| {
-                let (dx, dw, db) = be.linear_backward_add(&x, &w, &dy, acc, true);
+                let g = be.linear_backward(&x, &w, &dy, DxInto::Add(acc), true);
                 // dw and db are those of the unfused form.
-                let (_, dw2, db2) = be.linear_backward(&x, &w, &dy, false, true);
-                assert_eq!(be.download(&dw), be.download(&dw2), "linear dw");
-                assert_eq!(be.download(&db.unwrap()), be.download(&db2.unwrap()), "db");
-                dx
+                let g2 = be.linear_backward(&x, &w, &dy, DxInto::Skip, true);
+                assert!(g2.dx.is_none(), "linear: dx skipped");
+                assert_eq!(be.download(&g.dw), be.download(&g2.dw), "linear dw");
+                assert_eq!(be.download(&g.db.unwrap()), be.download(&g2.db.unwrap()), "db");
+                g.dx.expect("linear: dx added")
             },
-            &|be| be.linear_backward(&x, &w, &dy, true, false).0.unwrap(),
+            &|be| be.linear_backward(&x, &w, &dy, DxInto::New, false).dx.unwrap(),
         ));
     }
     // A long reduction (k = 4096 rows into dx of 8 columns: split-K on the GPU).
@@ -89,8 +91,11 @@ fn cases<B: Backend>(be: &mut B) -> Case {
             "linear split-K",
             &[n, i],
             10,
-            &|be, acc| be.linear_backward_add(&x, &w, &dy, acc, false).0,
-            &|be| be.linear_backward(&x, &w, &dy, true, false).0.unwrap(),
+            &|be, acc| {
+                let g = be.linear_backward(&x, &w, &dy, DxInto::Add(acc), false);
+                g.dx.unwrap()
+            },
+            &|be| be.linear_backward(&x, &w, &dy, DxInto::New, false).dx.unwrap(),
         ));
     }
     // conv1d, stride 1 and 2.
@@ -108,8 +113,14 @@ fn cases<B: Backend>(be: &mut B) -> Case {
             &format!("conv1d stride {stride}"),
             &[n, t, ci],
             s + 3,
-            &|be, acc| be.conv1d_backward_add(&x, &w, &dy, stride, acc).0,
-            &|be| be.conv1d_backward(&x, &w, &dy, stride, true).0.unwrap(),
+            &|be, acc| {
+                let g = be.conv1d_backward(&x, &w, &dy, stride, DxInto::Add(acc));
+                g.dx.unwrap()
+            },
+            &|be| {
+                let g = be.conv1d_backward(&x, &w, &dy, stride, DxInto::New);
+                g.dx.unwrap()
+            },
         ));
     }
     // GroupNorm on 128-wide rows (one thread per row) and on conv maps (a workgroup per row),
@@ -127,13 +138,13 @@ fn cases<B: Backend>(be: &mut B) -> Case {
             &[n, l * c],
             s + 4,
             &|be, acc| {
-                let (dx, dg, db) = be.group_norm_backward_add(&x, &gm, &st, &y, &dy, relu, acc);
-                let (_, dg2, db2) = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu);
-                assert_eq!(be.download(&dg), be.download(&dg2), "group_norm dγ");
-                assert_eq!(be.download(&db), be.download(&db2), "group_norm dβ");
-                dx
+                let g = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, Some(acc));
+                let g2 = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, None);
+                assert_eq!(be.download(&g.dgamma), be.download(&g2.dgamma), "group_norm dγ");
+                assert_eq!(be.download(&g.dbeta), be.download(&g2.dbeta), "group_norm dβ");
+                g.dx
             },
-            &|be| be.group_norm_backward(&x, &gm, &st, &y, &dy, relu).0,
+            &|be| be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, None).dx,
         ));
     }
     // The gather-sum's backward (transposed CSR).
@@ -147,8 +158,8 @@ fn cases<B: Backend>(be: &mut B) -> Case {
             "csr_gather_sum",
             &[rows, c],
             22,
-            &|be, acc| be.csr_gather_sum_add(&o, &i, rows, &dy, acc),
-            &|be| be.csr_gather_sum(&o, &i, rows, &dy),
+            &|be, acc| be.csr_gather_sum(&o, &i, rows, &dy, Some(acc)),
+            &|be| be.csr_gather_sum(&o, &i, rows, &dy, None),
         ));
     }
     out.extend(lane_conv_case(be));
@@ -179,14 +190,18 @@ fn lane_conv_case<B: Backend>(be: &mut B) -> Case {
             &[m, c],
             51,
             &|be, acc| {
-                let (dx, dws) = be.lane_conv_backward_add(&x, &wr, &rels, &dy, acc);
-                let (_, dws2) = be.lane_conv_backward(&x, &wr, &rels, &dy, false);
-                for (a, b) in dws.iter().zip(&dws2) {
+                let g = be.lane_conv_backward(&x, &wr, &rels, &dy, DxInto::Add(acc));
+                let g2 = be.lane_conv_backward(&x, &wr, &rels, &dy, DxInto::Skip);
+                assert!(g2.dx.is_none(), "lane_conv: dx skipped");
+                for (a, b) in g.dws.iter().zip(&g2.dws) {
                     assert_eq!(be.download(a), be.download(b), "lane_conv dW");
                 }
-                dx
+                g.dx.expect("lane_conv: dx added")
             },
-            &|be| be.lane_conv_backward(&x, &wr, &rels, &dy, true).0.unwrap(),
+            &|be| {
+                let g = be.lane_conv_backward(&x, &wr, &rels, &dy, DxInto::New);
+                g.dx.unwrap()
+            },
         ));
     }
     out

@@ -100,6 +100,81 @@ pub struct AdamParams {
     pub step: u32,
 }
 
+impl AdamParams {
+    /// (1 − β1ᵗ, 1 − β2ᵗ) in f64: every backend rounds the step size and √(1 − β2ᵗ) from
+    /// these same values, so their Adam steps agree bit for bit.
+    pub fn bias_corrections(&self) -> (f64, f64) {
+        let t = self.step as i32;
+        (
+            1.0 - (self.beta1 as f64).powi(t),
+            1.0 - (self.beta2 as f64).powi(t),
+        )
+    }
+}
+
+/// Where a backward puts the gradient of its input x.
+///
+/// An enum rather than `need_dx: bool` plus `acc: Option<T>`: the pair has a fourth state
+/// (no dx wanted, yet an accumulator given) that means nothing; these are the three cases the
+/// tape has.
+#[derive(Clone, Debug)]
+pub enum DxInto<T> {
+    /// x needs no gradient: dx is not computed.
+    Skip,
+    /// dx in a new tensor.
+    New,
+    /// dx added to `acc`, the gradient of x collected so far (x has several uses): the result
+    /// is bit for bit `add_n(&[acc, dx])`. A backend may add in the product's epilogue, in
+    /// place, when it holds the only reference to `acc` (the GPU does, saving the add dispatch
+    /// and a tensor).
+    Add(T),
+}
+
+impl<T> DxInto<T> {
+    /// Whether a dx is asked for (`New` or `Add`).
+    pub fn wanted(&self) -> bool {
+        !matches!(self, DxInto::Skip)
+    }
+}
+
+/// Gradients of `linear_backward`.
+#[derive(Clone, Debug)]
+pub struct LinearGrads<T> {
+    /// dx[N, I], unless `DxInto::Skip`.
+    pub dx: Option<T>,
+    /// dw[O, I].
+    pub dw: T,
+    /// db[O] when the layer has a bias.
+    pub db: Option<T>,
+}
+
+/// Gradients of `conv1d_backward`.
+#[derive(Clone, Debug)]
+pub struct Conv1dGrads<T> {
+    /// dx[N, T, Ci], unless `DxInto::Skip`.
+    pub dx: Option<T>,
+    /// dw[Co, Ci, K].
+    pub dw: T,
+}
+
+/// Gradients of `group_norm_backward`.
+#[derive(Clone, Debug)]
+pub struct GroupNormGrads<T> {
+    /// dx (added to the accumulator when one was given).
+    pub dx: T,
+    pub dgamma: T,
+    pub dbeta: T,
+}
+
+/// Gradients of `lane_conv_backward`.
+#[derive(Clone, Debug)]
+pub struct LaneConvGrads<T> {
+    /// dx[M, C], unless `DxInto::Skip`.
+    pub dx: Option<T>,
+    /// dW for each of the weights, in their order.
+    pub dws: Vec<T>,
+}
+
 /// A compute backend. Tensors carry their shape; index tensors are u32.
 pub trait Backend {
     type T: Clone;
@@ -119,56 +194,27 @@ pub trait Backend {
 
     /// y[N, O] = x[N, I] · w[O, I]ᵀ (+ b[O]).
     fn linear_forward(&mut self, x: &Self::T, w: &Self::T, b: Option<&Self::T>) -> Self::T;
-    /// Returns (dx[N, I] if `need_dx`, dw[O, I], db[O] if `bias`).
+    /// dx[N, I] as `dx` asks, dw[O, I], db[O] if `bias`.
     fn linear_backward(
         &mut self,
         x: &Self::T,
         w: &Self::T,
         dy: &Self::T,
-        need_dx: bool,
+        dx: DxInto<Self::T>,
         bias: bool,
-    ) -> (Option<Self::T>, Self::T, Option<Self::T>);
-    /// `linear_backward` with dx added to the gradient `acc` accumulated so far: returns
-    /// (acc + dx, dw, db), bit for bit what `add_n(&[acc, dx])` gives. A backend may add in the
-    /// product's epilogue, in place, when it holds the only reference to `acc` (the GPU does,
-    /// saving the add dispatch and a tensor); the default adds afterwards.
-    fn linear_backward_add(
-        &mut self,
-        x: &Self::T,
-        w: &Self::T,
-        dy: &Self::T,
-        acc: Self::T,
-        bias: bool,
-    ) -> (Self::T, Self::T, Option<Self::T>) {
-        let (dx, dw, db) = self.linear_backward(x, w, dy, true, bias);
-        let dx = dx.expect("linear_backward gives dx when asked");
-        (self.add_n(&[&acc, &dx]), dw, db)
-    }
+    ) -> LinearGrads<Self::T>;
 
     /// y[N, T', Co] = conv1d(x[N, T, Ci], w[Co, Ci, K]), zero padding (K−1)/2, stride s, no bias.
     fn conv1d_forward(&mut self, x: &Self::T, w: &Self::T, stride: usize) -> Self::T;
-    /// Returns (dx[N, T, Ci] if `need_dx`, dw[Co, Ci, K]).
+    /// dx[N, T, Ci] as `dx` asks, dw[Co, Ci, K].
     fn conv1d_backward(
         &mut self,
         x: &Self::T,
         w: &Self::T,
         dy: &Self::T,
         stride: usize,
-        need_dx: bool,
-    ) -> (Option<Self::T>, Self::T);
-    /// `conv1d_backward` with dx added to `acc`: (acc + dx, dw), as `linear_backward_add`.
-    fn conv1d_backward_add(
-        &mut self,
-        x: &Self::T,
-        w: &Self::T,
-        dy: &Self::T,
-        stride: usize,
-        acc: Self::T,
-    ) -> (Self::T, Self::T) {
-        let (dx, dw) = self.conv1d_backward(x, w, dy, stride, true);
-        let dx = dx.expect("conv1d_backward gives dx when asked");
-        (self.add_n(&[&acc, &dx]), dw)
-    }
+        dx: DxInto<Self::T>,
+    ) -> Conv1dGrads<Self::T>;
 
     /// GroupNorm with one group: each row of x[N, F] (F = L·C, channel = f mod C) is
     /// normalised over all F values, then y = x̂·γ[c] + β[c], plus the residual `res` (same
@@ -184,7 +230,8 @@ pub trait Backend {
         res: Option<&Self::T>,
         relu: bool,
     ) -> (Self::T, Self::T);
-    /// Returns (dx, dγ, dβ). `y` is the forward output (for the ReLU mask when `relu`).
+    /// (dx, dγ, dβ). `y` is the forward output (for the ReLU mask when `relu`). With `acc`
+    /// (the gradient of x collected so far) dx is added into it, as `DxInto::Add`.
     #[allow(clippy::too_many_arguments)]
     fn group_norm_backward(
         &mut self,
@@ -194,23 +241,8 @@ pub trait Backend {
         y: &Self::T,
         dy: &Self::T,
         relu: bool,
-    ) -> (Self::T, Self::T, Self::T);
-    /// `group_norm_backward` with dx added to `acc`: (acc + dx, dγ, dβ), as
-    /// `linear_backward_add`.
-    #[allow(clippy::too_many_arguments)]
-    fn group_norm_backward_add(
-        &mut self,
-        x: &Self::T,
-        gamma: &Self::T,
-        stats: &Self::T,
-        y: &Self::T,
-        dy: &Self::T,
-        relu: bool,
-        acc: Self::T,
-    ) -> (Self::T, Self::T, Self::T) {
-        let (dx, dg, db) = self.group_norm_backward(x, gamma, stats, y, dy, relu);
-        (self.add_n(&[&acc, &dx]), dg, db)
-    }
+        acc: Option<Self::T>,
+    ) -> GroupNormGrads<Self::T>;
 
     /// y = max(x, 0).
     fn relu_forward(&mut self, x: &Self::T) -> Self::T;
@@ -229,27 +261,17 @@ pub trait Backend {
     fn last_step_backward(&mut self, dy: &Self::T, t: usize) -> Self::T;
 
     /// y[R, C] with y[r] = Σ_{j ∈ row r} x[idx[j]] (CSR gather-sum; `csr_*` describe a `Csr`).
-    /// The backward of a gather-sum is the same op over the transposed CSR.
+    /// The backward of a gather-sum is the same op over the transposed CSR; with `acc` (the
+    /// gradient collected so far, when the gather's input has one) the result is added into
+    /// it, as `DxInto::Add`.
     fn csr_gather_sum(
         &mut self,
         offsets: &Self::I,
         idx: &Self::I,
         rows: usize,
         x: &Self::T,
+        acc: Option<Self::T>,
     ) -> Self::T;
-    /// `acc + csr_gather_sum(…)`, bit for bit as `add_n`; a backend may add in place (see
-    /// `linear_backward_add`). The backward of a gather whose input already has a gradient.
-    fn csr_gather_sum_add(
-        &mut self,
-        offsets: &Self::I,
-        idx: &Self::I,
-        rows: usize,
-        x: &Self::T,
-        acc: Self::T,
-    ) -> Self::T {
-        let g = self.csr_gather_sum(offsets, idx, rows, x);
-        self.add_n(&[&acc, &g])
-    }
     /// y[P, C] = a[P, C] + b[ib[p]] + c[ic[p]]: the per-pair sum of the Att's 384-wide linear.
     fn pair_add(
         &mut self,
@@ -290,7 +312,7 @@ pub trait Backend {
     /// LaneConv: y[M, C] = x·W₀ᵀ + Σ_r (A_r x)·W_rᵀ, with W₀ = ws[0] the centre weight and
     /// ws[r+1] the weight of relation r. Plain sums.
     fn lane_conv_forward(&mut self, x: &Self::T, ws: &[&Self::T], rels: &Self::R) -> Self::T;
-    /// Returns (dx if `need_dx`, dW for each of ws). Nothing of the forward is stored: the
+    /// dx as `dx` asks, and dW for each of ws. Nothing of the forward is stored: the
     /// relation aggregates are recomputed (CPU) or the transposed gather is applied (GPU).
     fn lane_conv_backward(
         &mut self,
@@ -298,21 +320,8 @@ pub trait Backend {
         ws: &[&Self::T],
         rels: &Self::R,
         dy: &Self::T,
-        need_dx: bool,
-    ) -> (Option<Self::T>, Vec<Self::T>);
-    /// `lane_conv_backward` with dx added to `acc`: (acc + dx, dWs), as `linear_backward_add`.
-    fn lane_conv_backward_add(
-        &mut self,
-        x: &Self::T,
-        ws: &[&Self::T],
-        rels: &Self::R,
-        dy: &Self::T,
-        acc: Self::T,
-    ) -> (Self::T, Vec<Self::T>) {
-        let (dx, dws) = self.lane_conv_backward(x, ws, rels, dy, true);
-        let dx = dx.expect("lane_conv_backward gives dx when asked");
-        (self.add_n(&[&acc, &dx]), dws)
-    }
+        dx: DxInto<Self::T>,
+    ) -> LaneConvGrads<Self::T>;
 
     /// The LaneGCN loss on off[N, K·T·2] (offsets, agent frame) and cls[N, K] (raw scores).
     /// Returns (terms[4] = (cls_sum, num_cls, reg_sum, num_reg), d_off, d_cls) where the
@@ -325,8 +334,6 @@ pub trait Backend {
         p: &LossParams,
     ) -> (Self::T, Self::T, Self::T);
 
-    /// Index of the first tensor holding a NaN or ±Inf, if any (the non-finite guard).
-    /// The default downloads; a backend may override it with a reduction kernel.
     /// Wait until all submitted work is finished (a no-op on synchronous backends). Only
     /// profiling needs it: downloads already wait.
     fn sync(&mut self) {}
@@ -342,6 +349,8 @@ pub trait Backend {
         None
     }
 
+    /// Index of the first tensor holding a NaN or ±Inf, if any (the non-finite guard).
+    /// The default downloads; a backend may override it with a reduction kernel.
     fn first_non_finite(&mut self, xs: &[&Self::T]) -> Option<usize> {
         xs.iter()
             .position(|x| self.download(x).iter().any(|v| !v.is_finite()))

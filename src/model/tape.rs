@@ -2,7 +2,7 @@
 //! backward needs; `backward` walks the tape in reverse and applies each op's hand-derived
 //! `*_backward` from the backend. Gradients of a value used several times are summed.
 
-use crate::backend::Backend;
+use crate::backend::{Backend, DxInto};
 
 /// Handle of a value on the tape.
 pub type Var = usize;
@@ -192,7 +192,7 @@ impl<B: Backend> Tape<B> {
         self.push(Op::LastStep { x, t }, y, ng)
     }
     pub fn gather(&mut self, be: &mut B, x: Var, fwd: &DevCsr<B>, bwd: &DevCsr<B>) -> Var {
-        let y = be.csr_gather_sum(&fwd.0, &fwd.1, fwd.2, &self.vals[x]);
+        let y = be.csr_gather_sum(&fwd.0, &fwd.1, fwd.2, &self.vals[x], None);
         let ng = self.ng(&[x]);
         self.push(
             Op::Gather {
@@ -286,12 +286,14 @@ impl<B: Backend> Tape<B> {
                 Some(old) => be.add_n(&[&old, &d]),
             });
         }
-        /// The gradient collected so far for `v`, if it needs one and has one.
-        fn take_acc<T>(g: &mut [Option<T>], v: Var, need: bool) -> Option<T> {
-            if need {
-                g[v].take()
-            } else {
-                None
+        /// Where a backward puts `v`'s gradient: nowhere if it needs none, else added into the
+        /// gradient collected so far (on the GPU in the kernel's epilogue, no add dispatch),
+        /// else a new tensor.
+        fn dx_into<T>(g: &mut [Option<T>], v: Var, need: bool) -> DxInto<T> {
+            match (need, g[v].take()) {
+                (false, _) => DxInto::Skip,
+                (true, None) => DxInto::New,
+                (true, Some(acc)) => DxInto::Add(acc),
             }
         }
         /// The transposed gather of a gather-sum's backward, added to `v`'s gradient so far.
@@ -302,10 +304,8 @@ impl<B: Backend> Tape<B> {
             csr: &DevCsr<B>,
             dy: &B::T,
         ) -> B::T {
-            match g[v].take() {
-                Some(old) => be.csr_gather_sum_add(&csr.0, &csr.1, csr.2, dy, old),
-                None => be.csr_gather_sum(&csr.0, &csr.1, csr.2, dy),
-            }
+            let old = g[v].take();
+            be.csr_gather_sum(&csr.0, &csr.1, csr.2, dy, old)
         }
         /// The gradient of a split's input from its parts' gradients (zero for parts without).
         fn join_split<B: Backend>(
@@ -364,41 +364,21 @@ impl<B: Backend> Tape<B> {
                     })
                 }
                 Op::Linear { x, w, b } => {
-                    let (xv, wv, bias) = (&self.vals[*x], &self.vals[*w], b.is_some());
-                    // A gradient already collected for x is handed to the backward, which
-                    // adds dx into it (on the GPU in the GEMM's epilogue, no add dispatch).
-                    let (dw, db) = match take_acc(&mut grads, *x, ng(*x)) {
-                        Some(old) => {
-                            let (dx, dw, db) = be.linear_backward_add(xv, wv, &dy, old, bias);
-                            grads[*x] = Some(dx);
-                            (dw, db)
-                        }
-                        None => {
-                            let (dx, dw, db) = be.linear_backward(xv, wv, &dy, ng(*x), bias);
-                            grads[*x] = dx;
-                            (dw, db)
-                        }
-                    };
-                    acc(be, &mut grads, *w, dw);
-                    if let (Some(b), Some(db)) = (b, db) {
+                    let into = dx_into(&mut grads, *x, ng(*x));
+                    let (xv, wv) = (&self.vals[*x], &self.vals[*w]);
+                    let g = be.linear_backward(xv, wv, &dy, into, b.is_some());
+                    grads[*x] = g.dx;
+                    acc(be, &mut grads, *w, g.dw);
+                    if let (Some(b), Some(db)) = (b, g.db) {
                         acc(be, &mut grads, *b, db);
                     }
                 }
                 Op::Conv1d { x, w, stride } => {
+                    let into = dx_into(&mut grads, *x, ng(*x));
                     let (xv, wv) = (&self.vals[*x], &self.vals[*w]);
-                    let dw = match take_acc(&mut grads, *x, ng(*x)) {
-                        Some(old) => {
-                            let (dx, dw) = be.conv1d_backward_add(xv, wv, &dy, *stride, old);
-                            grads[*x] = Some(dx);
-                            dw
-                        }
-                        None => {
-                            let (dx, dw) = be.conv1d_backward(xv, wv, &dy, *stride, ng(*x));
-                            grads[*x] = dx;
-                            dw
-                        }
-                    };
-                    acc(be, &mut grads, *w, dw);
+                    let g = be.conv1d_backward(xv, wv, &dy, *stride, into);
+                    grads[*x] = g.dx;
+                    acc(be, &mut grads, *w, g.dw);
                 }
                 Op::GroupNorm {
                     x,
@@ -416,16 +396,14 @@ impl<B: Backend> Tape<B> {
                         None => (dy, *relu),
                     };
                     let (xv, gv, yv) = (&self.vals[*x], &self.vals[*g], &self.vals[i]);
-                    let (dx, dg, db) = match take_acc(&mut grads, *x, true) {
-                        Some(old) => be.group_norm_backward_add(xv, gv, stats, yv, &d, relu, old),
-                        None => be.group_norm_backward(xv, gv, stats, yv, &d, relu),
-                    };
-                    grads[*x] = Some(dx);
+                    let old = grads[*x].take();
+                    let gr = be.group_norm_backward(xv, gv, stats, yv, &d, relu, old);
+                    grads[*x] = Some(gr.dx);
                     if let Some(r) = res {
                         acc(be, &mut grads, *r, d);
                     }
-                    acc(be, &mut grads, *g, dg);
-                    acc(be, &mut grads, *b, db);
+                    acc(be, &mut grads, *g, gr.dgamma);
+                    acc(be, &mut grads, *b, gr.dbeta);
                 }
                 Op::Relu { x } => {
                     let dx = be.relu_backward(&self.vals[i], &dy);
@@ -495,21 +473,11 @@ impl<B: Backend> Tape<B> {
                     acc(be, &mut grads, *x, dx);
                 }
                 Op::LaneConv { x, ws, rels } => {
+                    let into = dx_into(&mut grads, *x, ng(*x));
                     let wt: Vec<&B::T> = ws.iter().map(|&w| &self.vals[w]).collect();
-                    let xv = &self.vals[*x];
-                    let dws = match take_acc(&mut grads, *x, ng(*x)) {
-                        Some(old) => {
-                            let (dx, dws) = be.lane_conv_backward_add(xv, &wt, rels, &dy, old);
-                            grads[*x] = Some(dx);
-                            dws
-                        }
-                        None => {
-                            let (dx, dws) = be.lane_conv_backward(xv, &wt, rels, &dy, ng(*x));
-                            grads[*x] = dx;
-                            dws
-                        }
-                    };
-                    for (&w, dw) in ws.iter().zip(dws) {
+                    let g = be.lane_conv_backward(&self.vals[*x], &wt, rels, &dy, into);
+                    grads[*x] = g.dx;
+                    for (&w, dw) in ws.iter().zip(g.dws) {
                         acc(be, &mut grads, w, dw);
                     }
                 }

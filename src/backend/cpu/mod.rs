@@ -1,293 +1,36 @@
 //! The CPU reference backend: every op of `Backend`, generic over f32 and f64.
 //!
 //! f32 is the training path (the `gemm` crate's SIMD GEMM with threads, rayon over rows); f64 serves
-//! the finite-difference gradient checks. The loss and Adam live in their own files.
+//! the finite-difference gradient checks. The kernels live in one file per family, as the
+//! shaders do (matmul, conv1d, norm, elementwise, laneconv, loss, adam); this file only
+//! delegates the trait's methods to them.
 
+mod adam;
+mod conv1d;
+mod elementwise;
+mod laneconv;
 mod loss;
-mod ops;
+mod matmul;
+mod norm;
+mod tensor;
+#[cfg(test)]
+mod tests;
 
+pub use adam::*;
+pub use conv1d::*;
+pub use elementwise::*;
+pub use laneconv::*;
 pub use loss::{loss_from_terms, pred_loss_cpu};
-pub use ops::*;
+pub use matmul::*;
+pub use norm::*;
+pub use tensor::{Real, Tensor};
 
-use super::{AdamParams, Backend, LossInputs, LossParams};
+use super::{
+    AdamParams, Backend, Conv1dGrads, DxInto, GroupNormGrads, LaneConvGrads, LinearGrads,
+    LossInputs, LossParams,
+};
 use crate::backend::Csr;
-use rayon::prelude::*;
 use std::sync::Arc;
-
-/// Floating-point element of the CPU backend.
-pub trait Real:
-    num_traits::Float
-    + std::ops::MulAssign
-    + Default
-    + Send
-    + Sync
-    + std::fmt::Debug
-    + std::iter::Sum
-    + 'static
-{
-    /// C = alpha·A·B + beta·C with arbitrary row/column strides (rs = row stride, cs = column stride).
-    #[allow(clippy::too_many_arguments)]
-    fn gemm(
-        m: usize,
-        k: usize,
-        n: usize,
-        alpha: Self,
-        a: &[Self],
-        rsa: isize,
-        csa: isize,
-        b: &[Self],
-        rsb: isize,
-        csb: isize,
-        beta: Self,
-        c: &mut [Self],
-        rsc: isize,
-        csc: isize,
-    ) {
-        gemm_with(
-            m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc, true,
-        )
-    }
-    /// `gemm` on the calling thread only (for callers that already split work across threads).
-    #[allow(clippy::too_many_arguments)]
-    fn gemm_seq(
-        m: usize,
-        k: usize,
-        n: usize,
-        alpha: Self,
-        a: &[Self],
-        rsa: isize,
-        csa: isize,
-        b: &[Self],
-        rsb: isize,
-        csb: isize,
-        beta: Self,
-        c: &mut [Self],
-        rsc: isize,
-        csc: isize,
-    ) {
-        gemm_with(
-            m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc, false,
-        )
-    }
-    /// Convert from f64 (a constant).
-    fn c(x: f64) -> Self;
-    /// Convert to f64.
-    fn f64(self) -> f64;
-}
-
-/// The body of `Real::gemm`/`gemm_seq`; `threads` allows splitting across threads.
-#[allow(clippy::too_many_arguments)]
-fn gemm_with<T: Real>(
-    m: usize,
-    k: usize,
-    n: usize,
-    alpha: T,
-    a: &[T],
-    rsa: isize,
-    csa: isize,
-    b: &[T],
-    rsb: isize,
-    csb: isize,
-    beta: T,
-    c: &mut [T],
-    rsc: isize,
-    csc: isize,
-    threads: bool,
-) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        // With beta = 0, C is write-only (callers may pass a buffer not yet initialised).
-        if beta == T::zero() {
-            c.iter_mut().for_each(|v| *v = T::zero());
-        } else {
-            c.iter_mut().for_each(|v| *v *= beta);
-        }
-        return;
-    }
-    // Bounds are checked here once so the unsafe call below only touches the slices.
-    let last =
-        |r: usize, c: usize, rs: isize, cs: isize| (r - 1) as isize * rs + (c - 1) as isize * cs;
-    assert!(
-        (last(m, k, rsa, csa) as usize) < a.len(),
-        "gemm: A too short"
-    );
-    assert!(
-        (last(k, n, rsb, csb) as usize) < b.len(),
-        "gemm: B too short"
-    );
-    assert!(
-        (last(m, n, rsc, csc) as usize) < c.len(),
-        "gemm: C too short"
-    );
-    if threads && m * n * k >= 1 << 20 {
-        // Split across threads ourselves: the gemm crate's own split scales poorly for the
-        // thin shapes that dominate here (N×128 by 128×128; 128×N by N×128). The split is a
-        // function of the shape only, never of the thread count (with one thread the bands
-        // run one after another), so results are the same on any machine.
-        if m >= 512 && csc == 1 && rsc >= n as isize {
-            // Rows of C (and A) in up to 8 contiguous bands.
-            let rows = m.div_ceil(8).max(64);
-            c.par_chunks_mut(rows * rsc as usize)
-                .enumerate()
-                .for_each(|(i, cb)| {
-                    let r0 = i * rows;
-                    if r0 >= m {
-                        return;
-                    }
-                    let mr = rows.min(m - r0);
-                    let a = &a[r0 * rsa as usize..];
-                    gemm_with(
-                        mr, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, cb, rsc, csc, false,
-                    );
-                });
-            return;
-        }
-        if k >= 2048 {
-            // Long inner dimension (weight gradients): up to 8 partial products over bands of
-            // k, added in band order.
-            let groups = (k / 1024).min(8);
-            let parts: Vec<Vec<T>> = (0..groups)
-                .into_par_iter()
-                .map(|g| {
-                    let (k0, k1) = (g * k / groups, (g + 1) * k / groups);
-                    let mut p = Vec::with_capacity(m * n);
-                    // SAFETY: written by the beta = 0 GEMM below before any read.
-                    #[allow(clippy::uninit_vec)]
-                    unsafe {
-                        p.set_len(m * n)
-                    };
-                    let a = &a[k0 * csa as usize..];
-                    let b = &b[k0 * rsb as usize..];
-                    gemm_with(
-                        m,
-                        k1 - k0,
-                        n,
-                        T::one(),
-                        a,
-                        rsa,
-                        csa,
-                        b,
-                        rsb,
-                        csb,
-                        T::zero(),
-                        &mut p,
-                        n as isize,
-                        1,
-                        false,
-                    );
-                    p
-                })
-                .collect();
-            for i in 0..m {
-                for j in 0..n {
-                    let mut acc = parts[0][i * n + j];
-                    for p in &parts[1..] {
-                        acc = acc + p[i * n + j];
-                    }
-                    let d = &mut c[i * rsc as usize + j * csc as usize];
-                    *d = if beta == T::zero() {
-                        alpha * acc
-                    } else {
-                        beta * *d + alpha * acc
-                    };
-                }
-            }
-            return;
-        }
-    }
-    // The gemm crate splits the output, not k, between threads (each element the same sum).
-    let par = if threads && m * n * k >= 1 << 18 {
-        gemm::Parallelism::Rayon(rayon::current_num_threads())
-    } else {
-        gemm::Parallelism::None
-    };
-    // SAFETY: strides are non-negative and the largest offsets were checked above.
-    // gemm computes dst = alpha_g·dst + beta_g·lhs·rhs.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            c.as_mut_ptr(),
-            csc,
-            rsc,
-            beta != T::zero(),
-            a.as_ptr(),
-            csa,
-            rsa,
-            b.as_ptr(),
-            csb,
-            rsb,
-            beta,
-            alpha,
-            false,
-            false,
-            false,
-            par,
-        )
-    }
-}
-
-macro_rules! impl_real {
-    ($t:ty) => {
-        impl Real for $t {
-            fn c(x: f64) -> Self {
-                x as $t
-            }
-            fn f64(self) -> f64 {
-                self as f64
-            }
-        }
-    };
-}
-impl_real!(f32);
-impl_real!(f64);
-
-/// A CPU tensor: shape plus shared row-major data (cheap clones, copy on write).
-#[derive(Clone, Debug)]
-pub struct Tensor<R> {
-    pub shape: Vec<usize>,
-    pub data: Arc<Vec<R>>,
-}
-
-impl<R: Real> Tensor<R> {
-    pub fn new(data: Vec<R>, shape: &[usize]) -> Self {
-        assert_eq!(
-            data.len(),
-            shape.iter().product::<usize>(),
-            "tensor data does not match shape {shape:?}"
-        );
-        Tensor {
-            shape: shape.to_vec(),
-            data: Arc::new(data),
-        }
-    }
-    pub fn zeros(shape: &[usize]) -> Self {
-        Self::new(vec![R::zero(); shape.iter().product()], shape)
-    }
-    pub fn len(&self) -> usize {
-        self.data.len()
-    }
-    pub fn is_empty(&self) -> bool {
-        self.data.is_empty()
-    }
-    /// Row count for a 2-D or higher tensor (first dimension).
-    pub fn rows(&self) -> usize {
-        self.shape[0]
-    }
-    /// Elements per row.
-    pub fn cols(&self) -> usize {
-        self.shape[1..].iter().product()
-    }
-    pub fn data_mut(&mut self) -> &mut Vec<R> {
-        Arc::make_mut(&mut self.data)
-    }
-    pub fn to_f32(&self) -> Vec<f32> {
-        self.data.iter().map(|x| x.f64() as f32).collect()
-    }
-}
 
 /// The CPU backend. Stateless: tensors own their data.
 #[derive(Default, Clone, Copy, Debug)]
@@ -356,22 +99,10 @@ impl<R: Real> Backend for CpuBackend<R> {
         x: &Tensor<R>,
         w: &Tensor<R>,
         dy: &Tensor<R>,
-        need_dx: bool,
+        dx: DxInto<Tensor<R>>,
         bias: bool,
-    ) -> (Option<Tensor<R>>, Tensor<R>, Option<Tensor<R>>) {
-        linear_backward(x, w, dy, need_dx, bias)
-    }
-    fn linear_backward_add(
-        &mut self,
-        x: &Tensor<R>,
-        w: &Tensor<R>,
-        dy: &Tensor<R>,
-        mut acc: Tensor<R>,
-        bias: bool,
-    ) -> (Tensor<R>, Tensor<R>, Option<Tensor<R>>) {
-        let (dx, dw, db) = linear_backward(x, w, dy, true, bias);
-        add_assign(&mut acc, &dx.expect("dx asked"));
-        (acc, dw, db)
+    ) -> LinearGrads<Tensor<R>> {
+        linear_backward(x, w, dy, dx, bias)
     }
     fn conv1d_forward(&mut self, x: &Tensor<R>, w: &Tensor<R>, stride: usize) -> Tensor<R> {
         conv1d_forward(x, w, stride)
@@ -382,21 +113,9 @@ impl<R: Real> Backend for CpuBackend<R> {
         w: &Tensor<R>,
         dy: &Tensor<R>,
         stride: usize,
-        need_dx: bool,
-    ) -> (Option<Tensor<R>>, Tensor<R>) {
-        conv1d_backward(x, w, dy, stride, need_dx)
-    }
-    fn conv1d_backward_add(
-        &mut self,
-        x: &Tensor<R>,
-        w: &Tensor<R>,
-        dy: &Tensor<R>,
-        stride: usize,
-        mut acc: Tensor<R>,
-    ) -> (Tensor<R>, Tensor<R>) {
-        let (dx, dw) = conv1d_backward(x, w, dy, stride, true);
-        add_assign(&mut acc, &dx.expect("dx asked"));
-        (acc, dw)
+        dx: DxInto<Tensor<R>>,
+    ) -> Conv1dGrads<Tensor<R>> {
+        conv1d_backward(x, w, dy, stride, dx)
     }
     fn group_norm_forward(
         &mut self,
@@ -416,22 +135,9 @@ impl<R: Real> Backend for CpuBackend<R> {
         y: &Tensor<R>,
         dy: &Tensor<R>,
         relu: bool,
-    ) -> (Tensor<R>, Tensor<R>, Tensor<R>) {
-        group_norm_backward(x, gamma, stats, y, dy, relu)
-    }
-    fn group_norm_backward_add(
-        &mut self,
-        x: &Tensor<R>,
-        gamma: &Tensor<R>,
-        stats: &Tensor<R>,
-        y: &Tensor<R>,
-        dy: &Tensor<R>,
-        relu: bool,
-        mut acc: Tensor<R>,
-    ) -> (Tensor<R>, Tensor<R>, Tensor<R>) {
-        let (dx, dg, db) = group_norm_backward(x, gamma, stats, y, dy, relu);
-        add_assign(&mut acc, &dx);
-        (acc, dg, db)
+        acc: Option<Tensor<R>>,
+    ) -> GroupNormGrads<Tensor<R>> {
+        group_norm_backward(x, gamma, stats, y, dy, relu, acc)
     }
     fn relu_forward(&mut self, x: &Tensor<R>) -> Tensor<R> {
         relu_forward(x)
@@ -460,19 +166,9 @@ impl<R: Real> Backend for CpuBackend<R> {
         idx: &Self::I,
         rows: usize,
         x: &Tensor<R>,
+        acc: Option<Tensor<R>>,
     ) -> Tensor<R> {
-        csr_gather_sum(offsets, idx, rows, x)
-    }
-    fn csr_gather_sum_add(
-        &mut self,
-        offsets: &Self::I,
-        idx: &Self::I,
-        rows: usize,
-        x: &Tensor<R>,
-        mut acc: Tensor<R>,
-    ) -> Tensor<R> {
-        add_assign(&mut acc, &csr_gather_sum(offsets, idx, rows, x));
-        acc
+        csr_gather_sum(offsets, idx, rows, x, acc)
     }
     fn pair_add(
         &mut self,
@@ -524,21 +220,9 @@ impl<R: Real> Backend for CpuBackend<R> {
         ws: &[&Tensor<R>],
         rels: &CpuRels,
         dy: &Tensor<R>,
-        need_dx: bool,
-    ) -> (Option<Tensor<R>>, Vec<Tensor<R>>) {
-        lane_conv_backward(x, ws, &rels.fwd, &rels.bwd, dy, need_dx)
-    }
-    fn lane_conv_backward_add(
-        &mut self,
-        x: &Tensor<R>,
-        ws: &[&Tensor<R>],
-        rels: &CpuRels,
-        dy: &Tensor<R>,
-        mut acc: Tensor<R>,
-    ) -> (Tensor<R>, Vec<Tensor<R>>) {
-        let (dx, dws) = lane_conv_backward(x, ws, &rels.fwd, &rels.bwd, dy, true);
-        add_assign(&mut acc, &dx.expect("dx asked"));
-        (acc, dws)
+        dx: DxInto<Tensor<R>>,
+    ) -> LaneConvGrads<Tensor<R>> {
+        lane_conv_backward(x, ws, &rels.fwd, &rels.bwd, dy, dx)
     }
     fn pred_loss(
         &mut self,

@@ -13,7 +13,10 @@ pub use context::{list_adapters, AdapterSummary, GpuContext};
 pub use pool::PoolStats;
 
 use crate::backend::Csr;
-use crate::backend::{AdamParams, Backend, LossInputs, LossParams};
+use crate::backend::{
+    AdamParams, Backend, Conv1dGrads, DxInto, GroupNormGrads, LaneConvGrads, LinearGrads,
+    LossInputs, LossParams,
+};
 use pool::{Pool, PoolBuf};
 use std::collections::HashMap;
 use std::num::NonZeroU64;
@@ -1614,23 +1617,16 @@ impl Backend for GpuBackend {
         x: &GpuTensor,
         w: &GpuTensor,
         dy: &GpuTensor,
-        need_dx: bool,
+        dx: DxInto<GpuTensor>,
         bias: bool,
-    ) -> (Option<GpuTensor>, GpuTensor, Option<GpuTensor>) {
-        let dx = need_dx.then(|| self.alloc(&x.shape, "linear dx"));
-        self.linear_bwd(x, w, dy, dx, false, bias)
-    }
-    fn linear_backward_add(
-        &mut self,
-        x: &GpuTensor,
-        w: &GpuTensor,
-        dy: &GpuTensor,
-        acc: GpuTensor,
-        bias: bool,
-    ) -> (GpuTensor, GpuTensor, Option<GpuTensor>) {
-        let acc = self.grad_acc(acc, x);
-        let (dx, dw, db) = self.linear_bwd(x, w, dy, Some(acc), true, bias);
-        (dx.expect("dx given"), dw, db)
+    ) -> LinearGrads<GpuTensor> {
+        let (dx, add) = match dx {
+            DxInto::Skip => (None, false),
+            DxInto::New => (Some(self.alloc(&x.shape, "linear dx")), false),
+            DxInto::Add(acc) => (Some(self.grad_acc(acc, x)), true),
+        };
+        let (dx, dw, db) = self.linear_bwd(x, w, dy, dx, add, bias);
+        LinearGrads { dx, dw, db }
     }
 
     fn conv1d_forward(&mut self, x: &GpuTensor, w: &GpuTensor, stride: usize) -> GpuTensor {
@@ -1658,22 +1654,15 @@ impl Backend for GpuBackend {
         w: &GpuTensor,
         dy: &GpuTensor,
         stride: usize,
-        need_dx: bool,
-    ) -> (Option<GpuTensor>, GpuTensor) {
-        let dx = need_dx.then(|| self.alloc(&x.shape, "conv1d dx"));
-        self.conv1d_bwd(x, w, dy, stride, dx, false)
-    }
-    fn conv1d_backward_add(
-        &mut self,
-        x: &GpuTensor,
-        w: &GpuTensor,
-        dy: &GpuTensor,
-        stride: usize,
-        acc: GpuTensor,
-    ) -> (GpuTensor, GpuTensor) {
-        let acc = self.grad_acc(acc, x);
-        let (dx, dw) = self.conv1d_bwd(x, w, dy, stride, Some(acc), true);
-        (dx.expect("dx given"), dw)
+        dx: DxInto<GpuTensor>,
+    ) -> Conv1dGrads<GpuTensor> {
+        let (dx, add) = match dx {
+            DxInto::Skip => (None, false),
+            DxInto::New => (Some(self.alloc(&x.shape, "conv1d dx")), false),
+            DxInto::Add(acc) => (Some(self.grad_acc(acc, x)), true),
+        };
+        let (dx, dw) = self.conv1d_bwd(x, w, dy, stride, dx, add);
+        Conv1dGrads { dx, dw }
     }
 
     fn group_norm_forward(
@@ -1714,22 +1703,14 @@ impl Backend for GpuBackend {
         y: &GpuTensor,
         dy: &GpuTensor,
         relu: bool,
-    ) -> (GpuTensor, GpuTensor, GpuTensor) {
-        let dx = self.alloc(&x.shape, "group_norm dx");
-        self.group_norm_bwd(x, gamma, stats, y, dy, relu, dx, false)
-    }
-    fn group_norm_backward_add(
-        &mut self,
-        x: &GpuTensor,
-        gamma: &GpuTensor,
-        stats: &GpuTensor,
-        y: &GpuTensor,
-        dy: &GpuTensor,
-        relu: bool,
-        acc: GpuTensor,
-    ) -> (GpuTensor, GpuTensor, GpuTensor) {
-        let acc = self.grad_acc(acc, x);
-        self.group_norm_bwd(x, gamma, stats, y, dy, relu, acc, true)
+        acc: Option<GpuTensor>,
+    ) -> GroupNormGrads<GpuTensor> {
+        let (dx, add) = match acc {
+            Some(acc) => (self.grad_acc(acc, x), true),
+            None => (self.alloc(&x.shape, "group_norm dx"), false),
+        };
+        let (dx, dgamma, dbeta) = self.group_norm_bwd(x, gamma, stats, y, dy, relu, dx, add);
+        GroupNormGrads { dx, dgamma, dbeta }
     }
 
     fn relu_forward(&mut self, x: &GpuTensor) -> GpuTensor {
@@ -1817,27 +1798,20 @@ impl Backend for GpuBackend {
         idx: &GpuIdx,
         rows: usize,
         x: &GpuTensor,
+        acc: Option<GpuTensor>,
     ) -> GpuTensor {
-        let mut shape = x.shape.clone();
-        shape[0] = rows;
-        let y = self.alloc(&shape, "csr_gather_sum output");
-        self.gather_into(offsets, idx, rows, x.cols(), x, &y, false);
-        y
-    }
-    fn csr_gather_sum_add(
-        &mut self,
-        offsets: &GpuIdx,
-        idx: &GpuIdx,
-        rows: usize,
-        x: &GpuTensor,
-        acc: GpuTensor,
-    ) -> GpuTensor {
-        let mut acc = acc;
+        let Some(mut acc) = acc else {
+            let mut shape = x.shape.clone();
+            shape[0] = rows;
+            let y = self.alloc(&shape, "csr_gather_sum output");
+            self.gather_into(offsets, idx, rows, x.cols(), x, &y, false);
+            return y;
+        };
         self.make_unique(&mut acc);
         assert_eq!(
             acc.len(),
             rows * x.cols(),
-            "csr_gather_sum_add: accumulator size"
+            "csr_gather_sum: accumulator size"
         );
         self.gather_into(offsets, idx, rows, x.cols(), x, &acc, true);
         acc
@@ -2123,29 +2097,28 @@ impl Backend for GpuBackend {
         ws: &[&GpuTensor],
         rels: &GpuRels,
         dy: &GpuTensor,
-        need_dx: bool,
-    ) -> (Option<GpuTensor>, Vec<GpuTensor>) {
-        let dx = need_dx.then(|| self.alloc(&x.shape, "lane_conv dx"));
-        self.lane_conv_bwd(x, ws, rels, dy, dx, false)
-    }
-    fn lane_conv_backward_add(
-        &mut self,
-        x: &GpuTensor,
-        ws: &[&GpuTensor],
-        rels: &GpuRels,
-        dy: &GpuTensor,
-        acc: GpuTensor,
-    ) -> (GpuTensor, Vec<GpuTensor>) {
-        let acc = self.grad_acc(acc, x);
-        if rels.chunks.len() > 1 {
-            // Chunks add in turn (acc + c₀ + c₁ would round unlike acc + (c₀ + c₁)): sum the
-            // chunks first, then add them to the gradient in place.
-            let (dx, dws) = self.lane_conv_backward(x, ws, rels, dy, true);
-            self.add_acc(&acc, &dx.expect("dx asked"));
-            return (acc, dws);
-        }
-        let (dx, dws) = self.lane_conv_bwd(x, ws, rels, dy, Some(acc), true);
-        (dx.expect("dx given"), dws)
+        dx: DxInto<GpuTensor>,
+    ) -> LaneConvGrads<GpuTensor> {
+        let (dx, dws) = match dx {
+            DxInto::Skip => self.lane_conv_bwd(x, ws, rels, dy, None, false),
+            DxInto::New => {
+                let dx = self.alloc(&x.shape, "lane_conv dx");
+                self.lane_conv_bwd(x, ws, rels, dy, Some(dx), false)
+            }
+            DxInto::Add(acc) => {
+                let acc = self.grad_acc(acc, x);
+                if rels.chunks.len() > 1 {
+                    // Chunks add in turn (acc + c₀ + c₁ would round unlike acc + (c₀ + c₁)):
+                    // sum the chunks first, then add them to the gradient in place.
+                    let g = self.lane_conv_backward(x, ws, rels, dy, DxInto::New);
+                    self.add_acc(&acc, &g.dx.expect("dx asked"));
+                    (Some(acc), g.dws)
+                } else {
+                    self.lane_conv_bwd(x, ws, rels, dy, Some(acc), true)
+                }
+            }
+        };
+        LaneConvGrads { dx, dws }
     }
 
     fn pred_loss(
@@ -2245,8 +2218,7 @@ impl Backend for GpuBackend {
         self.make_unique(m);
         self.make_unique(v);
         // Bias corrections in f64 then rounded, exactly as the CPU step.
-        let bc1 = 1.0 - (p.beta1 as f64).powi(p.step as i32);
-        let bc2 = 1.0 - (p.beta2 as f64).powi(p.step as i32);
+        let (bc1, bc2) = p.bias_corrections();
         let params = [
             f((p.lr as f64 / bc1) as f32),
             f(bc2.sqrt() as f32),
@@ -2301,8 +2273,7 @@ impl Backend for GpuBackend {
         let va = self.pack_in_place(v, &starts, total);
         let grefs: Vec<&GpuTensor> = grads.iter().collect();
         let ga = self.pack_copy(&grefs, &starts, total);
-        let bc1 = 1.0 - (p.beta1 as f64).powi(p.step as i32);
-        let bc2 = 1.0 - (p.beta2 as f64).powi(p.step as i32);
+        let (bc1, bc2) = p.bias_corrections();
         let params_u = [
             f((p.lr as f64 / bc1) as f32),
             f(bc2.sqrt() as f32),
