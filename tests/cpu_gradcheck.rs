@@ -154,7 +154,11 @@ fn group_norm_on_rows_and_on_conv_maps_with_and_without_relu() {
             let bet = rand_t(&mut g, &[c]);
             let r = rand_t(&mut g, &shape);
             let (y, st) = cpu::group_norm_forward(&x, &gam, &bet, None, relu);
-            let GroupNormGrads { dx, dgamma: dg, dbeta: db } = cpu::group_norm_backward(&x, &gam, &st, &y, &r, relu, None);
+            let GroupNormGrads {
+                dx,
+                dgamma: dg,
+                dbeta: db,
+            } = cpu::group_norm_backward(&x, &gam, &st, &y, &r, relu, None);
             let f =
                 |x: &T, gm: &T, bt: &T| dot(&cpu::group_norm_forward(x, gm, bt, None, relu).0, &r);
             check("gn dx", &x, &dx, &|x| f(x, &gam, &bet), 1e-6);
@@ -195,7 +199,11 @@ fn group_norm_with_fused_residual_and_relu() {
             } else {
                 w.clone()
             };
-            let GroupNormGrads { dx, dgamma: dg, dbeta: db } = cpu::group_norm_backward(&x, &gam, &st, &y, &d, false, None);
+            let GroupNormGrads {
+                dx,
+                dgamma: dg,
+                dbeta: db,
+            } = cpu::group_norm_backward(&x, &gam, &st, &y, &d, false, None);
             let f = |x: &T, gm: &T, bt: &T, rs: &T| {
                 dot(&cpu::group_norm_forward(x, gm, bt, Some(rs), relu).0, &w)
             };

@@ -217,7 +217,11 @@ fn gn_case<B: Backend>(be: &mut B, n: usize, l: usize, c: usize, relu: bool) -> 
     let bt = be.upload(&rnd(s + 2, c, -0.5, 0.5), &[c]);
     let dy = be.upload(&rnd(s + 3, n * l * c, -1.0, 1.0), &[n, l * c]);
     let (y, st) = be.group_norm_forward(&x, &gm, &bt, None, relu);
-    let GroupNormGrads { dx, dgamma: dg, dbeta: db } = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, None);
+    let GroupNormGrads {
+        dx,
+        dgamma: dg,
+        dbeta: db,
+    } = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, None);
     let mut v = Vec::new();
     // The fused residual epilogue, and its backward as the tape runs it.
     let r = be.upload(&rnd(s + 4, n * l * c, -1.5, 1.5), &[n, l * c]);
@@ -227,7 +231,11 @@ fn gn_case<B: Backend>(be: &mut B, n: usize, l: usize, c: usize, relu: bool) -> 
     } else {
         dy.clone()
     };
-    let GroupNormGrads { dx: dxr, dgamma: dgr, dbeta: dbr } = be.group_norm_backward(&x, &gm, &str_, &yr, &dr, false, None);
+    let GroupNormGrads {
+        dx: dxr,
+        dgamma: dgr,
+        dbeta: dbr,
+    } = be.group_norm_backward(&x, &gm, &str_, &yr, &dr, false, None);
     out(be, &mut v, "y+res", &yr, Tol::Elem(2e-5));
     out(be, &mut v, "dres", &dr, Tol::Elem(2e-5));
     out(be, &mut v, "dx (res)", &dxr, Tol::Rel(5e-5));

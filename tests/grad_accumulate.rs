@@ -74,10 +74,18 @@ fn cases<B: Backend>(be: &mut B) -> Case {
                 let g2 = be.linear_backward(&x, &w, &dy, DxInto::Skip, true);
                 assert!(g2.dx.is_none(), "linear: dx skipped");
                 assert_eq!(be.download(&g.dw), be.download(&g2.dw), "linear dw");
-                assert_eq!(be.download(&g.db.unwrap()), be.download(&g2.db.unwrap()), "db");
+                assert_eq!(
+                    be.download(&g.db.unwrap()),
+                    be.download(&g2.db.unwrap()),
+                    "db"
+                );
                 g.dx.expect("linear: dx added")
             },
-            &|be| be.linear_backward(&x, &w, &dy, DxInto::New, false).dx.unwrap(),
+            &|be| {
+                be.linear_backward(&x, &w, &dy, DxInto::New, false)
+                    .dx
+                    .unwrap()
+            },
         ));
     }
     // A long reduction (k = 4096 rows into dx of 8 columns: split-K on the GPU).
@@ -95,7 +103,11 @@ fn cases<B: Backend>(be: &mut B) -> Case {
                 let g = be.linear_backward(&x, &w, &dy, DxInto::Add(acc), false);
                 g.dx.unwrap()
             },
-            &|be| be.linear_backward(&x, &w, &dy, DxInto::New, false).dx.unwrap(),
+            &|be| {
+                be.linear_backward(&x, &w, &dy, DxInto::New, false)
+                    .dx
+                    .unwrap()
+            },
         ));
     }
     // conv1d, stride 1 and 2.
@@ -140,8 +152,16 @@ fn cases<B: Backend>(be: &mut B) -> Case {
             &|be, acc| {
                 let g = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, Some(acc));
                 let g2 = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, None);
-                assert_eq!(be.download(&g.dgamma), be.download(&g2.dgamma), "group_norm dγ");
-                assert_eq!(be.download(&g.dbeta), be.download(&g2.dbeta), "group_norm dβ");
+                assert_eq!(
+                    be.download(&g.dgamma),
+                    be.download(&g2.dgamma),
+                    "group_norm dγ"
+                );
+                assert_eq!(
+                    be.download(&g.dbeta),
+                    be.download(&g2.dbeta),
+                    "group_norm dβ"
+                );
                 g.dx
             },
             &|be| be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, None).dx,
