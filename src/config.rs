@@ -172,7 +172,7 @@ pub enum InitRng {
     /// PyTorch does).
     #[default]
     Torch,
-    /// ChaCha8 seeded with the seed, tensors in state_dict order (the draws of sessions 1–4).
+    /// ChaCha8 seeded with the seed, tensors in state_dict order (the draws of earlier versions).
     Chacha,
 }
 
@@ -198,6 +198,43 @@ pub struct Config {
 const MAX_WIDTH: usize = 1 << 14;
 const MAX_LIST: usize = 64;
 const MAX_STEPS: usize = 100_000;
+/// Largest parameter tensor accepted (elements): GPU kernels index with 32-bit integers.
+pub const MAX_TENSOR_ELEMENTS: u64 = (1 << 31) - 1;
+/// Bytes per parameter while training: the value, its gradient and Adam's two moments (f32).
+pub const TRAIN_BYTES_PER_PARAM: u64 = 16;
+/// Largest training state accepted (parameters, gradients, Adam moments), 32 GiB: about 50 000
+/// times the default model, far beyond what one GPU or host trains.
+pub const MAX_TRAIN_STATE_BYTES: u64 = 32 << 30;
+/// Largest batch accepted from the command line (scenarios per step).
+pub const MAX_BATCH_SIZE: usize = 1 << 16;
+
+/// Checks a batch size given on the command line: 1 to [`MAX_BATCH_SIZE`] scenarios.
+/// (0 used to run as batch 1 without a word.)
+pub fn validate_batch_size(n: usize) -> anyhow::Result<()> {
+    if n == 0 || n > MAX_BATCH_SIZE {
+        anyhow::bail!("batch size = {n}: expected 1 to {MAX_BATCH_SIZE} scenarios");
+    }
+    Ok(())
+}
+
+/// Parameter count of a model config, and its largest tensor (name, elements); the shapes
+/// are those of `model::params::param_specs`. Counted in u64 so a hostile width cannot wrap.
+pub fn param_count(m: &ModelConfig) -> (u64, (String, u64)) {
+    let mut total = 0u64;
+    let mut largest = (String::new(), 0u64);
+    for (name, shape) in crate::model::params::param_specs(m) {
+        let n = shape.iter().fold(1u64, |a, &d| a.saturating_mul(d as u64));
+        total = total.saturating_add(n);
+        if n > largest.1 {
+            largest = (name, n);
+        }
+    }
+    (total, largest)
+}
+
+fn gib(bytes: u64) -> f64 {
+    bytes as f64 / (1u64 << 30) as f64
+}
 
 impl Config {
     /// Parses a TOML (or, with `is_json`, JSON) config text and validates it.
@@ -254,6 +291,27 @@ impl Config {
                 bail!("{name} = {r}: expected a positive finite distance");
             }
         }
+        // Sizes that pass one by one can still need terabytes together (channels = 16384 needs
+        // ~5e10 parameters): refuse before anything is allocated.
+        let (total, (big_name, big_n)) = param_count(m);
+        if big_n > MAX_TENSOR_ELEMENTS {
+            bail!(
+                "model: parameter {big_name} would have {big_n} elements, at most {MAX_TENSOR_ELEMENTS} \
+                 (2^31 - 1) supported: reduce model.channels ({}) or the other sizes",
+                m.channels
+            );
+        }
+        let bytes = total.saturating_mul(TRAIN_BYTES_PER_PARAM);
+        if bytes > MAX_TRAIN_STATE_BYTES {
+            bail!(
+                "model: {total} parameters would need {:.1} GiB for parameters, gradients and Adam \
+                 state ({TRAIN_BYTES_PER_PARAM} bytes each), at most {:.0} GiB supported: reduce \
+                 model.channels ({}) or the other sizes",
+                gib(bytes),
+                gib(MAX_TRAIN_STATE_BYTES),
+                m.channels
+            );
+        }
         let r = self.augment.rot_deg;
         if !(r.is_finite() && (0.0..=180.0).contains(&r)) {
             bail!("augment.rot_deg = {r}: expected 0 to 180 degrees");
@@ -266,9 +324,12 @@ impl Config {
             ("loss.cls_th", l.cls_th),
             ("loss.cls_ignore", l.cls_ignore),
         ] {
-            if !v.is_finite() {
-                bail!("{name} = {v}: expected a finite number");
+            if !(v.is_finite() && v >= 0.0) {
+                bail!("{name} = {v}: expected a finite number >= 0");
             }
+        }
+        if l.cls_coef == 0.0 && l.reg_coef == 0.0 {
+            bail!("loss.cls_coef and loss.reg_coef are both 0: the loss would be constant (expected at least one > 0)");
         }
         let o = &self.optim;
         if o.lr.is_empty() || o.lr.len() > 10_000 {
@@ -283,6 +344,27 @@ impl Config {
         }
         if let Some(v) = o.lr.iter().chain(&o.lr_epochs).find(|v| !v.is_finite()) {
             bail!("optim.lr / optim.lr_epochs contain {v}: expected finite numbers");
+        }
+        // A zero or negative rate freezes or reverses training without an error. Only a cosine
+        // floor may be 0: the schedule reaches it at its very end.
+        let cosine = o.schedule == LrSchedule::Cosine;
+        if let Some((i, v)) =
+            o.lr.iter()
+                .enumerate()
+                .find(|&(i, &v)| v < 0.0 || (v == 0.0 && !(cosine && i == 1)))
+        {
+            bail!("optim.lr[{i}] = {v}: expected a learning rate > 0");
+        }
+        if let Some((i, v)) = o.lr_epochs.iter().enumerate().find(|(_, &v)| v < 0.0) {
+            bail!("optim.lr_epochs[{i}] = {v}: expected an epoch >= 0");
+        }
+        if let Some(i) = (1..o.lr_epochs.len()).find(|&i| o.lr_epochs[i] <= o.lr_epochs[i - 1]) {
+            bail!(
+                "optim.lr_epochs = {:?}: expected strictly increasing epochs (entry {i}, {}, is not above {})",
+                o.lr_epochs,
+                o.lr_epochs[i],
+                o.lr_epochs[i - 1]
+            );
         }
         if o.schedule == LrSchedule::Cosine && (o.lr.len() != 2 || o.lr_epochs[0] <= 0.0) {
             bail!(

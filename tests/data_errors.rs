@@ -225,3 +225,33 @@ fn bad_box_table_is_named() {
     let e = err_of(load_city_map(&p));
     assert!(e.contains("42") && e.contains("row 1"), "{e}");
 }
+
+#[test]
+fn non_finite_node_coordinate_names_node_and_line() {
+    for bad in ["nan", "inf", "-inf", "1e309", "1e308"] {
+        let xml = XML_OK.replace(r#"x="10.0""#, &format!(r#"x="{bad}""#));
+        let e = err_of(parse_vector_map_xml(&xml, "coords.xml"));
+        assert!(
+            e.contains("coords.xml:4") && e.contains("<node id=1") && e.contains(bad),
+            "{e}"
+        );
+    }
+}
+
+#[test]
+fn two_agent_tracks_are_an_error() {
+    let s = csv(30).replace(",B,AV,", ",B,AGENT,");
+    let e = err_of(parse_csv("agents.csv", &s, 20));
+    assert!(
+        e.contains("agents.csv") && e.contains("two tracks with OBJECT_TYPE AGENT"),
+        "{e}"
+    );
+    assert!(e.contains("A (line 2)") && e.contains("B (line 3)"), "{e}");
+}
+
+#[test]
+fn coordinate_beyond_the_city_frame_is_an_error() {
+    let s = csv(30).replacen("0,4,PIT", "0,1e308,PIT", 1);
+    let e = err_of(parse_csv("far.csv", &s, 20));
+    assert!(e.contains("far.csv:3") && e.contains("Y is 1e308"), "{e}");
+}

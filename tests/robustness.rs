@@ -307,8 +307,11 @@ fn av2_map_json_hostile() {
             r#"[{"x": -1e308, "y": 1e308}, {"x": 1e308, "y": -1e308}]"#
         )
     );
-    let map = parse_map_json(&huge, "m.json", "c").unwrap();
-    let _ = map.lanes_in_bbox(0.0, 0.0, 100.0);
+    // Finite in f64 but inf in f32: refused, naming the lane.
+    has(
+        &err_of(parse_map_json(&huge, "m.json", "c")),
+        &["m.json", "lane 5", "beyond"],
+    );
     let noid = r#"{"lane_segments": {"abc": {"left_lane_boundary": []}}}"#;
     has(
         &err_of(parse_map_json(noid, "m.json", "c")),

@@ -4,7 +4,8 @@
 //! time differences must not be used). Tracks are the (TRACK_ID, OBJECT_TYPE) groups in sorted
 //! order, rows in file order, as the reference's `groupby` gives them.
 
-use super::map_av1::MapStore;
+use super::fsutil;
+use super::map_av1::{coord_error, MapStore};
 use super::preprocess::{preprocess, PreprocessConfig, Sequence, Track};
 use super::Scenario;
 use anyhow::{anyhow, bail, Context, Result};
@@ -84,9 +85,20 @@ pub fn parse_csv(name: &str, text: &str, min_steps: usize) -> Result<Sequence> {
             }
             Ok(v)
         };
+        let coord = |k: usize| -> Result<f64> {
+            let v = num(k)?;
+            if let Some(why) = coord_error(v) {
+                bail!(
+                    "{name}:{line_no}: {} is {} ({why})",
+                    COLUMNS[k],
+                    f[idx[k]].trim()
+                );
+            }
+            Ok(v)
+        };
         let ts = num(0)?;
-        let x = num(3)?;
-        let y = num(4)?;
+        let x = coord(3)?;
+        let y = coord(4)?;
         let c = f[idx[5]].trim();
         match &city {
             None => city = Some(c.to_string()),
@@ -140,7 +152,18 @@ pub fn parse_csv(name: &str, text: &str, min_steps: usize) -> Result<Sequence> {
             steps.push(s);
             xy.push([r.x, r.y]);
         }
-        if agent.is_none() && key.1 == "AGENT" {
+        if key.1 == "AGENT" {
+            // Exactly one track is forecast: a second one would be dropped without a word.
+            if let Some(a) = agent {
+                let first: &Track = &tracks[a];
+                bail!(
+                    "{name}: two tracks with OBJECT_TYPE AGENT, {} (line {}) and {} (line {}): exactly one expected",
+                    first.track_id,
+                    groups[&(first.track_id.as_str(), "AGENT")].0,
+                    key.0,
+                    first_line
+                );
+            }
             agent = Some(tracks.len());
         }
         tracks.push(Track {
@@ -162,8 +185,7 @@ pub fn parse_csv(name: &str, text: &str, min_steps: usize) -> Result<Sequence> {
 
 /// Reads one forecasting CSV file (at least 20 timestamps: a test-split file has exactly 20).
 pub fn read_csv(path: &Path) -> Result<Sequence> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("reading forecasting CSV {}", path.display()))?;
+    let text = fsutil::read_regular_to_string(path).context("forecasting CSV")?;
     parse_csv(&path.display().to_string(), &text, 20)
 }
 
@@ -176,7 +198,9 @@ pub fn load_scenario(path: &Path, maps: &MapStore, cfg: &PreprocessConfig) -> Re
     preprocess(&seq, &map, cfg)
 }
 
-/// Sorted `*.{ext}` files of a folder.
+/// Sorted `*.{ext}` entries of a folder, sub-folders excluded. Other entries that are not
+/// regular files (a FIFO, a dangling link) are listed too: their readers refuse them, so they
+/// show up in the skip report instead of vanishing.
 pub fn list_files(dir: &Path, ext: &str) -> Result<Vec<PathBuf>> {
     let rd = std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))?;
     let mut out = Vec::new();
@@ -184,7 +208,7 @@ pub fn list_files(dir: &Path, ext: &str) -> Result<Vec<PathBuf>> {
         let p = e
             .with_context(|| format!("listing {}", dir.display()))?
             .path();
-        if p.is_file() && p.extension().is_some_and(|x| x == ext) {
+        if !p.is_dir() && p.extension().is_some_and(|x| x == ext) {
             out.push(p);
         }
     }

@@ -8,7 +8,8 @@
 //! the heading change (> 45° left / right, the rule of the rebuilt AV1 maps) and control is
 //! false. References to lanes outside the local map are dropped.
 
-use super::map_av1::{Lane, LaneMap, TurnDirection};
+use super::fsutil;
+use super::map_av1::{coord_error, Lane, LaneMap, TurnDirection};
 use super::preprocess::{preprocess, PreprocessConfig, Sequence, Track};
 use super::Scenario;
 use anyhow::{anyhow, bail, Context, Result};
@@ -116,12 +117,24 @@ fn points3(v: &serde_json::Value, what: &str) -> Result<Vec<[f64; 3]>> {
         .as_array()
         .ok_or_else(|| anyhow!("{what}: expected a list of points"))?;
     a.iter()
-        .map(|p| {
-            let g = |k: &str| {
-                p[k].as_f64()
-                    .ok_or_else(|| anyhow!("{what}: point without numeric {k}"))
+        .enumerate()
+        .map(|(i, p)| {
+            let g = |k: &str| -> Result<f64> {
+                let v = p[k]
+                    .as_f64()
+                    .ok_or_else(|| anyhow!("{what}: point without numeric {k}"))?;
+                // 1e308 is finite in f64 but inf once stored as f32; z enters the arc lengths.
+                if let Some(why) = coord_error(v) {
+                    bail!("{what}: point {i}: {k} = {v}: {why}");
+                }
+                Ok(v)
             };
-            Ok([g("x")?, g("y")?, p["z"].as_f64().unwrap_or(0.0)])
+            // A missing or non-numeric z counts as 0 (AV1-style 2-D points).
+            let z = match p["z"].as_f64() {
+                Some(_) => g("z")?,
+                None => 0.0,
+            };
+            Ok([g("x")?, g("y")?, z])
         })
         .collect()
 }
@@ -135,7 +148,7 @@ fn ids(v: &serde_json::Value) -> Vec<i64> {
 /// Reads a `log_map_archive_*.json` into a lane map (lanes in ascending id order).
 pub fn read_map_json(path: &Path, city: &str) -> Result<LaneMap> {
     let what = path.display().to_string();
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading AV2 map {what}"))?;
+    let text = fsutil::read_regular_to_string(path).context("AV2 map")?;
     parse_map_json(&text, &what, city)
 }
 
@@ -234,7 +247,7 @@ fn field_i64(f: &Field) -> Option<i64> {
 /// other tracks follow in track-id order; steps are the `timestep` column.
 pub fn read_scenario_parquet(path: &Path) -> Result<Sequence> {
     let what = path.display().to_string();
-    let file = std::fs::File::open(path).with_context(|| format!("opening {what}"))?;
+    let file = fsutil::open_regular(path)?;
     parse_scenario_parquet(file, &what)
 }
 
@@ -265,6 +278,8 @@ pub fn parse_scenario_parquet<R: ChunkReader + 'static>(source: R, what: &str) -
     }
     let mut tracks: HashMap<String, Obs> = HashMap::new();
     let mut focal: Option<String> = None;
+    // Tracks marked focal by object_category 3, in first-row order (at most two kept).
+    let mut cat_focal: Vec<String> = Vec::new();
     let mut city = String::new();
     let mut scenario_id = String::new();
     let mut all_steps: HashSet<u32> = HashSet::new();
@@ -273,6 +288,7 @@ pub fn parse_scenario_parquet<R: ChunkReader + 'static>(source: R, what: &str) -
     for (i, row) in rows.enumerate() {
         let row = row.with_context(|| format!("{what}: row {i}"))?;
         let (mut tid, mut ty, mut ts, mut x, mut y) = (None, None, None, None, None);
+        let (mut row_focal, mut category) = (None, None);
         for (name, f) in row.get_column_iter() {
             match name.as_str() {
                 "track_id" => tid = field_str(f),
@@ -280,7 +296,8 @@ pub fn parse_scenario_parquet<R: ChunkReader + 'static>(source: R, what: &str) -
                 "timestep" => ts = field_i64(f),
                 "position_x" => x = field_f64(f),
                 "position_y" => y = field_f64(f),
-                "focal_track_id" if focal.is_none() => focal = field_str(f),
+                "focal_track_id" => row_focal = field_str(f),
+                "object_category" => category = field_i64(f),
                 "city" if city.is_empty() => city = field_str(f).unwrap_or_default(),
                 "scenario_id" if scenario_id.is_empty() => {
                     scenario_id = field_str(f).unwrap_or_default()
@@ -298,6 +315,25 @@ pub fn parse_scenario_parquet<R: ChunkReader + 'static>(source: R, what: &str) -
         if !x.is_finite() || !y.is_finite() {
             bail!("{what}: row {i}: track {tid} at timestep {ts}: position is not finite");
         }
+        if let Some(why) = [x, y].into_iter().find_map(coord_error) {
+            bail!("{what}: row {i}: track {tid} at timestep {ts}: position ({x}, {y}) is {why}");
+        }
+        // One scenario forecasts one focal track: a second one would be ignored silently.
+        match (&focal, row_focal) {
+            (None, f) => focal = f,
+            (Some(a), Some(b)) if *a != b => bail!(
+                "{what}: row {i}: focal_track_id {b} differs from {a} of the first row: one focal track expected"
+            ),
+            _ => {}
+        }
+        if category == Some(3) && !cat_focal.contains(&tid) {
+            if let Some(a) = cat_focal.first() {
+                bail!(
+                    "{what}: row {i}: tracks {a} and {tid} both have object_category 3 (focal): one focal track expected"
+                );
+            }
+            cat_focal.push(tid.clone());
+        }
         let ts = u32::try_from(ts).map_err(|_| anyhow!("{what}: row {i}: bad timestep {ts}"))?;
         let t = tracks.entry(tid.clone()).or_insert_with(|| Obs {
             ty: ty.unwrap_or_default(),
@@ -313,7 +349,12 @@ pub fn parse_scenario_parquet<R: ChunkReader + 'static>(source: R, what: &str) -
     }
     let focal = focal.ok_or_else(|| anyhow!("{what}: no focal_track_id column"))?;
     if !tracks.contains_key(&focal) {
-        bail!("{what}: focal track {focal} has no rows");
+        bail!("{what}: focal track {focal} (focal_track_id) has no rows");
+    }
+    if let Some(c) = cat_focal.first().filter(|c| **c != focal) {
+        bail!(
+            "{what}: focal_track_id is {focal} but track {c} has object_category 3 (focal): one focal track expected"
+        );
     }
     let mut keys: Vec<String> = tracks.keys().cloned().collect();
     keys.sort();

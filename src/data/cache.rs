@@ -308,8 +308,7 @@ pub fn write_shard(path: &Path, scenarios: &[Scenario]) -> Result<()> {
 
 /// Reads one shard through a memory map, verifying magic, version and checksums.
 pub fn read_shard(path: &Path) -> Result<Vec<Scenario>> {
-    let f =
-        std::fs::File::open(path).with_context(|| format!("opening shard {}", path.display()))?;
+    let f = super::fsutil::open_regular(path).context("cache shard")?;
     // SAFETY: shards are written once (temp + rename) and never modified in place; a
     // concurrent truncation would be caught by the checksums below or fault the mapping.
     let mm = unsafe { memmap2::Mmap::map(&f) }

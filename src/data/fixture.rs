@@ -67,15 +67,12 @@ fn edges(st: &SafeTensors<'_>, prefix: &str, what: &str) -> Result<EdgeList> {
 pub fn load_fixture_scenarios(dir: &Path) -> Result<Vec<Scenario>> {
     let st_path = dir.join("preprocessed.safetensors");
     let js_path = dir.join("preprocessed.json");
-    let bytes =
-        std::fs::read(&st_path).with_context(|| format!("reading {}", st_path.display()))?;
+    let bytes = super::fsutil::read_regular(&st_path)?;
     let what = st_path.display().to_string();
     let st = SafeTensors::deserialize(&bytes).map_err(|e| anyhow!("{what}: {e}"))?;
-    let js: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(&js_path)
-            .with_context(|| format!("reading {}", js_path.display()))?,
-    )
-    .with_context(|| format!("parsing {}", js_path.display()))?;
+    let js: serde_json::Value =
+        serde_json::from_str(&super::fsutil::read_regular_to_string(&js_path)?)
+            .with_context(|| format!("parsing {}", js_path.display()))?;
     let samples = js["samples"]
         .as_array()
         .ok_or_else(|| anyhow!("{}: no samples array", js_path.display()))?;

@@ -8,11 +8,27 @@
 //! The same [`LaneMap`] type carries the AV2 and synthetic maps (their box tables are computed
 //! with [`halluc_bbox`]), so that preprocessing is shared by every source.
 
+use super::fsutil;
 use anyhow::{anyhow, bail, Context, Result};
 use quick_xml::events::{BytesStart, Event};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
+
+/// Largest accepted magnitude of a city-frame coordinate (m). Real frames stay below 1e7 m;
+/// beyond this a value is garbage, and near f32::MAX it turns into inf once stored as f32.
+pub const MAX_COORD: f64 = 1e9;
+
+/// Why `v` is not a usable city-frame coordinate, or None if it is.
+pub fn coord_error(v: f64) -> Option<&'static str> {
+    if !v.is_finite() {
+        Some("not finite")
+    } else if v.abs() > MAX_COORD {
+        Some("beyond ±1e9 m, not a city-frame coordinate")
+    } else {
+        None
+    }
+}
 
 /// `turn_direction` of a lane segment.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -187,6 +203,18 @@ impl LaneMap {
             }
             if index.insert(l.id, i).is_some() {
                 bail!("{what}: lane id {} appears twice", l.id);
+            }
+            // Every source ends here (XML, AV2 JSON, synthetic): the last guard against
+            // points that would turn into NaN or inf in the f32 model inputs.
+            for (k, p) in l.centerline.iter().enumerate() {
+                for (axis, v) in [("x", p[0]), ("y", p[1])] {
+                    if let Some(why) = coord_error(v) {
+                        bail!(
+                            "{what}: lane {} centerline point {k}: {axis} = {v}: {why}",
+                            l.id
+                        );
+                    }
+                }
             }
         }
         for l in &lanes {
@@ -438,17 +466,24 @@ pub fn parse_vector_map_xml(text: &str, what: &str) -> Result<Vec<Lane>> {
                 match name.as_ref() {
                     b"node" => {
                         let attrs = attr_map(&e).map_err(|err| ctx(err.to_string()))?;
-                        let num = |k: &str| -> Result<f64> {
-                            let v = get(&attrs, k)
-                                .ok_or_else(|| ctx(format!("<node> without attribute {k}")))?;
-                            v.parse::<f64>()
-                                .map_err(|_| ctx(format!("<node> {k}={v:?} is not a number")))
-                        };
                         let id_s = get(&attrs, "id")
                             .ok_or_else(|| ctx("<node> without attribute id".into()))?;
                         let id: i64 = id_s
                             .parse()
                             .map_err(|_| ctx(format!("<node> id={id_s:?} is not an integer")))?;
+                        let num = |k: &str| -> Result<f64> {
+                            let v = get(&attrs, k)
+                                .ok_or_else(|| ctx(format!("<node> without attribute {k}")))?;
+                            let x = v
+                                .parse::<f64>()
+                                .map_err(|_| ctx(format!("<node> {k}={v:?} is not a number")))?;
+                            // As the CSV reader does: a NaN or inf point would poison every
+                            // scenario near it without naming the map.
+                            if let Some(why) = coord_error(x) {
+                                bail!(ctx(format!("<node id={id}>: {k}={v:?}: {why}")));
+                            }
+                            Ok(x)
+                        };
                         nodes.insert(id, [num("x")?, num("y")?]);
                     }
                     b"way" => {
@@ -543,8 +578,7 @@ pub fn parse_vector_map_xml(text: &str, what: &str) -> Result<Vec<Lane>> {
 
 /// Reads an Argoverse 1 vector map XML file into lanes (document order).
 pub fn read_vector_map_xml(path: &Path) -> Result<Vec<Lane>> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("reading vector map {}", path.display()))?;
+    let text = fsutil::read_regular_to_string(path).context("vector map")?;
     parse_vector_map_xml(&text, &path.display().to_string())
 }
 
@@ -657,7 +691,7 @@ pub fn read_box_table(dir: &Path, stem: &str) -> Result<Option<BoxTable>> {
     if !npy.exists() || !json.exists() {
         return Ok(None);
     }
-    let bytes = std::fs::read(&npy).with_context(|| format!("reading {}", npy.display()))?;
+    let bytes = fsutil::read_regular(&npy)?;
     let (vals, rows, cols) = parse_npy_f64_2d(&bytes, &npy.display().to_string())?;
     if cols != 4 {
         bail!(
@@ -669,8 +703,12 @@ pub fn read_box_table(dir: &Path, stem: &str) -> Result<Option<BoxTable>> {
         .chunks_exact(4)
         .map(|c| [c[0], c[1], c[2], c[3]])
         .collect();
-    let text =
-        std::fs::read_to_string(&json).with_context(|| format!("reading {}", json.display()))?;
+    // Checked after the row → lane id map is read, so the message can name the lane.
+    let bad_box = boxes
+        .iter()
+        .enumerate()
+        .find_map(|(r, b)| b.iter().find_map(|&v| coord_error(v).map(|w| (r, v, w))));
+    let text = fsutil::read_regular_to_string(&json)?;
     let map: HashMap<String, i64> = serde_json::from_str(&text).with_context(|| {
         format!(
             "{}: expected a JSON object {{\"row\": lane_id}}",
@@ -691,6 +729,13 @@ pub fn read_box_table(dir: &Path, stem: &str) -> Result<Option<BoxTable>> {
             .get(&row.to_string())
             .ok_or_else(|| anyhow!("{}: no entry for table row {row}", json.display()))?;
         ids.push(*id);
+    }
+    if let Some((row, v, why)) = bad_box {
+        bail!(
+            "{}: row {row} (lane {}) holds {v}: {why}",
+            npy.display(),
+            ids[row]
+        );
     }
     Ok(Some((boxes, ids)))
 }

@@ -11,6 +11,7 @@ pub mod av2;
 pub mod batch;
 pub mod cache;
 pub mod fixture;
+pub mod fsutil;
 pub mod lane_graph;
 pub mod map_av1;
 pub mod preprocess;

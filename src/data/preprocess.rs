@@ -256,5 +256,21 @@ pub fn preprocess(seq: &Sequence, map: &LaneMap, cfg: &PreprocessConfig) -> Resu
     }
     let (graph, _pairs) = build_lane_graph(map, &selected, &local, &cfg.graph);
     sc.graph = graph;
+    if let Some(w) = no_lane_warning(&sc) {
+        eprintln!("warning: {w}");
+    }
     Ok(sc)
+}
+
+/// The warning for a scenario without a lane node in its crop, or None. Real sequences always
+/// drive on mapped lanes, so an empty graph usually means the map of another city (or of
+/// another frame) was loaded under this city's name; the model would still train on it.
+pub fn no_lane_warning(sc: &Scenario) -> Option<String> {
+    (sc.graph.num_nodes == 0).then(|| {
+        format!(
+            "{}: no lane node of the map of city {} within the crop around the agent \
+             (is that city's map file the right one?)",
+            sc.id, sc.city
+        )
+    })
 }
