@@ -304,8 +304,9 @@ impl Config {
         let bytes = total.saturating_mul(TRAIN_BYTES_PER_PARAM);
         if bytes > MAX_TRAIN_STATE_BYTES {
             bail!(
-                "model: {total} parameters would need {:.1} GiB for parameters, gradients and Adam \
-                 state ({TRAIN_BYTES_PER_PARAM} bytes each), at most {:.0} GiB supported: reduce \
+                "model: {total} parameters: the model config needs {bytes} bytes of parameters, \
+                 gradients and Adam state ({:.1} GiB at {TRAIN_BYTES_PER_PARAM} bytes per \
+                 parameter), at most {MAX_TRAIN_STATE_BYTES} ({:.0} GiB) supported: reduce \
                  model.channels ({}) or the other sizes",
                 gib(bytes),
                 gib(MAX_TRAIN_STATE_BYTES),

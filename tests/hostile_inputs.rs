@@ -688,15 +688,16 @@ fn config_refuses_values_that_would_train_wrongly() {
         (
             "[model]\nchannels = 16384\nactor_widths = [32, 64, 16384]\n",
             &[
-                "parameters would need",
-                "GiB",
-                "at most 32 GiB",
+                "57463036585 parameters",
+                "needs 919408585360 bytes",
+                "856.3 GiB",
+                "at most 34359738368 (32 GiB)",
                 "model.channels (16384)",
             ],
         ),
         (
             "[model]\nchannels = 4096\nactor_widths = [4096]\npred_steps = 100000\n",
-            &["parameters would need", "model.channels (4096)"],
+            &["parameters: the model config needs", "model.channels (4096)"],
         ),
         (
             "[model]\nchannels = 16384\nactor_widths = [16384]\npred_steps = 100000\n",

@@ -157,9 +157,11 @@ fn xml_malformed_and_truncated() {
         &["m.xml:2", "attribute"],
     );
     let nan = "<m><node id=\"1\" x=\"NaN\" y=\"inf\" /><node id=\"2\" x=\"1\" y=\"1\" /><way lane_id=\"3\"><nd ref=\"1\"/><nd ref=\"2\"/></way></m>";
-    let lanes = parse_vector_map_xml(nan, "m.xml").unwrap();
-    let map = LaneMap::from_lanes("PIT", lanes, "m.xml").unwrap();
-    let _ = map.lanes_in_bbox(0.0, 0.0, 10.0);
+    // Refused like a NaN in a CSV, naming the node.
+    has(
+        &err_of(parse_vector_map_xml(nan, "m.xml")),
+        &["m.xml:1", "<node id=1>", "not finite"],
+    );
 }
 
 #[test]
