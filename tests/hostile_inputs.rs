@@ -697,7 +697,10 @@ fn config_refuses_values_that_would_train_wrongly() {
         ),
         (
             "[model]\nchannels = 4096\nactor_widths = [4096]\npred_steps = 100000\n",
-            &["parameters: the model config needs", "model.channels (4096)"],
+            &[
+                "parameters: the model config needs",
+                "model.channels (4096)",
+            ],
         ),
         (
             "[model]\nchannels = 16384\nactor_widths = [16384]\npred_steps = 100000\n",
