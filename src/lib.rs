@@ -11,6 +11,7 @@ pub mod eval;
 pub mod metrics;
 pub mod model;
 pub mod plot;
+pub mod precision;
 pub mod predict;
 pub mod reference_check;
 pub mod train;

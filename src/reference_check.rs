@@ -2,11 +2,12 @@
 //! LaneGCN produced on real Argoverse sequences (`shared/fixtures/official_lanegcn/`).
 
 use crate::backend::cpu::loss_from_terms;
-use crate::backend::{AdamParams, Backend};
+use crate::backend::AdamParams;
 use crate::config::{Config, ModelConfig};
 use crate::data::batch::Batch;
 use crate::data::Scenario;
 use crate::model::{DevBatch, LaneGcn, ParamSet};
+use crate::precision::{exact_pair_offsets, Dist, Exact};
 use anyhow::{anyhow, Context, Result};
 use serde::Serialize;
 use std::path::Path;
@@ -19,9 +20,13 @@ pub struct Item {
     pub max_rel: f64,
     pub tol: f64,
     /// How `tol` is applied: "rel_max1" = |d| ≤ tol·max(1, |ref|) per element; "abs";
-    /// "rel_tensor_max" = |d| ≤ tol·max|ref| of the tensor; "rel" = |d| ≤ tol·|ref|.
+    /// "rel_tensor_max" = |d| ≤ tol·max|ref| of the tensor; "rel" = |d| ≤ tol·|ref|;
+    /// "median_over_tensors" / "max_over_tensors": `max_rel` is that statistic of the
+    /// per-tensor rel_tensor_max deviations.
     pub mode: &'static str,
     pub pass: bool,
+    /// Shown for information only: never part of the verdict.
+    pub info: bool,
 }
 
 impl Item {
@@ -52,9 +57,60 @@ impl Item {
             tol,
             mode,
             pass,
+            info: false,
+        }
+    }
+    fn info(mut self) -> Item {
+        self.info = true;
+        self
+    }
+}
+
+/// Which arithmetic the checked backend uses, hence which yardstick applies.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Precision {
+    /// Judged against the float64 companion by the reference's own float32 deviation, or
+    /// per tensor against the float32 fixture where there is no companion.
+    #[default]
+    F32,
+    /// The CPU backend in f64: judged against the float64 companion to float64 rounding.
+    F64,
+}
+
+impl std::str::FromStr for Precision {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "f32" => Ok(Precision::F32),
+            "f64" => Ok(Precision::F64),
+            _ => anyhow::bail!("precision `{s}`: expected f32 or f64"),
         }
     }
 }
+
+/// Options of [`run`].
+#[derive(Clone, Debug, Default)]
+pub struct Options {
+    pub precision: Precision,
+}
+
+/// The items of a check and notes on what the fixture holds (missing optional files, gradients
+/// it does not carry): information, never a failure.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Report {
+    pub notes: Vec<String>,
+    pub items: Vec<Item>,
+}
+
+/// Tolerance of the f64 run against the float64 companion, relative to each tensor's
+/// largest value. Both sides sum in different orders over up to ~10⁴ terms per output
+/// through ~60 layers; float64 rounding of that stays near 1e-13, so 1e-9 leaves room for
+/// error growth and fails on any f32 rounding left on the path (≥ 1e-8).
+pub const F64_TOL: f64 = 1e-9;
+/// Absolute bound of the f64 `pred_net.cls.1.bias` gradient (analytically zero).
+pub const F64_ZERO_TOL: f64 = 1e-12;
+/// Margin over the reference's own float32 deviation from float64 (see [`run`]).
+pub const F32_MARGIN: f64 = 4.0;
 
 struct Fixture {
     bytes: Vec<u8>,
@@ -66,8 +122,22 @@ impl Fixture {
             bytes: std::fs::read(path).with_context(|| format!("reading {}", path.display()))?,
         })
     }
+    /// The file if it exists (an optional part of the fixture).
+    fn open_opt(path: &Path) -> Result<Option<Self>> {
+        if path.exists() {
+            Self::open(path).map(Some)
+        } else {
+            Ok(None)
+        }
+    }
     fn st(&self) -> Result<safetensors::SafeTensors<'_>> {
         safetensors::SafeTensors::deserialize(&self.bytes).map_err(|e| anyhow!("{e}"))
+    }
+    fn has(&self, name: &str) -> bool {
+        self.st().map(|st| st.tensor(name).is_ok()).unwrap_or(false)
+    }
+    fn names(&self) -> Result<Vec<String>> {
+        Ok(self.st()?.names().into_iter().cloned().collect())
     }
     fn f64s(&self, name: &str) -> Result<Vec<f64>> {
         let st = self.st()?;
@@ -79,6 +149,7 @@ impl Fixture {
                 .into_iter()
                 .map(|v| v as f64)
                 .collect(),
+            safetensors::Dtype::F64 => bytemuck::pod_collect_to_vec::<u8, f64>(t.data()),
             safetensors::Dtype::I64 => bytemuck::pod_collect_to_vec::<u8, i64>(t.data())
                 .into_iter()
                 .map(|v| v as f64)
@@ -88,169 +159,372 @@ impl Fixture {
     }
 }
 
+fn read_json(path: &Path) -> Result<serde_json::Value> {
+    serde_json::from_str(
+        &std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,
+    )
+    .with_context(|| format!("parsing {}", path.display()))
+}
+
 /// Modes of each actor sorted by descending score (stable, as torch.sort on distinct values).
-pub fn sort_modes(cls: &[f32], k: usize) -> Vec<Vec<usize>> {
+pub fn sort_modes<T: Copy + Into<f64>>(cls: &[T], k: usize) -> Vec<Vec<usize>> {
     cls.chunks(k)
         .map(|s| {
             let mut idx: Vec<usize> = (0..k).collect();
-            idx.sort_by(|&a, &b| s[b].total_cmp(&s[a]));
+            idx.sort_by(|&a, &b| s[b].into().total_cmp(&s[a].into()));
             idx
         })
         .collect()
 }
 
+/// The value a decimal constant held as f32 stands for: its shortest decimal form read as
+/// f64 (0.2f32 → 0.2, not 0.20000000298).
+fn decimal(x: f32) -> f64 {
+    format!("{x}").parse().unwrap_or(x as f64)
+}
+
 /// Compare the model parts (forward, loss, gradients, one Adam step) on the fixture's own
-/// preprocessed inputs. `scenarios` are the fixture samples with edges in stored order.
-pub fn check_model<B: Backend>(
+/// preprocessed inputs, at the backend's own precision (see [`run`]).
+pub fn check_model<B: Exact>(
     be: &mut B,
     dir: &Path,
     scenarios: &[Scenario],
 ) -> Result<Vec<Item>> {
+    let precision = if B::F64 {
+        Precision::F64
+    } else {
+        Precision::F32
+    };
+    Ok(run(be, dir, scenarios, &Options { precision })?.items)
+}
+
+/// The model check on any fixture of the official layout. `scenarios` are the fixture samples
+/// with edges in stored order. Required: `weights`, `outputs`, `grads` (any subset of the
+/// parameters) and `loss.json`; optional: `adam.json` and the float64 companion
+/// (`grads64`, `outputs64`, `f64.json`), each reported in the notes when absent.
+///
+/// The gradient verdict: with the companion, each gradient's deviation from float64 is
+/// d = max|g − g64| / max|g64|. An f64 run passes when every d ≤ [`F64_TOL`]. A float32 run
+/// is judged on the distribution over tensors against the reference's own float32 deviations
+/// (its stored gradients and its rerun on another CPU, `f64.json`): the largest d must stay
+/// within [`F32_MARGIN`] × the larger of the reference's two largest, and the median d within
+/// the margin × the larger of its two medians. The margin allows for our summation orders
+/// differing from both reference runs (the reference's two runs already differ from each
+/// other by up to 15× in the largest deviation), while a wrong gradient (a missed term, a
+/// transposed weight) deviates by O(1). Per-tensor float32-vs-float32 lines stay as
+/// information. Without the companion, each gradient must be within 1e-3 of the tensor's
+/// largest value of the float32 fixture.
+pub fn run<B: Exact>(
+    be: &mut B,
+    dir: &Path,
+    scenarios: &[Scenario],
+    opts: &Options,
+) -> Result<Report> {
+    if (opts.precision == Precision::F64) != B::F64 {
+        anyhow::bail!(
+            "precision {:?} does not match the backend {} (f64 runs on the CPU backend in f64)",
+            opts.precision,
+            be.name()
+        );
+    }
+    let f64_run = B::F64;
     let cfg = Config::default();
     let mc: &ModelConfig = &cfg.model;
+    let mut rep = Report::default();
     let mut items = Vec::new();
     let mut ps = ParamSet::zeros(mc);
     ps.load_safetensors(&dir.join("weights.safetensors"))?;
     let refs: Vec<&Scenario> = scenarios.iter().collect();
     let batch = Batch::new(&refs, mc);
-    let bt = DevBatch::upload(be, &batch, mc);
+    let mut bt = DevBatch::upload(be, &batch, mc);
+    // Pair offsets as the reference evaluates them (f32 centres subtracted at the run's width).
+    exact_pair_offsets(be, &mut bt, &batch);
     let mut model = LaneGcn::new(be, mc, &ps);
     let (terms, grads, fw) = model.loss_and_grads(be, &bt, &cfg.loss);
 
+    // The float64 companion, all or nothing.
+    let g64 = Fixture::open_opt(&dir.join("grads64.safetensors"))?;
+    let o64 = Fixture::open_opt(&dir.join("outputs64.safetensors"))?;
+    let j64_path = dir.join("f64.json");
+    let j64 = if j64_path.exists() {
+        Some(read_json(&j64_path)?)
+    } else {
+        None
+    };
+    let companion = match (g64, o64, j64) {
+        (Some(g), Some(o), Some(j)) => Some((g, o, j)),
+        (None, None, None) => {
+            rep.notes.push(
+                "no float64 companion (grads64.safetensors, outputs64.safetensors, f64.json): \
+                 gradients judged per tensor against the float32 fixture"
+                    .into(),
+            );
+            None
+        }
+        _ => anyhow::bail!(
+            "{}: the float64 companion is incomplete (grads64.safetensors, \
+             outputs64.safetensors and f64.json come together)",
+            dir.display()
+        ),
+    };
+
     // Forward intermediates.
     let out = Fixture::open(&dir.join("outputs.safetensors"))?;
-    let rows: Vec<usize> = out.f64s("map_rows")?.iter().map(|&v| v as usize).collect();
+    let rows: Option<Vec<usize>> = if out.has("map_rows") {
+        Some(out.f64s("map_rows")?.iter().map(|&v| v as usize).collect())
+    } else {
+        None
+    };
     for (name, var) in &fw.stages {
-        let got = be.download(fw.tape.val(*var));
+        let map_level =
+            name.starts_with("map_net") || name.starts_with("a2m") || name.starts_with("m2m");
+        if !out.has(name) || (map_level && rows.is_none()) {
+            rep.notes
+                .push(format!("outputs.safetensors: no `{name}`, stage not compared"));
+            continue;
+        }
+        let got = be.values(fw.tape.val(*var));
         let c = mc.channels;
-        let got: Vec<f64> =
-            if name.starts_with("map_net") || name.starts_with("a2m") || name.starts_with("m2m") {
-                rows.iter()
-                    .flat_map(|&r| got[r * c..(r + 1) * c].iter().map(|&v| v as f64))
-                    .collect()
-            } else {
-                got.iter().map(|&v| v as f64).collect()
-            };
-        items.push(Item::compare(
-            name,
-            &got,
-            &out.f64s(name)?,
-            1e-4,
-            "rel_max1",
-        ));
+        let got: Vec<f64> = match (&rows, map_level) {
+            (Some(rows), true) => rows
+                .iter()
+                .flat_map(|&r| got[r * c..(r + 1) * c].iter().copied())
+                .collect(),
+            _ => got,
+        };
+        items.push(Item::compare(name, &got, &out.f64s(name)?, 1e-4, "rel_max1"));
     }
-    // Outputs: sorted scores, sorted local trajectories (+ centre) and world trajectories.
+    // Outputs: sorted scores, sorted local trajectories (+ centre) and world trajectories,
+    // evaluated in f64 from the backend's values.
     let k = mc.num_modes;
     let per = mc.pred_steps * 2;
-    let off = be.download(fw.tape.val(fw.off));
-    let cls = be.download(fw.tape.val(fw.cls));
+    let off = be.values(fw.tape.val(fw.off));
+    let cls = be.values(fw.tape.val(fw.cls));
     let order = sort_modes(&cls, k);
     let mut a0 = 0;
     for (si, s) in scenarios.iter().enumerate() {
         let (mut c_got, mut l_got, mut w_got) = (Vec::new(), Vec::new(), Vec::new());
+        let r: Vec<f64> = s.rot.iter().map(|&v| v as f64).collect();
+        let o: Vec<f64> = s.orig.iter().map(|&v| v as f64).collect();
         for a in a0..a0 + s.num_actors {
             for &m in &order[a] {
-                c_got.push(cls[a * k + m] as f64);
+                c_got.push(cls[a * k + m]);
                 for t in 0..mc.pred_steps {
                     let b = a * k * per + m * per + 2 * t;
-                    let lx = off[b] + batch.actor_ctrs[2 * a];
-                    let ly = off[b + 1] + batch.actor_ctrs[2 * a + 1];
-                    l_got.extend([lx as f64, ly as f64]);
-                    let r = &s.rot;
-                    w_got.push((lx * r[0] + ly * r[2] + s.orig[0]) as f64);
-                    w_got.push((lx * r[1] + ly * r[3] + s.orig[1]) as f64);
+                    let lx = off[b] + batch.actor_ctrs[2 * a] as f64;
+                    let ly = off[b + 1] + batch.actor_ctrs[2 * a + 1] as f64;
+                    l_got.extend([lx, ly]);
+                    w_got.push(lx * r[0] + ly * r[2] + o[0]);
+                    w_got.push(lx * r[1] + ly * r[3] + o[1]);
                 }
             }
         }
         a0 += s.num_actors;
-        items.push(Item::compare(
-            &format!("s{si}.cls"),
-            &c_got,
-            &out.f64s(&format!("s{si}.cls"))?,
-            1e-4,
-            "rel_max1",
-        ));
-        let want = out.f64s(&format!("s{si}.pred_net.reg_local"))?;
-        items.push(Item::compare(
-            &format!("s{si}.reg_local"),
-            &l_got,
-            &want,
-            1e-4,
-            "rel_max1",
-        ));
-        let want = out.f64s(&format!("s{si}.reg"))?;
-        items.push(Item::compare(
-            &format!("s{si}.reg"),
-            &w_got,
-            &want,
-            1e-3,
-            "abs",
-        ));
+        let (cn, ln, wn) = (
+            format!("s{si}.cls"),
+            format!("s{si}.pred_net.reg_local"),
+            format!("s{si}.reg"),
+        );
+        if out.has(&cn) {
+            items.push(Item::compare(&cn, &c_got, &out.f64s(&cn)?, 1e-4, "rel_max1"));
+        }
+        if out.has(&ln) {
+            let want = out.f64s(&ln)?;
+            let n = format!("s{si}.reg_local");
+            items.push(Item::compare(&n, &l_got, &want, 1e-4, "rel_max1"));
+        }
+        if out.has(&wn) {
+            items.push(Item::compare(&wn, &w_got, &out.f64s(&wn)?, 1e-3, "abs"));
+        }
+        if let Some((_, o64, _)) = &companion {
+            for (n, got) in [(&cn, &c_got), (&wn, &w_got)] {
+                if !o64.has(n) {
+                    rep.notes
+                        .push(format!("outputs64.safetensors: no `{n}`, not compared"));
+                    continue;
+                }
+                let want = o64.f64s(n)?;
+                let item = if f64_run {
+                    Item::compare(&format!("{n} (f64)"), got, &want, F64_TOL, "rel_tensor_max")
+                } else if n == &cn {
+                    Item::compare(&format!("{n} (f64)"), got, &want, 1e-4, "rel_max1")
+                } else {
+                    Item::compare(&format!("{n} (f64)"), got, &want, 1e-3, "abs")
+                };
+                items.push(item);
+            }
+        }
     }
     // Loss terms.
-    let lj: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.join("loss.json")).context("reading loss.json")?,
-    )?;
-    let t: Vec<f64> = be.download(&terms).iter().map(|&v| v as f64).collect();
-    let num = |k: &str| {
-        lj[k]
-            .as_f64()
-            .ok_or_else(|| anyhow!("loss.json: `{k}` missing"))
+    let lj = read_json(&dir.join("loss.json"))?;
+    let mut t: Vec<f64> = be.values(&terms);
+    if f64_run {
+        // The loss takes its margin from `LossParams`, which holds it as f32 (0.2 becomes
+        // 0.20000000298); each of the num_cls violators adds it once, so the f32 rounding of
+        // the constant is taken back out here. The violator set and the gradients do not
+        // depend on the margin's value.
+        let lc = &cfg.loss;
+        t[0] += lc.cls_coef as f64 * t[1] * (decimal(lc.mgn) - lc.mgn as f64);
+    }
+    let num = |j: &serde_json::Value, k: &str, f: &str| {
+        j[k].as_f64().ok_or_else(|| anyhow!("{f}: `{k}` missing"))
     };
-    items.push(Item::compare(
-        "loss.cls_loss",
-        &[t[0]],
-        &[num("cls_loss")?],
-        1e-4,
-        "rel",
-    ));
-    items.push(Item::compare(
-        "loss.num_cls",
-        &[t[1]],
-        &[num("num_cls")?],
-        0.0,
-        "abs",
-    ));
-    items.push(Item::compare(
-        "loss.reg_loss",
-        &[t[2]],
-        &[num("reg_loss")?],
-        1e-5,
-        "rel",
-    ));
-    items.push(Item::compare(
-        "loss.num_reg",
-        &[t[3]],
-        &[num("num_reg")?],
-        0.0,
-        "abs",
-    ));
-    items.push(Item::compare(
-        "loss",
-        &[loss_from_terms(&t)],
-        &[num("loss")?],
-        1e-5,
-        "rel",
-    ));
+    let loss = loss_from_terms(&t);
+    // Against the float32 fixture: its own float32 rounding sets the tolerance.
+    let (rl, rt) = (1e-5, 1e-4);
+    for (name, got, key, tol, mode) in [
+        ("loss.cls_loss", t[0], "cls_loss", rt, "rel"),
+        ("loss.num_cls", t[1], "num_cls", 0.0, "abs"),
+        ("loss.reg_loss", t[2], "reg_loss", rl, "rel"),
+        ("loss.num_reg", t[3], "num_reg", 0.0, "abs"),
+        ("loss", loss, "loss", rl, "rel"),
+    ] {
+        items.push(Item::compare(name, &[got], &[num(&lj, key, "loss.json")?], tol, mode));
+    }
+    if let Some((_, _, j)) = &companion {
+        let tol = if f64_run { F64_TOL } else { 1e-5 };
+        for (name, got, key, tol) in [
+            ("loss.cls_loss (f64)", t[0], "cls_loss64", tol),
+            ("loss.num_cls (f64)", t[1], "num_cls", 0.0),
+            ("loss.reg_loss (f64)", t[2], "reg_loss64", tol),
+            ("loss.num_reg (f64)", t[3], "num_reg", 0.0),
+            ("loss (f64)", loss, "loss64", tol),
+        ] {
+            let mode = if tol == 0.0 { "abs" } else { "rel" };
+            items.push(Item::compare(name, &[got], &[num(j, key, "f64.json")?], tol, mode));
+        }
+    }
 
-    // Gradients.
+    // Gradients: those the fixture holds.
     let gf = Fixture::open(&dir.join("grads.safetensors"))?;
+    let got_grads: Vec<Vec<f64>> = grads.iter().map(|g| be.values(g)).collect();
+    let absent = |f: &Fixture, file: &str, rep: &mut Report| {
+        let missing: Vec<&String> = model.names.iter().filter(|n| !f.has(n)).collect();
+        if !missing.is_empty() {
+            rep.notes.push(format!(
+                "{file}: {} of {} gradients present; {} not compared (first: {})",
+                model.names.len() - missing.len(),
+                model.names.len(),
+                missing.len(),
+                missing[0]
+            ));
+        }
+        if let Ok(names) = f.names() {
+            let extra = names.iter().filter(|n| !model.names.contains(n)).count();
+            if extra > 0 {
+                rep.notes
+                    .push(format!("{file}: {extra} tensors name no parameter, ignored"));
+            }
+        }
+    };
+    absent(&gf, "grads.safetensors", &mut rep);
     for (i, name) in model.names.iter().enumerate() {
+        if !gf.has(name) {
+            continue;
+        }
         let want = gf.f64s(name)?;
-        let got: Vec<f64> = be.download(&grads[i]).iter().map(|&v| v as f64).collect();
+        let got = &got_grads[i];
         let item = if name == "pred_net.cls.1.bias" {
             // Analytically zero (the loss sees score differences only): absolute floor.
-            Item::compare(&format!("grad.{name}"), &got, &want, 1e-6, "abs")
+            Item::compare(&format!("grad.{name}"), got, &want, 1e-6, "abs")
         } else {
-            Item::compare(&format!("grad.{name}"), &got, &want, 1e-3, "rel_tensor_max")
+            Item::compare(&format!("grad.{name}"), got, &want, 1e-3, "rel_tensor_max")
         };
-        items.push(item);
+        // With the companion the float64 gradients are the judge.
+        items.push(if companion.is_some() { item.info() } else { item });
+    }
+    if let Some((g64, _, j)) = &companion {
+        absent(g64, "grads64.safetensors", &mut rep);
+        let mut devs = Vec::new();
+        for (i, name) in model.names.iter().enumerate() {
+            if !g64.has(name) {
+                continue;
+            }
+            let want = g64.f64s(name)?;
+            let got = &got_grads[i];
+            let n = format!("grad.{name} (f64)");
+            if name == "pred_net.cls.1.bias" {
+                let tol = if f64_run { F64_ZERO_TOL } else { 1e-6 };
+                items.push(Item::compare(&n, got, &want, tol, "abs"));
+                continue;
+            }
+            if f64_run {
+                items.push(Item::compare(&n, got, &want, F64_TOL, "rel_tensor_max"));
+            } else {
+                // Per tensor for information; tol shows the reference's own float32
+                // deviation (its rerun) on that tensor.
+                let own = j["grad_dev_rerun_f32_vs_64_rel_tensor_max"][name.as_str()]
+                    .as_f64()
+                    .unwrap_or(f64::NAN);
+                let it = Item::compare(&n, got, &want, own, "rel_tensor_max");
+                devs.push(it.max_rel);
+                items.push(it.info());
+            }
+        }
+        if !f64_run && !devs.is_empty() {
+            let own = |key: &str| -> Vec<f64> {
+                j[key]
+                    .as_object()
+                    .map(|o| {
+                        o.iter()
+                            .filter(|(n, _)| n.as_str() != "pred_net.cls.1.bias")
+                            .filter_map(|(_, v)| v.as_f64())
+                            .collect()
+                    })
+                    .unwrap_or_default()
+            };
+            let (stored, rerun) = (
+                own("grad_dev_stored_f32_vs_64_rel_tensor_max"),
+                own("grad_dev_rerun_f32_vs_64_rel_tensor_max"),
+            );
+            if stored.is_empty() && rerun.is_empty() {
+                rep.notes.push(
+                    "f64.json holds no float32 deviations of the reference: the float32 \
+                     gradients are judged per tensor against the float32 fixture"
+                        .into(),
+                );
+                for it in items.iter_mut().filter(|i| i.name.starts_with("grad.")) {
+                    it.info = it.name.ends_with("(f64)");
+                }
+            } else {
+                let (ds, dr, dd) = (Dist::of(&stored), Dist::of(&rerun), Dist::of(&devs));
+                rep.notes.push(format!(
+                    "reference's own float32 deviation from float64 over tensors: stored \
+                     median {:.3e} max {:.3e}; rerun median {:.3e} max {:.3e}; this backend \
+                     median {:.3e} p99 {:.3e} max {:.3e} (margin {F32_MARGIN})",
+                    ds.median, ds.max, dr.median, dr.max, dd.median, dd.p99, dd.max
+                ));
+                for (name, got, yard) in [
+                    (
+                        "grad (f64): median over tensors",
+                        dd.median,
+                        ds.median.max(dr.median),
+                    ),
+                    ("grad (f64): max over tensors", dd.max, ds.max.max(dr.max)),
+                ] {
+                    let tol = F32_MARGIN * yard;
+                    items.push(Item {
+                        name: name.into(),
+                        max_abs: got,
+                        max_rel: got,
+                        tol,
+                        mode: if name.contains("median") {
+                            "median_over_tensors"
+                        } else {
+                            "max_over_tensors"
+                        },
+                        pass: got <= tol,
+                        info: false,
+                    });
+                }
+            }
+        }
     }
 
     // One Adam step (the fixture's first step: lr 1e-3 at epoch 1.0).
     let adam_path = dir.join("adam.json");
     if adam_path.exists() {
-        let aj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&adam_path)?)?;
+        let aj = read_json(&adam_path)?;
         let lr = aj["lr"].as_f64().unwrap_or(1e-3) as f32;
         let ap = AdamParams {
             lr,
@@ -274,10 +548,7 @@ pub fn check_model<B: Backend>(
             let mut p = model.params[i].clone();
             be.adam_step(&mut p, &grads[i], &mut m, &mut vv, &ap);
             model.params[i] = p;
-            let got: Vec<f64> = be.download(&model.params[i])[..8]
-                .iter()
-                .map(|&x| x as f64)
-                .collect();
+            let got: Vec<f64> = be.values(&model.params[i])[..8].to_vec();
             let want: Vec<f64> = v["after_first8"]
                 .as_array()
                 .ok_or_else(|| anyhow!("adam.json: {name}.after_first8"))?
@@ -294,8 +565,20 @@ pub fn check_model<B: Backend>(
                 "abs",
             ));
         }
+    } else {
+        rep.notes
+            .push("no adam.json: the optimizer step is not compared".into());
     }
-    Ok(items)
+    rep.items = items;
+    Ok(rep)
+}
+
+/// Print the notes, then the items and a verdict (see [`print_items`]).
+pub fn print_report(rep: &Report) -> bool {
+    for n in &rep.notes {
+        println!("info   {n}");
+    }
+    print_items(&rep.items)
 }
 
 /// Print items as aligned lines and a verdict; returns whether everything passed.
@@ -304,21 +587,27 @@ pub fn print_items(items: &[Item]) -> bool {
     for it in items {
         println!(
             "{:<6} {:<52} max_abs {:>10.3e}  max_rel {:>10.3e}  tol {:>8.1e} ({})",
-            if it.pass { "ok" } else { "FAIL" },
+            match (it.info, it.pass) {
+                (true, _) => "info",
+                (false, true) => "ok",
+                (false, false) => "FAIL",
+            },
             it.name,
             it.max_abs,
             it.max_rel,
             it.tol,
             it.mode
         );
-        ok &= it.pass;
+        ok &= it.pass || it.info;
     }
-    let fails = items.iter().filter(|i| !i.pass).count();
+    let fails = items.iter().filter(|i| !i.pass && !i.info).count();
+    let infos = items.iter().filter(|i| i.info).count();
     println!(
-        "verdict: {} ({} items, {} out of tolerance)",
+        "verdict: {} ({} items judged, {} out of tolerance; {} for information)",
         if ok { "PASS" } else { "FAIL" },
-        items.len(),
-        fails
+        items.len() - infos,
+        fails,
+        infos
     );
     ok
 }
@@ -442,6 +731,7 @@ pub fn check_preprocessing(dir: &Path, csv_dir: &Path, maps: Option<&Path>) -> R
                 tol: 0.0,
                 mode: "abs",
                 pass: missing + extra == 0 && sa.len() == sb.len(),
+                info: false,
             });
         }
     }
