@@ -27,19 +27,23 @@ fn main() -> anyhow::Result<()> {
     let (nb, bs, big) = (arg(1, 20), arg(2, 4), arg(3, 32));
     let cfg = Config::default();
     let mut ps = ParamSet::zeros(&cfg.model);
-    ps.load_safetensors(
-        format!("{root}/fixtures/official_lanegcn/weights.safetensors").as_ref(),
-    )?;
+    ps.load_safetensors(format!("{root}/fixtures/official_lanegcn/weights.safetensors").as_ref())?;
     let src: DataSource = format!("av1:{csv}").parse()?;
     let (sc, skipped) = src.load_scenarios(&LoadOptions {
         limit: Some(nb * bs + big),
         ..Default::default()
     })?;
-    eprintln!("{} scenarios loaded ({} skipped)", sc.len(), skipped.skipped.len());
+    eprintln!(
+        "{} scenarios loaded ({} skipped)",
+        sc.len(),
+        skipped.skipped.len()
+    );
     let mut gpu = GpuBackend::new()?;
     println!("adapter: {}", gpu.name());
-    let mut batches: Vec<Vec<&lanegcn::data::Scenario>> =
-        sc[..nb * bs].chunks(bs).map(|c| c.iter().collect()).collect();
+    let mut batches: Vec<Vec<&lanegcn::data::Scenario>> = sc[..nb * bs]
+        .chunks(bs)
+        .map(|c| c.iter().collect())
+        .collect();
     if big > 0 && sc.len() >= nb * bs + big {
         batches.push(sc[nb * bs..nb * bs + big].iter().collect());
     }
@@ -75,7 +79,8 @@ fn main() -> anyhow::Result<()> {
             t0.elapsed().as_secs_f64()
         );
     }
-    let (s32, sgpu): (Vec<&Errors>, Vec<&Errors>) = (e32[..nb].iter().collect(), egpu[..nb].iter().collect());
+    let (s32, sgpu): (Vec<&Errors>, Vec<&Errors>) =
+        (e32[..nb].iter().collect(), egpu[..nb].iter().collect());
     report(&format!("{nb} batches of {bs}"), &s32, &sgpu);
     if batches.len() > nb {
         report(&format!("1 batch of {big}"), &[&e32[nb]], &[&egpu[nb]]);
@@ -104,7 +109,11 @@ fn report(title: &str, c: &[&Errors], g: &[&Errors]) {
         row(m, dc, dg);
     }
     let all = |e: &[&Errors]| {
-        Dist::of(&e.iter().flat_map(|x| x.grads.iter().map(|g| g.1)).collect::<Vec<_>>())
+        Dist::of(
+            &e.iter()
+                .flat_map(|x| x.grads.iter().map(|g| g.1))
+                .collect::<Vec<_>>(),
+        )
     };
     row("all", all(c), all(g));
     println!("\n### Forward stages, {title}: deviation from f64 (max|Δ| / max|v64|)\n");

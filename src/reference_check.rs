@@ -185,11 +185,7 @@ fn decimal(x: f32) -> f64 {
 
 /// Compare the model parts (forward, loss, gradients, one Adam step) on the fixture's own
 /// preprocessed inputs, at the backend's own precision (see [`run`]).
-pub fn check_model<B: Exact>(
-    be: &mut B,
-    dir: &Path,
-    scenarios: &[Scenario],
-) -> Result<Vec<Item>> {
+pub fn check_model<B: Exact>(be: &mut B, dir: &Path, scenarios: &[Scenario]) -> Result<Vec<Item>> {
     let precision = if B::F64 {
         Precision::F64
     } else {
@@ -279,8 +275,9 @@ pub fn run<B: Exact>(
         let map_level =
             name.starts_with("map_net") || name.starts_with("a2m") || name.starts_with("m2m");
         if !out.has(name) || (map_level && rows.is_none()) {
-            rep.notes
-                .push(format!("outputs.safetensors: no `{name}`, stage not compared"));
+            rep.notes.push(format!(
+                "outputs.safetensors: no `{name}`, stage not compared"
+            ));
             continue;
         }
         let got = be.values(fw.tape.val(*var));
@@ -292,7 +289,13 @@ pub fn run<B: Exact>(
                 .collect(),
             _ => got,
         };
-        items.push(Item::compare(name, &got, &out.f64s(name)?, 1e-4, "rel_max1"));
+        items.push(Item::compare(
+            name,
+            &got,
+            &out.f64s(name)?,
+            1e-4,
+            "rel_max1",
+        ));
     }
     // Outputs: sorted scores, sorted local trajectories (+ centre) and world trajectories,
     // evaluated in f64 from the backend's values.
@@ -326,7 +329,13 @@ pub fn run<B: Exact>(
             format!("s{si}.reg"),
         );
         if out.has(&cn) {
-            items.push(Item::compare(&cn, &c_got, &out.f64s(&cn)?, 1e-4, "rel_max1"));
+            items.push(Item::compare(
+                &cn,
+                &c_got,
+                &out.f64s(&cn)?,
+                1e-4,
+                "rel_max1",
+            ));
         }
         if out.has(&ln) {
             let want = out.f64s(&ln)?;
@@ -379,7 +388,13 @@ pub fn run<B: Exact>(
         ("loss.num_reg", t[3], "num_reg", 0.0, "abs"),
         ("loss", loss, "loss", rl, "rel"),
     ] {
-        items.push(Item::compare(name, &[got], &[num(&lj, key, "loss.json")?], tol, mode));
+        items.push(Item::compare(
+            name,
+            &[got],
+            &[num(&lj, key, "loss.json")?],
+            tol,
+            mode,
+        ));
     }
     if let Some((_, _, j)) = &companion {
         let tol = if f64_run { F64_TOL } else { 1e-5 };
@@ -391,7 +406,13 @@ pub fn run<B: Exact>(
             ("loss (f64)", loss, "loss64", tol),
         ] {
             let mode = if tol == 0.0 { "abs" } else { "rel" };
-            items.push(Item::compare(name, &[got], &[num(j, key, "f64.json")?], tol, mode));
+            items.push(Item::compare(
+                name,
+                &[got],
+                &[num(j, key, "f64.json")?],
+                tol,
+                mode,
+            ));
         }
     }
 
@@ -412,8 +433,9 @@ pub fn run<B: Exact>(
         if let Ok(names) = f.names() {
             let extra = names.iter().filter(|n| !model.names.contains(n)).count();
             if extra > 0 {
-                rep.notes
-                    .push(format!("{file}: {extra} tensors name no parameter, ignored"));
+                rep.notes.push(format!(
+                    "{file}: {extra} tensors name no parameter, ignored"
+                ));
             }
         }
     };
@@ -431,7 +453,11 @@ pub fn run<B: Exact>(
             Item::compare(&format!("grad.{name}"), got, &want, 1e-3, "rel_tensor_max")
         };
         // With the companion the float64 gradients are the judge.
-        items.push(if companion.is_some() { item.info() } else { item });
+        items.push(if companion.is_some() {
+            item.info()
+        } else {
+            item
+        });
     }
     if let Some((g64, _, j)) = &companion {
         absent(g64, "grads64.safetensors", &mut rep);

@@ -20,10 +20,8 @@ fn gpu_float32_error_is_within_a_factor_of_the_cpu_float32_error() {
     let root = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared");
     let cfg = Config::default();
     let mut ps = ParamSet::zeros(&cfg.model);
-    ps.load_safetensors(
-        format!("{root}/fixtures/official_lanegcn/weights.safetensors").as_ref(),
-    )
-    .expect("fixture weights");
+    ps.load_safetensors(format!("{root}/fixtures/official_lanegcn/weights.safetensors").as_ref())
+        .expect("fixture weights");
     let src: DataSource = format!("av1:{root}/data/argoverse1/val/data")
         .parse()
         .unwrap();

@@ -98,7 +98,11 @@ fn reduced_fixture_passes_and_reports_what_is_missing() {
     let ok = print_report(&rep);
     std::fs::remove_dir_all(&dir).ok();
     assert!(ok, "reduced fixture check failed");
-    let grads = rep.items.iter().filter(|i| i.name.starts_with("grad.")).count();
+    let grads = rep
+        .items
+        .iter()
+        .filter(|i| i.name.starts_with("grad."))
+        .count();
     assert_eq!(grads, kept);
     let notes = rep.notes.join("\n");
     assert!(notes.contains("no adam.json"), "{notes}");
