@@ -2,11 +2,11 @@
 //! written atomically (temp file, fsync, rename) so an interrupted run never leaves a corrupt one.
 
 use crate::config::Config;
+use crate::files::write_atomic;
 use crate::model::ParamSet;
 use anyhow::{anyhow, bail, Context, Result};
 use safetensors::tensor::TensorView;
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::Path;
 
 pub const FORMAT: &str = "lanegcn-checkpoint-v1";
@@ -34,34 +34,6 @@ pub struct Checkpoint {
     pub v: Vec<Vec<f32>>,
     pub progress: Progress,
     pub config: Config,
-}
-
-/// Write a file atomically: temp file in the same folder, fsync, rename over the target.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path
-        .parent()
-        .filter(|d| !d.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        path.file_name().and_then(|n| n.to_str()).unwrap_or("out"),
-        std::process::id()
-    ));
-    {
-        let mut f =
-            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(bytes)
-            .with_context(|| format!("writing {}", tmp.display()))?;
-        f.sync_all()
-            .with_context(|| format!("syncing {}", tmp.display()))?;
-    }
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    if let Ok(d) = std::fs::File::open(dir) {
-        let _ = d.sync_all();
-    }
-    Ok(())
 }
 
 impl Checkpoint {

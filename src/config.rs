@@ -172,7 +172,7 @@ pub enum InitRng {
     /// PyTorch does).
     #[default]
     Torch,
-    /// ChaCha8 seeded with the seed, tensors in state_dict order (the draws of sessions 1–4).
+    /// ChaCha8 seeded with the seed, tensors in state_dict order.
     Chacha,
 }
 

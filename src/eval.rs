@@ -4,9 +4,9 @@ use crate::backend::Backend;
 use crate::baselines::{constant_velocity, lane_following};
 use crate::config::Config;
 use crate::data::Scenario;
+use crate::infer::{evaluate_preds, predict};
 use crate::metrics::Metrics;
 use crate::model::{LaneGcn, ParamSet};
-use crate::train::{evaluate_preds, predict};
 use serde::Serialize;
 
 #[derive(Clone, Debug, Serialize)]

@@ -7,8 +7,8 @@
 
 use crate::data::source::{DataSource, Item, LoadOptions};
 use crate::data::Scenario;
+use crate::infer::agent_truth;
 use crate::predict::ScenarioPred;
-use crate::train::agent_truth;
 use anyhow::{anyhow, bail, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;

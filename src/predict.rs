@@ -8,10 +8,10 @@
 
 use crate::backend::Backend;
 use crate::config::Config;
-use crate::data::batch::Batch;
 use crate::data::Scenario;
-use crate::model::{DevBatch, LaneGcn, ParamSet};
-use crate::train::agent_predictions;
+use crate::infer::{agent_predictions, forward_batches};
+use crate::metrics::AgentPred;
+use crate::model::{LaneGcn, ParamSet};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -82,9 +82,8 @@ pub fn check_horizons(cfg: &Config, scenarios: &[Scenario]) -> Result<()> {
     Ok(())
 }
 
-/// Forward the model over `scenarios` in batches, exactly as `train::predict` does (without the
-/// loss), and keep the raw scores that `train::agent_predictions` turns into probabilities.
-/// K and T come from `cfg.model`.
+/// Forward the model over `scenarios` (the batched forward of `infer`, without the loss) and
+/// keep the raw scores next to the probabilities. K and T come from `cfg.model`.
 pub fn predict_scenarios<B: Backend>(
     be: &mut B,
     model: &LaneGcn<B>,
@@ -96,47 +95,43 @@ pub fn predict_scenarios<B: Backend>(
     let mc = &cfg.model;
     let k = mc.num_modes;
     let mut out = Vec::with_capacity(scenarios.len());
-    for chunk in scenarios.chunks(batch_size.max(1)) {
-        let refs: Vec<&Scenario> = chunk.iter().collect();
-        let batch = Batch::new(&refs, mc);
-        let bt = DevBatch::upload(be, &batch, mc);
-        let fw = model.forward(be, &bt);
-        let off = be.download(fw.tape.val(fw.off));
-        let cls = be.download(fw.tape.val(fw.cls));
-        let preds = agent_predictions(&off, &cls, &refs, k, mc.pred_steps);
+    forward_batches(be, model, cfg, scenarios, batch_size, false, |o| {
+        let preds = agent_predictions(&o.off, &o.cls, &o.scenarios, k, mc.pred_steps);
         let mut row = 0;
-        for (s, p) in refs.iter().zip(preds) {
-            // agent_predictions sorts the modes by descending score; sorting the scores the same
-            // way gives them in the same order.
-            let mut scores: Vec<f64> = cls[row * k..(row + 1) * k]
-                .iter()
-                .map(|&v| v as f64)
-                .collect();
-            scores.sort_by(|a, b| b.total_cmp(a));
-            let probs = p
-                .probs
-                .clone()
-                .unwrap_or_else(|| crate::metrics::softmax(&scores));
-            let modes = p
-                .modes
-                .into_iter()
-                .zip(scores.iter().zip(&probs))
-                .map(|(xy, (&score, &probability))| ModePred {
-                    score,
-                    probability,
-                    xy,
-                })
-                .collect();
-            out.push(ScenarioPred {
-                id: s.id.clone(),
-                city: s.city.clone(),
-                track_id: s.track_ids.first().cloned(),
-                modes,
-            });
+        for (s, p) in o.scenarios.iter().zip(preds) {
+            out.push(scenario_pred(s, p, &o.cls[row * k..(row + 1) * k]));
             row += s.num_actors;
         }
-    }
+    });
     Ok(out)
+}
+
+/// The prediction record of one scenario from its agent's decoded modes and raw scores.
+fn scenario_pred(s: &Scenario, p: AgentPred, cls: &[f32]) -> ScenarioPred {
+    // agent_predictions sorts the modes by descending score; sorting the scores the same way
+    // gives them in the same order.
+    let mut scores: Vec<f64> = cls.iter().map(|&v| v as f64).collect();
+    scores.sort_by(|a, b| b.total_cmp(a));
+    let probs = p
+        .probs
+        .clone()
+        .unwrap_or_else(|| crate::metrics::softmax(&scores));
+    let modes = p
+        .modes
+        .into_iter()
+        .zip(scores.iter().zip(&probs))
+        .map(|(xy, (&score, &probability))| ModePred {
+            score,
+            probability,
+            xy,
+        })
+        .collect();
+    ScenarioPred {
+        id: s.id.clone(),
+        city: s.city.clone(),
+        track_id: s.track_ids.first().cloned(),
+        modes,
+    }
 }
 
 /// Build the model from `params` and predict.
@@ -181,7 +176,7 @@ pub fn write_predictions(
         Ok(OutputKind::Av2Parquet)
     } else {
         let text = serde_json::to_string(&Predictions::new(cfg, preds.to_vec()))?;
-        crate::checkpoint::write_atomic(path, text.as_bytes())?;
+        crate::files::write_atomic(path, text.as_bytes())?;
         Ok(OutputKind::Json)
     }
 }
@@ -310,7 +305,7 @@ pub fn write_av2_parquet(path: &Path, preds: &[ScenarioPred]) -> Result<()> {
         rg.close()?;
         w.close()?;
     }
-    crate::checkpoint::write_atomic(path, &buf)
+    crate::files::write_atomic(path, &buf)
 }
 
 /// Read an AV2 submission table back (for checks and tests).

@@ -1,11 +1,11 @@
 //! `lanegcn reference-check`: compare this implementation with the numbers the official
 //! LaneGCN produced on real Argoverse sequences (`shared/fixtures/official_lanegcn/`).
 
-use crate::backend::cpu::loss_from_terms;
 use crate::backend::{AdamParams, Backend};
 use crate::config::{Config, ModelConfig};
 use crate::data::batch::Batch;
 use crate::data::Scenario;
+use crate::loss::loss_from_terms;
 use crate::model::{DevBatch, LaneGcn, ParamSet};
 use anyhow::{anyhow, Context, Result};
 use serde::Serialize;

@@ -1,14 +1,16 @@
 //! The training loop: seeded shuffling, Adam with the step schedule, validation, metrics log,
 //! atomic checkpoints, exact resume, and a guard against non-finite losses and gradients.
 
-use crate::backend::cpu::loss_from_terms;
 use crate::backend::{AdamParams, Backend};
 use crate::checkpoint::{Checkpoint, Progress};
 use crate::config::Config;
 use crate::data::augment::{rotate_scenario, rotation_angle};
 use crate::data::batch::Batch;
 use crate::data::Scenario;
-use crate::metrics::{softmax, AgentPred, MetricSums, Metrics};
+use crate::guard::guarded;
+use crate::infer::{evaluate_preds, predict};
+use crate::loss::loss_from_terms;
+use crate::metrics::Metrics;
 use crate::model::{DevBatch, LaneGcn, ParamSet};
 use anyhow::{bail, Context, Result};
 use rand::seq::SliceRandom;
@@ -84,53 +86,6 @@ pub struct TrainSummary {
     pub params: ParamSet,
 }
 
-thread_local! {
-    /// `Some(location of the last panic)` while this thread runs inside `guarded`.
-    static GUARDED: std::cell::RefCell<Option<Option<String>>> = const { std::cell::RefCell::new(None) };
-}
-
-/// Run `f`, turning a panic (a GPU backend refusing an oversized tensor, a lost device, a
-/// shader the driver rejects) into an error carrying its message and location. The panic
-/// report is silenced for this thread meanwhile (the error says it all, once). One process-wide
-/// hook, installed once, does that: swapping the global hook per call would race between
-/// threads (tests run in parallel) and could leave the silent hook in place for everyone.
-pub fn guarded<T>(f: impl FnOnce() -> T) -> std::result::Result<T, String> {
-    static HOOK: std::sync::Once = std::sync::Once::new();
-    HOOK.call_once(|| {
-        let prev = std::panic::take_hook();
-        std::panic::set_hook(Box::new(move |info| {
-            let silenced = GUARDED.with(|g| match g.borrow_mut().as_mut() {
-                Some(loc) => {
-                    *loc = info
-                        .location()
-                        .map(|l| format!("{}:{}", l.file(), l.line()));
-                    true
-                }
-                None => false,
-            });
-            if !silenced {
-                prev(info);
-            }
-        }));
-    });
-    let outer = GUARDED.with(|g| g.borrow_mut().replace(None));
-    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
-    let loc = GUARDED
-        .with(|g| std::mem::replace(&mut *g.borrow_mut(), outer))
-        .flatten();
-    r.map_err(|p| {
-        let msg = p
-            .downcast_ref::<String>()
-            .cloned()
-            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
-            .unwrap_or_else(|| "unknown panic".into());
-        match loc {
-            Some(l) => format!("{msg} (at {l})"),
-            None => msg,
-        }
-    })
-}
-
 /// The shuffled scenario order of an epoch: a function of (seed, epoch) only, which is what
 /// makes a resumed run identical to an uninterrupted one.
 pub fn epoch_order(n: usize, seed: u64, epoch: usize) -> Vec<usize> {
@@ -140,103 +95,6 @@ pub fn epoch_order(n: usize, seed: u64, epoch: usize) -> Vec<usize> {
     );
     idx.shuffle(&mut rng);
     idx
-}
-
-/// Agent predictions (modes sorted by score, world frame) of a forward pass.
-pub fn agent_predictions(
-    off: &[f32],
-    cls: &[f32],
-    scenarios: &[&Scenario],
-    k: usize,
-    t: usize,
-) -> Vec<AgentPred> {
-    let per = 2 * t;
-    let mut out = Vec::new();
-    let mut a = 0;
-    for s in scenarios {
-        let sc = &cls[a * k..(a + 1) * k];
-        let mut order: Vec<usize> = (0..k).collect();
-        order.sort_by(|&x, &y| sc[y].total_cmp(&sc[x]));
-        let r = s.rot.map(|v| v as f64);
-        let (cx, cy) = (s.ctrs[0], s.ctrs[1]);
-        let modes = order
-            .iter()
-            .map(|&m| {
-                (0..t)
-                    .map(|st| {
-                        let b = a * k * per + m * per + 2 * st;
-                        let lx = (off[b] + cx) as f64;
-                        let ly = (off[b + 1] + cy) as f64;
-                        [
-                            lx * r[0] + ly * r[2] + s.orig[0] as f64,
-                            lx * r[1] + ly * r[3] + s.orig[1] as f64,
-                        ]
-                    })
-                    .collect()
-            })
-            .collect();
-        let scores: Vec<f64> = order.iter().map(|&m| sc[m] as f64).collect();
-        out.push(AgentPred {
-            modes,
-            probs: Some(softmax(&scores)),
-        });
-        a += s.num_actors;
-    }
-    out
-}
-
-/// Agent ground truth of a scenario: (positions, validity).
-pub fn agent_truth(s: &Scenario) -> (Vec<[f64; 2]>, Vec<bool>) {
-    let t = s.pred_steps;
-    let gt = (0..t)
-        .map(|i| [s.gt_preds[2 * i] as f64, s.gt_preds[2 * i + 1] as f64])
-        .collect();
-    let has = s.has_preds[..t].iter().map(|&h| h > 0).collect();
-    (gt, has)
-}
-
-/// Forward the model over scenarios in batches; returns agent predictions and the mean loss.
-pub fn predict<B: Backend>(
-    be: &mut B,
-    model: &LaneGcn<B>,
-    cfg: &Config,
-    scenarios: &[Scenario],
-    batch_size: usize,
-) -> (Vec<AgentPred>, f64) {
-    let mc = &cfg.model;
-    let mut preds = Vec::with_capacity(scenarios.len());
-    let (mut loss_sum, mut nb) = (0.0, 0usize);
-    let lp = crate::model::lanegcn::loss_params(mc, &cfg.loss);
-    for chunk in scenarios.chunks(batch_size.max(1)) {
-        let refs: Vec<&Scenario> = chunk.iter().collect();
-        let batch = Batch::new(&refs, mc);
-        let bt = DevBatch::upload(be, &batch, mc);
-        let fw = model.forward(be, &bt);
-        let (terms, _, _) = be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
-        let terms: Vec<f64> = be.download(&terms).iter().map(|&v| v as f64).collect();
-        loss_sum += loss_from_terms(&terms);
-        nb += 1;
-        let off = be.download(fw.tape.val(fw.off));
-        let cls = be.download(fw.tape.val(fw.cls));
-        preds.extend(agent_predictions(
-            &off,
-            &cls,
-            &refs,
-            mc.num_modes,
-            mc.pred_steps,
-        ));
-    }
-    (preds, loss_sum / nb.max(1) as f64)
-}
-
-/// Metrics of agent predictions against the scenarios' ground truth.
-pub fn evaluate_preds(preds: &[AgentPred], scenarios: &[Scenario], brier: bool) -> Metrics {
-    let mut m = MetricSums::default();
-    for (p, s) in preds.iter().zip(scenarios) {
-        let (gt, has) = agent_truth(s);
-        m.add(p, &gt, &has);
-    }
-    m.finish(brier)
 }
 
 struct Log {
@@ -271,7 +129,7 @@ pub fn train<B: Backend>(
     }
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("creating {}", opts.out.display()))?;
-    crate::checkpoint::write_atomic(
+    crate::files::write_atomic(
         &opts.out.join("config.json"),
         serde_json::to_string_pretty(cfg)?.as_bytes(),
     )?;

@@ -1,7 +1,7 @@
 //! The shard cache: exact round trip, streaming build from a source, and corruption detection.
 
-use lanegcn::data::cache::{build_cache, encode, read_cache_dir, read_shard, write_shard};
-use lanegcn::data::source::{DataSource, LoadOptions};
+use lanegcn::data::cache::{encode, read_cache_dir, read_shard, write_shard};
+use lanegcn::data::source::{build_cache, DataSource, LoadOptions};
 use std::path::PathBuf;
 
 fn tmp(name: &str) -> PathBuf {

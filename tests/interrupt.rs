@@ -135,14 +135,14 @@ fn killed_and_resumed_run_equals_an_uninterrupted_one() {
 fn atomic_write_keeps_the_old_file_when_the_write_fails() {
     let d = tmp("atomic");
     let p = d.join("ck.safetensors");
-    lanegcn::checkpoint::write_atomic(&p, b"old").unwrap();
+    lanegcn::files::write_atomic(&p, b"old").unwrap();
     // Make the temp path a directory so creating the temp file fails mid-way.
     let tmp_path = d.join(format!(".ck.safetensors.tmp{}", std::process::id()));
     std::fs::create_dir_all(&tmp_path).unwrap();
-    assert!(lanegcn::checkpoint::write_atomic(&p, b"new").is_err());
+    assert!(lanegcn::files::write_atomic(&p, b"new").is_err());
     assert_eq!(std::fs::read(&p).unwrap(), b"old");
     std::fs::remove_dir_all(&tmp_path).unwrap();
-    lanegcn::checkpoint::write_atomic(&p, b"new").unwrap();
+    lanegcn::files::write_atomic(&p, b"new").unwrap();
     assert_eq!(std::fs::read(&p).unwrap(), b"new");
     let leftovers: Vec<_> = std::fs::read_dir(&d)
         .unwrap()

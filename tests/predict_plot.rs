@@ -9,7 +9,7 @@ use lanegcn::data::toy::toy_scenario;
 use lanegcn::data::Scenario;
 use lanegcn::model::{LaneGcn, ParamSet};
 use lanegcn::predict::{self, OutputKind};
-use lanegcn::{plot, train};
+use lanegcn::{infer, plot};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -106,9 +106,9 @@ fn json_predictions_have_k_sorted_modes_of_t_world_points() {
     );
     assert_eq!(back.scenarios.len(), set.len());
 
-    // Same trajectories and probabilities as the training loop's predict.
+    // Same trajectories and probabilities as the validation forward (infer::predict).
     let model = LaneGcn::new(&mut be, &cfg.model, &params);
-    let (reference, _) = train::predict(&mut be, &model, &cfg, &set, 2);
+    let (reference, _) = infer::predict(&mut be, &model, &cfg, &set, 2);
     for ((p, s), r) in back.scenarios.iter().zip(&set).zip(&reference) {
         assert_eq!(p.id, s.id);
         assert_eq!(p.modes.len(), k);

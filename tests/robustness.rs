@@ -1,4 +1,4 @@
-//! Hostile and malformed inputs for every parser of outside data (issue 8): each must give a
+//! Hostile and malformed inputs for every parser of outside data: each must give a
 //! clear error that names the file, line or lane id, never a panic, a hang or unbounded memory.
 //! Inputs found by the fuzz targets in `fuzz/` are the `found_*` tests; the others are
 //! constructed (truncated files, huge counts, NaN/Inf, wrong types, deep nesting).

@@ -8,10 +8,10 @@
 //! ```
 //! Each payload is one [`Scenario`] (see `encode`). Shards are written to a temporary file and
 //! renamed, so a crashed run never leaves a half-written shard under the final name; checksums
-//! catch later corruption.
+//! catch later corruption. Building a cache from a data source is `source::build_cache`: this
+//! module knows the shard format only, so the source can read shards without a cycle.
 
-use super::source::{DataSource, LoadOptions, SkipReport};
-use super::{EdgeList, LaneGraph, Scenario};
+use super::{EdgeList, LaneGraph, Scenario, SkipReport};
 use anyhow::{anyhow, bail, Context, Result};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
@@ -382,35 +382,4 @@ pub fn read_cache_dir(dir: &Path) -> Result<(Vec<Scenario>, SkipReport)> {
         }
     }
     Ok((out, rep))
-}
-
-/// Summary of a cache build.
-#[derive(Clone, Debug, Default)]
-pub struct CacheSummary {
-    pub shards: Vec<PathBuf>,
-    pub scenarios: usize,
-    pub skipped: SkipReport,
-}
-
-/// Preprocesses a source into shards of `shard_size` scenarios in `out_dir`, streaming: only
-/// one shard's worth of inputs is held at a time.
-pub fn build_cache(
-    source: &DataSource,
-    out_dir: &Path,
-    shard_size: usize,
-    opts: &LoadOptions,
-) -> Result<CacheSummary> {
-    let loader = source.loader(opts)?;
-    std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
-    let mut sum = CacheSummary::default();
-    for (k, chunk) in loader.items().chunks(shard_size.max(1)).enumerate() {
-        let (sc, rep) = loader.run(chunk);
-        sum.skipped.total += rep.total;
-        sum.skipped.skipped.extend(rep.skipped);
-        let path = out_dir.join(format!("shard_{k:05}.{SHARD_EXT}"));
-        write_shard(&path, &sc)?;
-        sum.scenarios += sc.len();
-        sum.shards.push(path);
-    }
-    Ok(sum)
 }

@@ -5,6 +5,8 @@
 //! (see `../shared/fixtures/official_lanegcn/README.md`): geometry in the agent frame, ground
 //! truth in the world frame, actor 0 is the agent.
 
+use std::fmt;
+
 pub mod augment;
 pub mod av1;
 pub mod av2;
@@ -92,4 +94,38 @@ pub struct Scenario {
     /// Track ids of the actor rows (for predictions output); may be empty.
     pub track_ids: Vec<String>,
     pub graph: LaneGraph,
+}
+
+/// What was skipped while loading, and why.
+#[derive(Clone, Debug, Default)]
+pub struct SkipReport {
+    /// Items tried.
+    pub total: usize,
+    /// (item, reason) of every skipped item.
+    pub skipped: Vec<(String, String)>,
+}
+
+impl SkipReport {
+    pub fn loaded(&self) -> usize {
+        self.total - self.skipped.len()
+    }
+}
+
+impl fmt::Display for SkipReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{} of {} loaded, {} skipped",
+            self.loaded(),
+            self.total,
+            self.skipped.len()
+        )?;
+        for (item, why) in self.skipped.iter().take(20) {
+            write!(f, "\n  skipped {item}: {why}")?;
+        }
+        if self.skipped.len() > 20 {
+            write!(f, "\n  … and {} more", self.skipped.len() - 20)?;
+        }
+        Ok(())
+    }
 }

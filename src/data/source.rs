@@ -4,9 +4,10 @@
 
 use super::av1::av1_csvs;
 use super::map_av1::MapStore;
+use super::cache::{write_shard, SHARD_EXT};
 use super::preprocess::PreprocessConfig;
-use super::Scenario;
-use anyhow::{anyhow, bail, Result};
+use super::{Scenario, SkipReport};
+use anyhow::{anyhow, bail, Context, Result};
 use rayon::prelude::*;
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -92,40 +93,6 @@ pub struct LoadOptions {
     pub limit: Option<usize>,
     /// Number of dilation scales (default 6 when None).
     pub num_scales: Option<usize>,
-}
-
-/// What was skipped while loading, and why.
-#[derive(Clone, Debug, Default)]
-pub struct SkipReport {
-    /// Items tried.
-    pub total: usize,
-    /// (item, reason) of every skipped item.
-    pub skipped: Vec<(String, String)>,
-}
-
-impl SkipReport {
-    pub fn loaded(&self) -> usize {
-        self.total - self.skipped.len()
-    }
-}
-
-impl fmt::Display for SkipReport {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "{} of {} loaded, {} skipped",
-            self.loaded(),
-            self.total,
-            self.skipped.len()
-        )?;
-        for (item, why) in self.skipped.iter().take(20) {
-            write!(f, "\n  skipped {item}: {why}")?;
-        }
-        if self.skipped.len() > 20 {
-            write!(f, "\n  … and {} more", self.skipped.len() - 20)?;
-        }
-        Ok(())
-    }
 }
 
 /// One unit of work of a source.
@@ -298,4 +265,35 @@ where
         }
     }
     (out, rep)
+}
+
+/// Summary of a cache build.
+#[derive(Clone, Debug, Default)]
+pub struct CacheSummary {
+    pub shards: Vec<PathBuf>,
+    pub scenarios: usize,
+    pub skipped: SkipReport,
+}
+
+/// Preprocesses a source into shards of `shard_size` scenarios in `out_dir`, streaming: only
+/// one shard's worth of inputs is held at a time.
+pub fn build_cache(
+    source: &DataSource,
+    out_dir: &Path,
+    shard_size: usize,
+    opts: &LoadOptions,
+) -> Result<CacheSummary> {
+    let loader = source.loader(opts)?;
+    std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    let mut sum = CacheSummary::default();
+    for (k, chunk) in loader.items().chunks(shard_size.max(1)).enumerate() {
+        let (sc, rep) = loader.run(chunk);
+        sum.skipped.total += rep.total;
+        sum.skipped.skipped.extend(rep.skipped);
+        let path = out_dir.join(format!("shard_{k:05}.{SHARD_EXT}"));
+        write_shard(&path, &sc)?;
+        sum.scenarios += sc.len();
+        sum.shards.push(path);
+    }
+    Ok(sum)
 }

@@ -251,7 +251,7 @@ impl ParamSet {
             })
             .collect::<Result<Vec<_>, _>>()?;
         let bytes = safetensors::serialize(views, &None)?;
-        crate::checkpoint::write_atomic(path, &bytes)
+        crate::files::write_atomic(path, &bytes)
     }
 
     /// Replace values from a safetensors file with the reference's names. Every parameter must

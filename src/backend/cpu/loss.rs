@@ -152,7 +152,6 @@ pub fn pred_loss_cpu<R: Real>(
     )
 }
 
-/// The scalar loss from the terms of `pred_loss`.
-pub fn loss_from_terms(terms: &[f64]) -> f64 {
-    terms[0] / (terms[1] + 1e-10) + terms[2] / (terms[3] + 1e-10)
-}
+/// Re-exported for the gradient checks that call it through the CPU backend; it is
+/// backend-neutral and lives in `crate::loss`.
+pub use crate::loss::loss_from_terms;

@@ -21,8 +21,13 @@ pub struct AdapterSummary {
 }
 
 fn instance() -> wgpu::Instance {
-    // `_from_env` honours WGPU_BACKEND etc., useful to force Vulkan on a mixed machine.
-    wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
+    // Only the backends that can run the compute kernels are probed unless WGPU_BACKEND asks
+    // for others: probing GL on a headless Linux machine prints an XDG_RUNTIME_DIR error that
+    // reads like a failure, for adapters ranked after the native APIs anyway. `with_env` honours
+    // WGPU_BACKEND (e.g. `vulkan` on a mixed machine, `gl` to get the GL adapter).
+    let mut d = wgpu::InstanceDescriptor::new_without_display_handle();
+    d.backends = wgpu::Backends::PRIMARY;
+    wgpu::Instance::new(d.with_env())
 }
 
 fn is_software(info: &wgpu::AdapterInfo) -> bool {
@@ -54,13 +59,70 @@ fn summary(a: &wgpu::Adapter) -> AdapterSummary {
     }
 }
 
-/// Every adapter wgpu can see, for `lanegcn info`.
-pub fn list_adapters() -> Vec<AdapterSummary> {
+/// The adapters wgpu sees, best first: hardware before software, then GL after the native
+/// APIs (the same device often shows up through both), then by device type (discrete, integrated, virtual, other, CPU); otherwise in wgpu's order.
+fn ranked_adapters() -> Vec<wgpu::Adapter> {
     let inst = instance();
-    pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()))
-        .iter()
-        .map(summary)
-        .collect()
+    let mut v = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()));
+    v.sort_by_key(|a| {
+        let i = a.get_info();
+        (
+            is_software(&i),
+            i.backend == wgpu::Backend::Gl,
+            type_rank(i.device_type),
+        )
+    });
+    v
+}
+
+/// Every adapter wgpu can see, best first; `--adapter N` is an index into this list (what
+/// `lanegcn info` prints).
+pub fn list_adapters() -> Vec<AdapterSummary> {
+    ranked_adapters().iter().map(summary).collect()
+}
+
+/// The index in `list` (best first) that `--adapter WANT` means: a number is an index, anything
+/// else the first adapter whose name contains it (case-insensitive); none: the best one. A
+/// `want` that matches nothing is an error listing the adapters.
+pub fn select_adapter(list: &[AdapterSummary], want: Option<&str>) -> anyhow::Result<usize> {
+    if list.is_empty() {
+        return Err(anyhow!(
+            "no GPU adapter found by wgpu (install a Vulkan/Metal/DX12 driver; for a \
+             software adapter on Linux install Mesa lavapipe: `apt-get install mesa-vulkan-drivers`)"
+        ));
+    }
+    let Some(w) = want else { return Ok(0) };
+    let found = match w.trim().parse::<usize>() {
+        Ok(i) => (i < list.len()).then_some(i),
+        Err(_) => {
+            let wl = w.to_lowercase();
+            list.iter()
+                .position(|a| a.name.to_lowercase().contains(&wl))
+        }
+    };
+    found.ok_or_else(|| {
+        anyhow!(
+            "no adapter matches `{w}` (an index or a name substring); the adapters:\n{}",
+            adapter_lines(list)
+        )
+    })
+}
+
+/// One line per adapter, `INDEX: NAME (BACKEND, TYPE)`, for error messages.
+fn adapter_lines(list: &[AdapterSummary]) -> String {
+    list.iter()
+        .enumerate()
+        .map(|(i, a)| {
+            format!(
+                "  {i}: {} ({}, {}{})",
+                a.name,
+                a.backend,
+                a.device_type,
+                if a.is_software { ", software" } else { "" }
+            )
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
 }
 
 /// Device, queue and what the kernels may rely on.
@@ -86,40 +148,18 @@ fn type_rank(t: wgpu::DeviceType) -> u32 {
 }
 
 impl GpuContext {
-    /// Pick an adapter: the first whose name contains `filter` (case-insensitive; else the
-    /// `WGPU_ADAPTER_NAME` env var), otherwise the most capable by device type, hardware
-    /// before software. Errors clearly when there is none.
+    /// Open a device on the adapter `filter` selects (else `WGPU_ADAPTER_NAME`; see
+    /// `select_adapter`: an index into `list_adapters` or a name substring), otherwise on the
+    /// best one. Errors clearly when there is none or nothing matches.
     pub fn new(filter: Option<&str>) -> anyhow::Result<GpuContext> {
-        let inst = instance();
-        let adapters = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()));
-        if adapters.is_empty() {
-            return Err(anyhow!(
-                "no GPU adapter found by wgpu (install a Vulkan/Metal/DX12 driver; for a \
-                 software adapter on Linux install Mesa lavapipe: `apt-get install mesa-vulkan-drivers`)"
-            ));
-        }
+        let adapters = ranked_adapters();
+        let list: Vec<AdapterSummary> = adapters.iter().map(summary).collect();
         let env = std::env::var("WGPU_ADAPTER_NAME").ok();
-        let want = filter.map(str::to_string).or(env);
-        let adapter = match &want {
-            Some(w) => {
-                let wl = w.to_lowercase();
-                adapters
-                    .into_iter()
-                    .find(|a| a.get_info().name.to_lowercase().contains(&wl))
-                    .ok_or_else(|| {
-                        let names: Vec<String> =
-                            list_adapters().into_iter().map(|s| s.name).collect();
-                        anyhow!("no adapter name contains `{w}`; available: {names:?}")
-                    })?
-            }
-            None => adapters
-                .into_iter()
-                .min_by_key(|a| {
-                    let i = a.get_info();
-                    (is_software(&i) as u32, type_rank(i.device_type))
-                })
-                .expect("non-empty"),
-        };
+        let i = select_adapter(&list, filter.or(env.as_deref()))?;
+        Self::on_adapter(&adapters[i])
+    }
+
+    fn on_adapter(adapter: &wgpu::Adapter) -> anyhow::Result<GpuContext> {
         let info = adapter.get_info();
         let al = adapter.limits();
         // The kernels need at most 8 storage buffers and 8 KiB of workgroup memory (within the

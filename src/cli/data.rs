@@ -1,0 +1,106 @@
+//! Config files and data sources as the commands read them.
+
+use anyhow::{bail, Context, Result};
+use lanegcn::config::Config;
+use lanegcn::data::source::{DataSource, LoadOptions};
+use lanegcn::data::Scenario;
+use std::path::PathBuf;
+
+#[derive(clap::Args, Clone, Debug)]
+pub struct DataArgs {
+    /// Training data: synthetic[:N[:SEED]] | av1:DIR | av2:DIR | cache:DIR.
+    #[arg(long, default_value = "synthetic")]
+    pub data: String,
+    /// Map folder for av1: data (default: a map_files/ folder next to DIR or its parent).
+    #[arg(long)]
+    pub maps: Option<PathBuf>,
+    /// Number of synthetic scenarios (for --data synthetic).
+    #[arg(long)]
+    pub scenarios: Option<usize>,
+    /// Seed of the synthetic world and of initialisation and shuffling.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl DataArgs {
+    /// The source of `--data`, with `scenarios` synthetic scenarios for a bare `synthetic`.
+    pub fn source_with(&self, scenarios: Option<usize>) -> Result<DataSource> {
+        source(&self.data, &self.maps, scenarios, self.seed)
+    }
+
+    /// The source of `--data` as given.
+    pub fn source(&self) -> Result<DataSource> {
+        self.source_with(self.scenarios)
+    }
+
+    /// `--data` is the synthetic world.
+    pub fn synthetic(&self) -> bool {
+        self.data.starts_with("synthetic")
+    }
+}
+
+pub fn load_config(path: Option<&PathBuf>) -> Result<Config> {
+    let Some(p) = path else {
+        return Ok(Config::default());
+    };
+    let text =
+        std::fs::read_to_string(p).with_context(|| format!("reading config {}", p.display()))?;
+    Config::from_text(&text, p.extension().is_some_and(|e| e == "json"))
+        .with_context(|| format!("{}: invalid config", p.display()))
+}
+
+/// Parse a data spec; `maps` applies to av1, `scenarios` and `seed` to a bare `synthetic`.
+pub fn source(
+    spec: &str,
+    maps: &Option<PathBuf>,
+    scenarios: Option<usize>,
+    seed: u64,
+) -> Result<DataSource> {
+    let mut s: DataSource = spec.parse()?;
+    match &mut s {
+        DataSource::Av1 { maps: m, .. } => *m = maps.clone(),
+        DataSource::Synthetic { n, seed: sd } => {
+            // An explicit `synthetic:N` wins over the default count.
+            if let (Some(c), false) = (scenarios, spec.contains(':')) {
+                *n = c;
+            }
+            if !spec.contains(':') {
+                *sd = seed;
+            }
+        }
+        _ => {}
+    }
+    Ok(s)
+}
+
+/// The scenarios of `src` (at most `limit`), reporting what was skipped; an error when none
+/// loads or their horizons differ from the model's.
+pub fn load(src: &DataSource, limit: Option<usize>, cfg: &Config) -> Result<Vec<Scenario>> {
+    let t = std::time::Instant::now();
+    let (sc, rep) = src.load_scenarios(&LoadOptions {
+        limit,
+        num_scales: Some(cfg.model.num_scales),
+    })?;
+    eprintln!("data {src}: {rep} ({:.1} s)", t.elapsed().as_secs_f64());
+    if sc.is_empty() {
+        bail!("data {src}: no scenario could be loaded");
+    }
+    if let Some(s) = sc
+        .iter()
+        .find(|s| s.obs_steps != cfg.model.obs_steps || s.pred_steps != cfg.model.pred_steps)
+    {
+        bail!(
+            "data {src}: scenario {} has {}/{} observed/predicted steps but the model expects {}/{} (set model.obs_steps / model.pred_steps)",
+            s.id, s.obs_steps, s.pred_steps, cfg.model.obs_steps, cfg.model.pred_steps
+        );
+    }
+    Ok(sc)
+}
+
+/// Load options for the model's number of scales and no limit.
+pub fn load_options(cfg: &Config) -> LoadOptions {
+    LoadOptions {
+        limit: None,
+        num_scales: Some(cfg.model.num_scales),
+    }
+}

@@ -1,0 +1,167 @@
+//! The one device policy of every command: `--device cpu|gpu` and `--adapter`, resolved to a
+//! backend in `open_device`.
+
+use anyhow::Result;
+use clap::ValueEnum;
+use lanegcn::backend::cpu::CpuBackend;
+use lanegcn::backend::gpu::{list_adapters, GpuBackend};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Device {
+    /// The best hardware GPU adapter; when only a software adapter exists, the CPU backend
+    /// (bench and reference-check keep the software adapter: their subject is the GPU backend).
+    Gpu,
+    /// The CPU reference backend (multi-threaded).
+    Cpu,
+}
+
+/// Where a command runs. The default `--device` is `cpu` except for `train`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct DeviceArgs {
+    #[arg(long, value_enum, default_value_t = Device::Cpu)]
+    pub device: Device,
+    /// GPU adapter: an index into `lanegcn info`'s list or a name substring (also
+    /// WGPU_ADAPTER_NAME); a named software adapter is used as it is.
+    #[arg(long)]
+    pub adapter: Option<String>,
+}
+
+/// What a command does when `--device gpu` finds only a software adapter and none is named.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OnSoftware {
+    /// The CPU backend is faster than a software rasteriser: use it, with a notice.
+    UseCpu,
+    /// The GPU backend is what the command is about (bench, reference-check): keep the adapter.
+    KeepAdapter,
+}
+
+/// The backend a command runs on.
+pub enum Dev {
+    Cpu(CpuBackend<f32>),
+    Gpu(GpuBackend),
+}
+
+impl Dev {
+    pub fn is_cpu(&self) -> bool {
+        matches!(self, Dev::Cpu(_))
+    }
+}
+
+/// The device policy. `--device gpu` with `--adapter` (or WGPU_ADAPTER_NAME): that adapter, or
+/// an error listing the adapters when nothing matches (never a silent fallback). Without one:
+/// the best adapter; when it is a software one, or there is no usable adapter, `on_software`
+/// decides between the CPU backend (a one-line notice says why and how to force the adapter)
+/// and the adapter.
+pub fn open_device(args: &DeviceArgs, on_software: OnSoftware) -> Result<Dev> {
+    if args.device == Device::Cpu {
+        return Ok(Dev::Cpu(CpuBackend::new()));
+    }
+    let named = args.adapter.is_some() || std::env::var_os("WGPU_ADAPTER_NAME").is_some();
+    if named || on_software == OnSoftware::KeepAdapter {
+        return Ok(Dev::Gpu(open_gpu(args.adapter.as_deref())?));
+    }
+    let list = list_adapters();
+    match list.first() {
+        Some(best) if best.is_software => {
+            eprintln!(
+                "device: only a software adapter ({}) was found; running on the CPU backend instead (--adapter 0 or --adapter \"{}\" uses it anyway)",
+                best.name, best.name
+            );
+            Ok(Dev::Cpu(CpuBackend::new()))
+        }
+        _ => match open_gpu(None) {
+            Ok(g) => Ok(Dev::Gpu(g)),
+            Err(e) => {
+                eprintln!("device: no usable GPU ({e:#}); running on the CPU backend");
+                Ok(Dev::Cpu(CpuBackend::new()))
+            }
+        },
+    }
+}
+
+/// Keep adapter probing quiet on a machine without a display server. Mesa's implicit Vulkan
+/// layer `VK_LAYER_MESA_device_select` connects to Wayland on every adapter enumeration, to
+/// find the GPU that drives the display, and on a headless machine prints
+/// `error: XDG_RUNTIME_DIR is invalid or not set in the environment.` (twice) to every command,
+/// which reads like a failure. Without a display there is nothing for it to select, and
+/// `list_adapters` ranks the adapters itself, so it is switched off (`NODEVICE_SELECT=1`, its
+/// documented switch) unless the user configured it (`MESA_VK_DEVICE_SELECT`, `DRI_PRIME`,
+/// `NODEVICE_SELECT`). Changes the process environment: call it first in `main`, before any
+/// thread exists.
+pub fn quiet_headless_probe() {
+    let unset = |k: &str| std::env::var_os(k).is_none();
+    let headless = unset("WAYLAND_DISPLAY") && unset("DISPLAY");
+    let configured = ["NODEVICE_SELECT", "MESA_VK_DEVICE_SELECT", "DRI_PRIME"]
+        .iter()
+        .any(|k| !unset(k));
+    if headless && !configured {
+        std::env::set_var("NODEVICE_SELECT", "1");
+    }
+}
+
+/// Open the GPU backend on the adapter `adapter` selects (or the best one) and say which.
+fn open_gpu(adapter: Option<&str>) -> Result<GpuBackend> {
+    let g = GpuBackend::with_adapter(adapter)?;
+    let c = g.context();
+    eprintln!(
+        "adapter: {} ({:?}, {:?}){}",
+        c.info.name,
+        c.info.backend,
+        c.info.device_type,
+        if c.is_software {
+            " — software adapter"
+        } else {
+            ""
+        }
+    );
+    Ok(g)
+}
+
+/// `with_backend!(dev, |be| body)`: evaluate `body` with `be` bound to the backend of `dev`
+/// (`&mut` CPU or GPU) inside `guarded`, so that a device fault (a tensor over the binding
+/// limit, a lost device, a shader the driver rejects) ends the command with an error that says
+/// what to change instead of a panic. Yields the body's value.
+macro_rules! with_backend {
+    ($dev:expr, |$be:ident| $body:expr) => {{
+        let r = match $dev {
+            $crate::cli::device::Dev::Cpu(b) => lanegcn::guard::guarded(|| {
+                let $be = b;
+                $body
+            }),
+            $crate::cli::device::Dev::Gpu(b) => lanegcn::guard::guarded(|| {
+                let $be = b;
+                $body
+            }),
+        };
+        r.map_err(|e| anyhow::anyhow!("{e}\nUse a smaller --batch-size or another device."))?
+    }};
+}
+pub(crate) use with_backend;
+
+/// The adapters `--device gpu` chooses from, best first, with the index `--adapter` takes.
+pub fn print_adapters() {
+    let list = list_adapters();
+    if list.is_empty() {
+        println!("adapters: none found (install a Vulkan/Metal/DX12 driver; Mesa lavapipe for a software one)");
+    }
+    for (i, a) in list.iter().enumerate() {
+        println!(
+            "adapter {i}: {} | {} | {}{} | max storage binding {} MiB | workgroup memory {} KiB | {} invocations/workgroup | timestamps {}",
+            a.name,
+            a.backend,
+            a.device_type,
+            if a.is_software { " (software)" } else { "" },
+            a.max_storage_buffer_binding_size >> 20,
+            a.max_compute_workgroup_storage_size >> 10,
+            a.max_compute_invocations_per_workgroup,
+            if a.timestamp_query { "yes" } else { "no" }
+        );
+    }
+    if let Some(best) = list.first() {
+        if best.is_software {
+            println!("--device gpu: only software adapters, so the CPU backend (bench and reference-check: adapter 0; --adapter 0 names it)");
+        } else {
+            println!("--device gpu: adapter 0 ({})", best.name);
+        }
+    }
+}

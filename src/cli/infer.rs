@@ -1,0 +1,177 @@
+//! The commands that run a trained model: `eval`, `predict`, `plot`, and `plot-run` next to
+//! them.
+
+use super::data::{load, load_options, DataArgs};
+use super::device::{open_device, with_backend, DeviceArgs, OnSoftware};
+use anyhow::Result;
+use lanegcn::checkpoint::Checkpoint;
+use lanegcn::config::Config;
+use lanegcn::predict::{predict_with_params, write_predictions, OutputKind};
+use std::path::PathBuf;
+
+/// Batch size of the inference commands.
+#[derive(clap::Args, Clone, Debug)]
+pub struct BatchArgs {
+    #[arg(long, default_value_t = 32)]
+    pub batch_size: usize,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[command(flatten)]
+    data: DataArgs,
+    #[command(flatten)]
+    device: DeviceArgs,
+    #[command(flatten)]
+    batch: BatchArgs,
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+impl EvalArgs {
+    pub fn run(self) -> Result<()> {
+        let ck = Checkpoint::load(&self.checkpoint, &Config::default())?;
+        let cfg = ck.config.clone();
+        let src = self.data.source_with(self.data.scenarios.or(Some(512)))?;
+        let set = load(&src, self.limit, &cfg)?;
+        let mut dev = open_device(&self.device, OnSoftware::UseCpu)?;
+        let bs = self.batch.batch_size;
+        let report = with_backend!(&mut dev, |be| {
+            lanegcn::eval::evaluate(be, &cfg, &ck.params, &set, bs)
+        });
+        if self.json {
+            println!("{}", serde_json::to_string(&report)?);
+        } else {
+            print!("{}", report.table());
+        }
+        Ok(())
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct PredictArgs {
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[command(flatten)]
+    data: DataArgs,
+    #[command(flatten)]
+    device: DeviceArgs,
+    #[command(flatten)]
+    batch: BatchArgs,
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Output file: .json, or .parquet (AV2 submission table; AV2 data only).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl PredictArgs {
+    pub fn run(self) -> Result<()> {
+        let ck = Checkpoint::load(&self.checkpoint, &Config::default())?;
+        let cfg = ck.config.clone();
+        // A bare `synthetic` predicts 100 scenarios; `synthetic:N` keeps its N.
+        let d = &self.data;
+        let src = d.source_with(d.scenarios.or((d.data == "synthetic").then_some(100)))?;
+        let set = load(&src, self.limit, &cfg)?;
+        let mut dev = open_device(&self.device, OnSoftware::UseCpu)?;
+        let bs = self.batch.batch_size;
+        let preds = with_backend!(&mut dev, |be| {
+            predict_with_params(be, &cfg, &ck.params, &set, bs)
+        })?;
+        let av2 = set.iter().all(|s| s.obs_steps == 50);
+        let kind = write_predictions(&self.out, &cfg, &preds, av2)?;
+        println!(
+            "wrote {} predictions ({} modes x {} steps, world frame) for {} scenarios to {} ({})",
+            preds.len(),
+            cfg.model.num_modes,
+            cfg.model.pred_steps,
+            set.len(),
+            self.out.display(),
+            if kind == OutputKind::Av2Parquet {
+                "AV2 submission parquet"
+            } else {
+                "JSON"
+            }
+        );
+        Ok(())
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct PlotArgs {
+    /// Checkpoint whose modes to draw (omit to plot the scene only).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    #[command(flatten)]
+    data: DataArgs,
+    /// Scenario id (e.g. a file name or stem, an AV2 scenario id, a synthetic CITY#N) or its index in the source.
+    #[arg(long)]
+    scenario: String,
+    #[command(flatten)]
+    device: DeviceArgs,
+    /// Output file: .svg or .png.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl PlotArgs {
+    pub fn run(self) -> Result<()> {
+        let ck = self
+            .checkpoint
+            .as_ref()
+            .map(|c| Checkpoint::load(c, &Config::default()))
+            .transpose()?;
+        let cfg = ck.as_ref().map(|c| c.config.clone()).unwrap_or_default();
+        let src = self.data.source()?;
+        let sc = lanegcn::plot::find_scenario(&src, &load_options(&cfg), &self.scenario)?;
+        let pred = match &ck {
+            Some(ck) => {
+                let one = std::slice::from_ref(&sc);
+                let mut dev = open_device(&self.device, OnSoftware::UseCpu)?;
+                let p = with_backend!(&mut dev, |be| {
+                    predict_with_params(be, &cfg, &ck.params, one, 1)
+                })?;
+                p.into_iter().next()
+            }
+            None => None,
+        };
+        let scene = lanegcn::plot::scene(&sc, pred.as_ref());
+        lanegcn::plot::plot_scene(&scene, &self.out)?;
+        println!(
+            "plotted scenario {} ({} actors, {} lane nodes, {} modes) to {}",
+            sc.id,
+            sc.num_actors,
+            sc.graph.num_nodes,
+            scene.modes.len(),
+            self.out.display()
+        );
+        Ok(())
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct PlotRunArgs {
+    /// Run directory (or its metrics.jsonl).
+    run_dir: PathBuf,
+    /// Output file: .svg or .png.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl PlotRunArgs {
+    pub fn run(self) -> Result<()> {
+        let rc = lanegcn::plot::plot_run(&self.run_dir, &self.out)?;
+        println!(
+            "plotted {} train and {} val points to {}",
+            rc.train.len(),
+            rc.val.len(),
+            self.out.display()
+        );
+        Ok(())
+    }
+}

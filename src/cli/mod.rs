@@ -1,0 +1,67 @@
+//! The command line: one argument struct and one `run` per command; the options several
+//! commands share (`DeviceArgs`, `DataArgs`, `BatchArgs`) are flattened into them.
+
+pub mod data;
+pub mod device;
+mod infer;
+mod tools;
+mod train;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "lanegcn",
+    version,
+    about = "LaneGCN motion forecasting: train and evaluate on any GPU (wgpu) or on the CPU"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Train LaneGCN (default: the paper's model on the embedded synthetic world).
+    Train(train::TrainArgs),
+    /// Evaluate a checkpoint next to the constant-velocity and lane-following baselines.
+    Eval(infer::EvalArgs),
+    /// Compare with the official LaneGCN fixture (shared/fixtures/official_lanegcn).
+    ReferenceCheck(tools::ReferenceCheckArgs),
+    /// Preprocess a data source into compact binary shards (`cache:DIR` for train/eval).
+    Preprocess(tools::PreprocessArgs),
+    /// Write the synthetic world in the Argoverse 1 format (CSVs + city XML maps).
+    Synth(tools::SynthArgs),
+    /// Training and forward throughput on reproducible AV1-sized synthetic scenarios.
+    Bench(tools::BenchArgs),
+    /// Parameter counts, and the adapters wgpu sees (with the index `--adapter` takes).
+    Info(tools::InfoArgs),
+    /// Write the agent's K trajectories (world frame, best-scored first) with raw scores and
+    /// probabilities: JSON (see README, "Predictions"), or for AV2 data and a .parquet FILE the
+    /// Argoverse 2 submission table.
+    Predict(infer::PredictArgs),
+    /// Plot one scenario in the agent frame: lane centerlines, past tracks, the agent's ground
+    /// truth and the model's K modes (shaded by probability). SVG or PNG by extension; PNG text
+    /// uses a built-in pixel font (upper case), no system font is needed.
+    Plot(infer::PlotArgs),
+    /// Plot a run's curves from RUN_DIR/metrics.jsonl: training loss vs step, validation
+    /// minADE6/minFDE6 and MR6 vs epoch. SVG or PNG by extension (PNG text: built-in pixel font).
+    PlotRun(infer::PlotRunArgs),
+}
+
+/// Parse the command line and run the command.
+pub fn run() -> Result<()> {
+    match Cli::parse().cmd {
+        Cmd::Train(a) => a.run(),
+        Cmd::Eval(a) => a.run(),
+        Cmd::ReferenceCheck(a) => a.run(),
+        Cmd::Preprocess(a) => a.run(),
+        Cmd::Synth(a) => a.run(),
+        Cmd::Bench(a) => a.run(),
+        Cmd::Info(a) => a.run(),
+        Cmd::Predict(a) => a.run(),
+        Cmd::Plot(a) => a.run(),
+        Cmd::PlotRun(a) => a.run(),
+    }
+}

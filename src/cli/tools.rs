@@ -1,0 +1,177 @@
+//! The other commands: `info`, `reference-check`, `bench`, `preprocess` and `synth`.
+
+use super::data::{load_config, load_options, DataArgs};
+use super::device::{open_device, print_adapters, with_backend, DeviceArgs, OnSoftware};
+use anyhow::{bail, Result};
+use lanegcn::config::Config;
+use lanegcn::data::source::DataSource;
+use lanegcn::reference_check;
+use std::path::PathBuf;
+
+#[derive(clap::Args, Debug)]
+pub struct InfoArgs {
+    #[arg(long)]
+    config: Option<PathBuf>,
+}
+
+impl InfoArgs {
+    pub fn run(self) -> Result<()> {
+        let cfg = load_config(self.config.as_ref())?;
+        let ps = lanegcn::model::ParamSet::zeros(&cfg.model);
+        println!("parameters: {}", ps.num_elements());
+        for (m, c) in ps.module_counts() {
+            println!("  {m:<10} {c:>9}");
+        }
+        println!("parameter tensors: {}", ps.len());
+        print_adapters();
+        Ok(())
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ReferenceCheckArgs {
+    #[arg(long)]
+    fixture: PathBuf,
+    /// The AV1 CSV folder holding the fixture's sequences (checks preprocessing too).
+    #[arg(long)]
+    data: Option<String>,
+    #[arg(long)]
+    maps: Option<PathBuf>,
+    #[command(flatten)]
+    device: DeviceArgs,
+    #[arg(long)]
+    json: bool,
+}
+
+impl ReferenceCheckArgs {
+    pub fn run(self) -> Result<()> {
+        let sc = lanegcn::data::fixture::load_fixture_scenarios(&self.fixture)?;
+        let mut items = Vec::new();
+        if let Some(d) = &self.data {
+            let DataSource::Av1 { dir, .. } = d.parse::<DataSource>()? else {
+                bail!("--data must be av1:CSV_DIR for reference-check");
+            };
+            items.extend(reference_check::check_preprocessing(
+                &self.fixture,
+                &dir,
+                self.maps.as_deref(),
+            )?);
+        }
+        // Checking the GPU backend is the point of `--device gpu` here, software adapter or not.
+        let mut dev = open_device(&self.device, OnSoftware::KeepAdapter)?;
+        let fixture = &self.fixture;
+        items.extend(with_backend!(&mut dev, |be| {
+            reference_check::check_model(be, fixture, &sc)
+        })?);
+        let ok = if self.json {
+            let pass = items.iter().all(|i| i.pass);
+            println!("{}", serde_json::json!({"items": items, "pass": pass}));
+            pass
+        } else {
+            reference_check::print_items(&items)
+        };
+        if !ok {
+            std::process::exit(2);
+        }
+        Ok(())
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    #[command(flatten)]
+    device: DeviceArgs,
+    #[arg(long, default_value_t = 4)]
+    batch_size: usize,
+    /// Timed steps after two warm-up steps (the figures are medians).
+    #[arg(long, default_value_t = 5)]
+    steps: usize,
+    /// Time the official fixture's 4-scenario batch with its weights instead of synthetic
+    /// AV1-sized scenarios (e.g. ../shared/fixtures/official_lanegcn).
+    #[arg(long)]
+    fixture: Option<PathBuf>,
+    #[arg(long)]
+    json: bool,
+}
+
+impl BenchArgs {
+    pub fn run(self) -> Result<()> {
+        let opt = lanegcn::bench::BenchOptions {
+            batch_size: self.batch_size,
+            steps: self.steps,
+            fixture: self.fixture,
+        };
+        // `bench --device gpu` measures the adapter it is given, software or not.
+        let mut dev = open_device(&self.device, OnSoftware::KeepAdapter)?;
+        let r = with_backend!(&mut dev, |be| lanegcn::bench::bench(be, &opt))?;
+        if self.json {
+            println!("{}", serde_json::to_string(&r)?);
+        } else {
+            print!("{}", r.table());
+        }
+        Ok(())
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct PreprocessArgs {
+    #[command(flatten)]
+    data: DataArgs,
+    #[arg(long)]
+    out: PathBuf,
+    /// Scenarios per shard.
+    #[arg(long, default_value_t = 1024)]
+    shard_size: usize,
+}
+
+impl PreprocessArgs {
+    pub fn run(self) -> Result<()> {
+        let src = self.data.source()?;
+        let t = std::time::Instant::now();
+        let threads = rayon::current_num_threads();
+        let sum = lanegcn::data::source::build_cache(
+            &src,
+            &self.out,
+            self.shard_size,
+            &load_options(&Config::default()),
+        )?;
+        let secs = t.elapsed().as_secs_f64();
+        eprintln!("{}", sum.skipped);
+        println!(
+            "preprocessed {} scenarios into {} shards in {:.2} s: {:.0} sequences/s ({:.0} per core, {threads} threads) -> {}",
+            sum.scenarios,
+            sum.shards.len(),
+            secs,
+            sum.scenarios as f64 / secs,
+            sum.scenarios as f64 / secs / threads as f64,
+            self.out.display()
+        );
+        Ok(())
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct SynthArgs {
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 100)]
+    scenarios: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+impl SynthArgs {
+    pub fn run(self) -> Result<()> {
+        use lanegcn::data::synthetic::{write_av1, SyntheticConfig, SyntheticWorld};
+        let world = SyntheticWorld::new(&SyntheticConfig::default(), self.seed);
+        let idx: Vec<u64> = (0..self.scenarios as u64).collect();
+        let files = write_av1(&self.out, &world, &idx)?;
+        println!(
+            "wrote {} files to {} (read back with --data av1:{})",
+            files.len(),
+            self.out.display(),
+            self.out.display()
+        );
+        Ok(())
+    }
+}

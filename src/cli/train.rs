@@ -1,0 +1,194 @@
+//! `lanegcn train`.
+
+use super::data::{load, load_config, DataArgs};
+use super::device::{open_device, Dev, DeviceArgs, OnSoftware};
+use anyhow::{bail, Result};
+use lanegcn::backend::Backend;
+use lanegcn::config::{Config, InitRng, LrSchedule, OptimConfig};
+use lanegcn::data::Scenario;
+use lanegcn::train::{NanPolicy, TrainOptions, TrainSummary};
+use std::path::PathBuf;
+
+// Training defaults to the GPU; the other commands to the CPU.
+#[derive(clap::Args, Debug)]
+#[command(mut_arg("device", |a| a.default_value("gpu")))]
+pub struct TrainArgs {
+    #[command(flatten)]
+    data: DataArgs,
+    /// Validation data (same forms as --data). Default for synthetic: a held-out synthetic set.
+    #[arg(long)]
+    val: Option<String>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Learning rates of the step schedule, comma separated (e.g. 1e-3,1e-4).
+    #[arg(long, value_delimiter = ',')]
+    lr: Option<Vec<f32>>,
+    /// Epochs at which the learning rate steps, comma separated (e.g. 32).
+    #[arg(long, value_delimiter = ',')]
+    lr_epochs: Option<Vec<f32>>,
+    /// Learning-rate schedule: `step` (the reference's, default) or `cosine` (from the
+    /// first --lr at epoch 0 down to the second at the --lr-epochs epoch; config key
+    /// optim.schedule).
+    #[arg(long, value_enum)]
+    lr_schedule: Option<LrSchedule>,
+    /// Rotation augmentation: rotate each training scenario's agent frame by a random angle
+    /// in [−DEG, DEG] degrees, fresh per scenario and step (default 0 = off, as in the
+    /// reference recipe; config key augment.rot_deg).
+    #[arg(long, value_name = "DEG")]
+    rot_aug: Option<f32>,
+    #[command(flatten)]
+    device: DeviceArgs,
+    /// A TOML or JSON file with model, loss and optimiser settings (see README).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Run directory (config, metrics.jsonl, checkpoints).
+    #[arg(long, default_value = "runs/latest")]
+    out: PathBuf,
+    /// Resume from a checkpoint (e.g. RUN_DIR/last.safetensors).
+    #[arg(long, conflicts_with = "init")]
+    resume: Option<PathBuf>,
+    /// Start a new run from these weights instead of the seeded initialisation: a checkpoint
+    /// of this project, or a safetensors file with the official LaneGCN parameter names
+    /// (e.g. a converted PyTorch state_dict, or the fixture's initial weights). Adam starts
+    /// fresh, at step 0.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Generator of the initial weights: `torch` (default: PyTorch's MT19937 and module
+    /// construction order, so `--seed S` gives exactly the weights of
+    /// `torch.manual_seed(S)` + the reference's `Net(config)`) or `chacha` (ChaCha8 draws
+    /// seeded with --seed); config key init.rng.
+    #[arg(long, value_enum)]
+    init_rng: Option<InitRng>,
+    /// Also checkpoint every N steps (0: at epoch ends only).
+    #[arg(long, default_value_t = 0)]
+    checkpoint_every: usize,
+    #[arg(long, default_value_t = 10)]
+    log_every: usize,
+    #[arg(long, value_enum, default_value_t = NanPolicy::Skip)]
+    on_nan: NanPolicy,
+    #[arg(long, default_value_t = 20)]
+    max_skipped: usize,
+    /// Limit the number of training scenarios loaded.
+    #[arg(long)]
+    limit: Option<usize>,
+}
+
+impl TrainArgs {
+    pub fn run(self) -> Result<()> {
+        let mut cfg = self.config()?;
+        let dev = open_device(&self.device, OnSoftware::UseCpu)?;
+        let synthetic = self.data.synthetic();
+        // The synthetic demo is sized to finish in minutes: 512 scenarios on a GPU, fewer on the CPU.
+        let on_cpu = dev.is_cpu();
+        if synthetic && on_cpu && self.data.scenarios.is_none() && !self.data.data.contains(':') {
+            eprintln!("synthetic demo on the CPU backend: 192 scenarios, batch 16 (use --scenarios / --batch-size for more)");
+        }
+        let bs = self
+            .batch_size
+            .unwrap_or(if synthetic && on_cpu { 16 } else { 32 });
+        let scen = self
+            .data
+            .scenarios
+            .or(synthetic.then_some(if on_cpu { 192 } else { 512 }));
+        let train_src = self.data.source_with(scen)?;
+        if self.config.is_none() {
+            // Without a config file the horizons follow the data (AV2: 50 observed / 60 predicted).
+            let (o, p) = train_src.horizons();
+            cfg.model.obs_steps = o;
+            cfg.model.pred_steps = p;
+        }
+        let train_set = load(&train_src, self.limit, &cfg)?;
+        let val_set = self.validation_set(&cfg, on_cpu)?;
+        let opts = TrainOptions {
+            epochs: self.epochs(),
+            batch_size: bs,
+            seed: self.data.seed,
+            out: self.out.clone(),
+            resume: self.resume.clone(),
+            init: self.init.clone(),
+            log_every: self.log_every,
+            checkpoint_every: self.checkpoint_every,
+            nan_policy: self.on_nan,
+            max_skipped: self.max_skipped,
+            progress: true,
+            max_steps: None,
+        };
+        let val = val_set.as_deref();
+        let summary = match dev {
+            Dev::Gpu(mut g) => train_on(&mut g, &cfg, &opts, &train_set, val)?,
+            Dev::Cpu(mut c) => train_on(&mut c, &cfg, &opts, &train_set, val)?,
+        };
+        eprintln!(
+            "done: {} steps, loss {:.4} -> {:.4}, {} batches skipped; run directory {}",
+            summary.steps,
+            summary.first_loss.unwrap_or(f64::NAN),
+            summary.last_loss.unwrap_or(f64::NAN),
+            summary.skipped_batches,
+            self.out.display()
+        );
+        Ok(())
+    }
+
+    /// Defaults sized so the synthetic demo finishes in minutes.
+    fn epochs(&self) -> usize {
+        let synthetic = self.data.synthetic();
+        self.epochs.unwrap_or(if synthetic { 4 } else { 36 })
+    }
+
+    /// The config file (or the defaults) with the command line's overrides, validated.
+    fn config(&self) -> Result<Config> {
+        let mut cfg = load_config(self.config.as_ref())?;
+        if let Some(lr) = &self.lr {
+            cfg.optim.lr = lr.clone();
+        }
+        if let Some(e) = &self.lr_epochs {
+            cfg.optim.lr_epochs = e.clone();
+        }
+        if let Some(sch) = self.lr_schedule {
+            cfg.optim.schedule = sch;
+        }
+        if let Some(r) = self.rot_aug {
+            cfg.augment.rot_deg = r;
+        }
+        if let Some(r) = self.init_rng {
+            cfg.init.rng = r;
+        }
+        if self.data.synthetic() && cfg.optim.lr_epochs == OptimConfig::default().lr_epochs {
+            cfg.optim.lr_epochs = vec![(self.epochs() as f32 * 0.8).ceil()];
+        }
+        if cfg.optim.lr.len() != cfg.optim.lr_epochs.len() + 1 {
+            bail!("--lr needs one more value than --lr-epochs");
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// `--val`, or for synthetic training a held-out synthetic world (another seed).
+    fn validation_set(&self, cfg: &Config, on_cpu: bool) -> Result<Option<Vec<Scenario>>> {
+        let spec = self
+            .val
+            .clone()
+            .or_else(|| self.data.synthetic().then(|| "synthetic".to_string()));
+        let Some(v) = spec else { return Ok(None) };
+        let vs = super::data::source(
+            &v,
+            &self.data.maps,
+            Some(if on_cpu { 64 } else { 128 }),
+            self.data.seed.wrapping_add(1_000_003),
+        )?;
+        Ok(Some(load(&vs, None, cfg)?))
+    }
+}
+
+fn train_on<B: Backend>(
+    be: &mut B,
+    cfg: &Config,
+    opts: &TrainOptions,
+    train: &[Scenario],
+    val: Option<&[Scenario]>,
+) -> Result<TrainSummary> {
+    eprintln!("backend: {}", be.name());
+    lanegcn::train::train(be, cfg, opts, train, val)
+}

@@ -1,0 +1,146 @@
+//! Inference: the one batched forward over scenarios and what its outputs become (agent
+//! predictions in the world frame, the metrics against the ground truth). Training's validation,
+//! `eval`, `predict` and `plot` all forward through here, so they batch and decode alike.
+
+use crate::backend::Backend;
+use crate::config::Config;
+use crate::data::batch::Batch;
+use crate::data::Scenario;
+use crate::loss::loss_from_terms;
+use crate::metrics::{softmax, AgentPred, MetricSums, Metrics};
+use crate::model::{loss_params, DevBatch, LaneGcn};
+
+/// The host outputs of one forwarded batch.
+pub struct BatchOutput<'a> {
+    pub scenarios: Vec<&'a Scenario>,
+    /// Regression offsets `[actors, K·T·2]` (agent frame, relative to each actor's centre).
+    pub off: Vec<f32>,
+    /// Mode scores (logits) `[actors, K]`.
+    pub cls: Vec<f32>,
+    /// The batch's loss, when asked for.
+    pub loss: Option<f64>,
+}
+
+/// Forward `model` over `scenarios` in batches of `batch_size` (in order) and hand each batch's
+/// outputs to `each`. `with_loss` also evaluates the loss (it needs the ground truth and costs a
+/// loss kernel per batch).
+pub fn forward_batches<'a, B: Backend>(
+    be: &mut B,
+    model: &LaneGcn<B>,
+    cfg: &Config,
+    scenarios: &'a [Scenario],
+    batch_size: usize,
+    with_loss: bool,
+    mut each: impl FnMut(BatchOutput<'a>),
+) {
+    let mc = &cfg.model;
+    let lp = loss_params(mc, &cfg.loss);
+    for chunk in scenarios.chunks(batch_size.max(1)) {
+        let refs: Vec<&Scenario> = chunk.iter().collect();
+        let batch = Batch::new(&refs, mc);
+        let bt = DevBatch::upload(be, &batch, mc);
+        let fw = model.forward(be, &bt);
+        let loss = with_loss.then(|| {
+            let (terms, _, _) =
+                be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
+            let terms: Vec<f64> = be.download(&terms).iter().map(|&v| v as f64).collect();
+            loss_from_terms(&terms)
+        });
+        let off = be.download(fw.tape.val(fw.off));
+        let cls = be.download(fw.tape.val(fw.cls));
+        each(BatchOutput {
+            scenarios: refs,
+            off,
+            cls,
+            loss,
+        });
+    }
+}
+
+/// Agent predictions of `scenarios` and the mean batch loss.
+pub fn predict<B: Backend>(
+    be: &mut B,
+    model: &LaneGcn<B>,
+    cfg: &Config,
+    scenarios: &[Scenario],
+    batch_size: usize,
+) -> (Vec<AgentPred>, f64) {
+    let mc = &cfg.model;
+    let mut preds = Vec::with_capacity(scenarios.len());
+    let (mut loss_sum, mut nb) = (0.0, 0usize);
+    forward_batches(be, model, cfg, scenarios, batch_size, true, |o| {
+        loss_sum += o.loss.unwrap_or(f64::NAN);
+        nb += 1;
+        preds.extend(agent_predictions(
+            &o.off,
+            &o.cls,
+            &o.scenarios,
+            mc.num_modes,
+            mc.pred_steps,
+        ));
+    });
+    (preds, loss_sum / nb.max(1) as f64)
+}
+
+/// Agent predictions (modes sorted by score, world frame) of a forward pass.
+pub fn agent_predictions(
+    off: &[f32],
+    cls: &[f32],
+    scenarios: &[&Scenario],
+    k: usize,
+    t: usize,
+) -> Vec<AgentPred> {
+    let per = 2 * t;
+    let mut out = Vec::new();
+    let mut a = 0;
+    for s in scenarios {
+        let sc = &cls[a * k..(a + 1) * k];
+        let mut order: Vec<usize> = (0..k).collect();
+        order.sort_by(|&x, &y| sc[y].total_cmp(&sc[x]));
+        let r = s.rot.map(|v| v as f64);
+        let (cx, cy) = (s.ctrs[0], s.ctrs[1]);
+        let modes = order
+            .iter()
+            .map(|&m| {
+                (0..t)
+                    .map(|st| {
+                        let b = a * k * per + m * per + 2 * st;
+                        let lx = (off[b] + cx) as f64;
+                        let ly = (off[b + 1] + cy) as f64;
+                        [
+                            lx * r[0] + ly * r[2] + s.orig[0] as f64,
+                            lx * r[1] + ly * r[3] + s.orig[1] as f64,
+                        ]
+                    })
+                    .collect()
+            })
+            .collect();
+        let scores: Vec<f64> = order.iter().map(|&m| sc[m] as f64).collect();
+        out.push(AgentPred {
+            modes,
+            probs: Some(softmax(&scores)),
+        });
+        a += s.num_actors;
+    }
+    out
+}
+
+/// Agent ground truth of a scenario: (positions, validity).
+pub fn agent_truth(s: &Scenario) -> (Vec<[f64; 2]>, Vec<bool>) {
+    let t = s.pred_steps;
+    let gt = (0..t)
+        .map(|i| [s.gt_preds[2 * i] as f64, s.gt_preds[2 * i + 1] as f64])
+        .collect();
+    let has = s.has_preds[..t].iter().map(|&h| h > 0).collect();
+    (gt, has)
+}
+
+/// Metrics of agent predictions against the scenarios' ground truth.
+pub fn evaluate_preds(preds: &[AgentPred], scenarios: &[Scenario], brier: bool) -> Metrics {
+    let mut m = MetricSums::default();
+    for (p, s) in preds.iter().zip(scenarios) {
+        let (gt, has) = agent_truth(s);
+        m.add(p, &gt, &has);
+    }
+    m.finish(brier)
+}
