@@ -3,8 +3,8 @@
 //! does not stop a training run (and is still visible in the report).
 
 use super::av1::av1_csvs;
-use super::map_av1::MapStore;
 use super::cache::{write_shard, SHARD_EXT};
+use super::map_av1::MapStore;
 use super::preprocess::PreprocessConfig;
 use super::{Scenario, SkipReport};
 use anyhow::{anyhow, bail, Context, Result};
