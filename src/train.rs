@@ -116,7 +116,6 @@ pub fn train<B: Backend>(
     train: &[Scenario],
     val: Option<&[Scenario]>,
 ) -> Result<TrainSummary> {
-    let mc = &cfg.model;
     let bs = opts.batch_size.max(1);
     if train.len() < bs {
         bail!(
@@ -127,303 +126,423 @@ pub fn train<B: Backend>(
     if opts.init.is_some() && opts.resume.is_some() {
         bail!("--init and --resume exclude each other: --resume continues a run, --init starts one from given weights");
     }
+    let log = open_run_dir(cfg, opts)?;
+    let state = initial_state(cfg, opts)?;
+    let mut run = Run::new(be, cfg, opts, state, log);
+    preflight(be, &run.model, cfg, opts, train, bs)?;
+    while run.prog.epoch < opts.epochs {
+        if !run.epoch(be, train, bs)? {
+            break;
+        }
+        run.end_epoch(be, val, bs)?;
+    }
+    if opts.max_steps.is_some() && run.prog.epoch < opts.epochs {
+        run.save(be, "last.safetensors")?;
+    }
+    run.summary.params = run.model.to_param_set(be, &run.params);
+    Ok(run.summary)
+}
+
+/// Create the run directory, write its config.json and open its metrics log (appending).
+fn open_run_dir(cfg: &Config, opts: &TrainOptions) -> Result<Log> {
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("creating {}", opts.out.display()))?;
     crate::files::write_atomic(
         &opts.out.join("config.json"),
         serde_json::to_string_pretty(cfg)?.as_bytes(),
     )?;
-    let mut log = Log {
+    Ok(Log {
         f: std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(opts.out.join("metrics.jsonl"))
             .context("opening metrics.jsonl")?,
-    };
+    })
+}
 
-    // Initial state: fresh, or from a checkpoint.
-    let (params, mut m_host, mut v_host, mut prog) = match &opts.resume {
-        Some(p) => {
-            let ck = Checkpoint::load(p, cfg)?;
-            if ck.m.is_empty() {
-                // No Adam state and no progress: there is no run to continue, and silently
-                // restarting it at step 0 under seed 0 would not be what was asked.
-                bail!(
-                    "{}: a plain weights file (no optimizer state, no progress), not a \
-                     checkpoint of a run: use --init {} to start a new run from these weights",
-                    p.display(),
-                    p.display()
-                );
-            }
-            if ck.config.model != cfg.model {
-                bail!(
-                    "{}: the checkpoint's model config differs from this run's",
-                    p.display()
-                );
-            }
-            (ck.params, ck.m, ck.v, ck.progress)
-        }
-        None => (
-            match &opts.init {
-                Some(p) => {
-                    // Only the tensors are taken; the shapes are checked against this
-                    // run's model config, so a file of another model is a clear error.
-                    let mut ps = ParamSet::zeros(mc);
-                    ps.load_safetensors(p)
-                        .with_context(|| format!("--init {}", p.display()))?;
-                    ps
-                }
-                None => crate::model::torch_init::init_params(mc, cfg.init.rng, opts.seed),
-            },
-            Vec::new(),
-            Vec::new(),
-            Progress {
-                seed: opts.seed,
-                ..Default::default()
-            },
-        ),
-    };
-    let seed = prog.seed;
-    let mut model = LaneGcn::new(be, mc, &params);
-    if m_host.is_empty() {
-        m_host = params.values.iter().map(|v| vec![0.0; v.len()]).collect();
-        v_host = m_host.clone();
-    }
-    let mut m: Vec<B::T> = m_host
-        .iter()
-        .zip(&params.shapes)
-        .map(|(d, s)| be.upload(d, s))
-        .collect();
-    let mut v: Vec<B::T> = v_host
-        .iter()
-        .zip(&params.shapes)
-        .map(|(d, s)| be.upload(d, s))
-        .collect();
-    drop((m_host, v_host));
+/// Where a run starts: parameters, Adam moments (empty: zeros) and progress.
+struct InitialState {
+    params: ParamSet,
+    m: Vec<Vec<f32>>,
+    v: Vec<Vec<f32>>,
+    progress: Progress,
+}
 
-    let nb = train.len() / bs;
-    // Pre-flight: one forward + backward on the batch of the `bs` scenarios with the most lane
-    // nodes (the largest tensors scale with the nodes), so a device too small for this batch
-    // size fails now, with advice, and not hours into the run.
-    {
-        let mut by_size: Vec<usize> = (0..train.len()).collect();
-        by_size.sort_by_key(|&i| std::cmp::Reverse(train[i].graph.num_nodes));
-        let refs: Vec<&Scenario> = by_size[..bs].iter().map(|&i| &train[i]).collect();
-        guarded(|| {
-            let batch = Batch::new(&refs, mc);
-            let bt = DevBatch::upload(be, &batch, mc);
-            let (terms, _, _) = model.loss_and_grads(be, &bt, &cfg.loss);
-            be.download(&terms);
-        })
-        .map_err(|e| {
-            anyhow::anyhow!(
-                "pre-flight step on the {bs} largest training scenarios failed on {}: {e}\n\
-                 Nothing was trained{}. Use a smaller --batch-size or another device.",
-                be.name(),
-                match &opts.resume {
-                    Some(p) => format!("; {} is untouched", p.display()),
-                    None => String::new(),
-                }
-            )
-        })?;
-    }
-    let mut summary = TrainSummary {
-        steps: 0,
-        first_loss: None,
-        last_loss: None,
-        val: Vec::new(),
-        skipped_batches: prog.skipped_batches,
-        params: params.clone(),
-    };
-    let save = |be: &mut B,
-                model: &LaneGcn<B>,
-                m: &[B::T],
-                v: &[B::T],
-                prog: &Progress,
-                name: &str|
-     -> Result<()> {
-        let ck = Checkpoint {
-            params: model.to_param_set(be, &params),
-            m: m.iter().map(|t| be.download(t)).collect(),
-            v: v.iter().map(|t| be.download(t)).collect(),
-            progress: prog.clone(),
-            config: cfg.clone(),
-        };
-        ck.save(&opts.out.join(name))
-    };
-    let mut steps_here = 0u64;
-    'epochs: while prog.epoch < opts.epochs {
-        let epoch = prog.epoch;
-        let order = epoch_order(train.len(), seed, epoch);
-        let bar = if opts.progress {
-            let b = indicatif::ProgressBar::new(nb as u64);
-            b.set_style(
-                indicatif::ProgressStyle::with_template(
-                    "epoch {prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed}<{eta})",
-                )
-                .unwrap()
-                .progress_chars("=> "),
+/// The initial state: from `--resume`'s checkpoint, or fresh (`--init`'s weights or the
+/// seeded initialisation).
+fn initial_state(cfg: &Config, opts: &TrainOptions) -> Result<InitialState> {
+    let mc = &cfg.model;
+    if let Some(p) = &opts.resume {
+        let ck = Checkpoint::load(p, cfg)?;
+        if ck.m.is_empty() {
+            // No Adam state and no progress: there is no run to continue, and silently
+            // restarting it at step 0 under seed 0 would not be what was asked.
+            bail!(
+                "{}: a plain weights file (no optimizer state, no progress), not a \
+                 checkpoint of a run: use --init {} to start a new run from these weights",
+                p.display(),
+                p.display()
             );
-            b.set_prefix(format!("{}/{}", epoch + 1, opts.epochs));
-            b.set_position(prog.batch as u64);
-            Some(b)
+        }
+        if ck.config.model != cfg.model {
+            bail!(
+                "{}: the checkpoint's model config differs from this run's",
+                p.display()
+            );
+        }
+        return Ok(InitialState {
+            params: ck.params,
+            m: ck.m,
+            v: ck.v,
+            progress: ck.progress,
+        });
+    }
+    let params = match &opts.init {
+        Some(p) => {
+            // Only the tensors are taken; the shapes are checked against this
+            // run's model config, so a file of another model is a clear error.
+            let mut ps = ParamSet::zeros(mc);
+            ps.load_safetensors(p)
+                .with_context(|| format!("--init {}", p.display()))?;
+            ps
+        }
+        None => crate::model::torch_init::init_params(mc, cfg.init.rng, opts.seed),
+    };
+    Ok(InitialState {
+        params,
+        m: Vec::new(),
+        v: Vec::new(),
+        progress: Progress {
+            seed: opts.seed,
+            ..Default::default()
+        },
+    })
+}
+
+/// One forward + backward on the batch of the `bs` scenarios with the most lane nodes (the
+/// largest tensors scale with the nodes), so a device too small for this batch size fails
+/// now, with advice, and not hours into the run.
+fn preflight<B: Backend>(
+    be: &mut B,
+    model: &LaneGcn<B>,
+    cfg: &Config,
+    opts: &TrainOptions,
+    train: &[Scenario],
+    bs: usize,
+) -> Result<()> {
+    let mc = &cfg.model;
+    let mut by_size: Vec<usize> = (0..train.len()).collect();
+    by_size.sort_by_key(|&i| std::cmp::Reverse(train[i].graph.num_nodes));
+    let refs: Vec<&Scenario> = by_size[..bs].iter().map(|&i| &train[i]).collect();
+    guarded(|| {
+        let batch = Batch::new(&refs, mc);
+        let bt = DevBatch::upload(be, &batch, mc);
+        let (terms, _, _) = model.loss_and_grads(be, &bt, &cfg.loss);
+        be.download(&terms);
+    })
+    .map_err(|e| {
+        anyhow::anyhow!(
+            "pre-flight step on the {bs} largest training scenarios failed on {}: {e}\n\
+             Nothing was trained{}. Use a smaller --batch-size or another device.",
+            be.name(),
+            match &opts.resume {
+                Some(p) => format!("; {} is untouched", p.display()),
+                None => String::new(),
+            }
+        )
+    })
+}
+
+/// The batch's scenarios rotated by the augmentation, when it is on. The angles depend on
+/// (seed, epoch, batch, slot) only, so resuming draws the same ones.
+fn rotated(
+    cfg: &Config,
+    seed: u64,
+    epoch: usize,
+    bi: usize,
+    refs: &[&Scenario],
+) -> Option<Vec<Scenario>> {
+    let deg = cfg.augment.rot_deg;
+    (deg > 0.0).then(|| {
+        refs.iter()
+            .enumerate()
+            .map(|(slot, s)| rotate_scenario(s, rotation_angle(seed, epoch, bi, slot, deg)))
+            .collect()
+    })
+}
+
+/// What a taken step reports.
+struct Step {
+    terms: Vec<f64>,
+    loss: f64,
+    lr: f32,
+    epoch_f: f32,
+}
+
+/// A run in progress: the model and Adam state on the device, progress, log and summary.
+struct Run<'a, B: Backend> {
+    cfg: &'a Config,
+    opts: &'a TrainOptions,
+    /// The initial parameters: the names and shapes checkpoints are written with.
+    params: ParamSet,
+    model: LaneGcn<B>,
+    m: Vec<B::T>,
+    v: Vec<B::T>,
+    prog: Progress,
+    log: Log,
+    summary: TrainSummary,
+    /// Steps taken by this invocation (for `max_steps`).
+    steps_here: u64,
+}
+
+impl<'a, B: Backend> Run<'a, B> {
+    fn new(be: &mut B, cfg: &'a Config, opts: &'a TrainOptions, s: InitialState, log: Log) -> Self {
+        let model = LaneGcn::new(be, &cfg.model, &s.params);
+        let (m_host, v_host) = if s.m.is_empty() {
+            let z: Vec<Vec<f32>> = s.params.values.iter().map(|v| vec![0.0; v.len()]).collect();
+            (z.clone(), z)
         } else {
-            None
+            (s.m, s.v)
         };
+        let mut upload = |h: &[Vec<f32>]| -> Vec<B::T> {
+            h.iter()
+                .zip(&s.params.shapes)
+                .map(|(d, sh)| be.upload(d, sh))
+                .collect()
+        };
+        let (m, v) = (upload(&m_host), upload(&v_host));
+        let summary = TrainSummary {
+            steps: 0,
+            first_loss: None,
+            last_loss: None,
+            val: Vec::new(),
+            skipped_batches: s.progress.skipped_batches,
+            params: s.params.clone(),
+        };
+        Run {
+            cfg,
+            opts,
+            params: s.params,
+            model,
+            m,
+            v,
+            prog: s.progress,
+            log,
+            summary,
+            steps_here: 0,
+        }
+    }
+
+    /// Write the current state as `name` in the run directory (atomically).
+    fn save(&self, be: &mut B, name: &str) -> Result<()> {
+        let ck = Checkpoint {
+            params: self.model.to_param_set(be, &self.params),
+            m: self.m.iter().map(|t| be.download(t)).collect(),
+            v: self.v.iter().map(|t| be.download(t)).collect(),
+            progress: self.prog.clone(),
+            config: self.cfg.clone(),
+        };
+        ck.save(&self.opts.out.join(name))
+    }
+
+    fn progress_bar(&self, nb: usize) -> Option<indicatif::ProgressBar> {
+        if !self.opts.progress {
+            return None;
+        }
+        let b = indicatif::ProgressBar::new(nb as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "epoch {prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed}<{eta})",
+            )
+            .unwrap()
+            .progress_chars("=> "),
+        );
+        b.set_prefix(format!("{}/{}", self.prog.epoch + 1, self.opts.epochs));
+        b.set_position(self.prog.batch as u64);
+        Some(b)
+    }
+
+    /// The rest of the current epoch, from `prog.batch` on; false when `max_steps` stopped
+    /// the run inside it.
+    fn epoch(&mut self, be: &mut B, train: &[Scenario], bs: usize) -> Result<bool> {
+        let (epoch, seed, nb) = (self.prog.epoch, self.prog.seed, train.len() / bs);
+        let order = epoch_order(train.len(), seed, epoch);
+        let bar = self.progress_bar(nb);
         let t_epoch = Instant::now();
         let mut seen = 0usize;
-        while prog.batch < nb {
-            if opts.max_steps.is_some_and(|ms| steps_here >= ms) {
-                break 'epochs;
+        while self.prog.batch < nb {
+            if self.opts.max_steps.is_some_and(|ms| self.steps_here >= ms) {
+                return Ok(false);
             }
-            let bi = prog.batch;
-            let mut refs: Vec<&Scenario> = order[bi * bs..(bi + 1) * bs]
+            let bi = self.prog.batch;
+            let refs: Vec<&Scenario> = order[bi * bs..(bi + 1) * bs]
                 .iter()
                 .map(|&i| &train[i])
                 .collect();
-            // Rotation augmentation (off in the recipe): the angles depend on (seed, epoch,
-            // batch, slot) only, so resuming draws the same ones.
-            let rotated: Vec<Scenario>;
-            if cfg.augment.rot_deg > 0.0 {
-                rotated = refs
-                    .iter()
-                    .enumerate()
-                    .map(|(slot, s)| {
-                        let phi = rotation_angle(seed, epoch, bi, slot, cfg.augment.rot_deg);
-                        rotate_scenario(s, phi)
-                    })
-                    .collect();
-                refs = rotated.iter().collect();
-            }
-            // A device fault inside the step becomes an error; the parameters are untouched
-            // (Adam has not run) and the checkpoints on disk are complete files.
-            let (terms, grads, loss, bad) = guarded(|| {
-                let batch = Batch::new(&refs, mc);
-                let bt = DevBatch::upload(be, &batch, mc);
-                let (terms, grads, fw) = model.loss_and_grads(be, &bt, &cfg.loss);
-                drop(fw);
-                let terms: Vec<f64> = be.download(&terms).iter().map(|&x| x as f64).collect();
-                let loss = loss_from_terms(&terms);
-                // Guard: nothing non-finite reaches the parameters.
-                let bad = if !loss.is_finite() {
-                    Some("loss".to_string())
-                } else {
-                    let refs: Vec<&B::T> = grads.iter().collect();
-                    be.first_non_finite(&refs)
-                        .map(|i| format!("gradient of `{}`", model.names[i]))
-                };
-                (terms, grads, loss, bad)
-            })
-            .map_err(|e| {
-                anyhow::anyhow!(
-                    "training step failed at epoch {} batch {bi} on {}: {e}\n\
-                     The checkpoints in {} are intact: resume with --resume {} (with a smaller \
-                     --batch-size, another --adapter or --device cpu, as the message suggests).",
-                    epoch + 1,
-                    be.name(),
-                    opts.out.display(),
-                    opts.out.join("last.safetensors").display()
-                )
-            })?;
-            prog.batch += 1;
-            if let Some(what) = bad {
-                log.write(serde_json::json!({"kind": "non_finite", "epoch": epoch, "batch": bi, "tensor": what}))?;
-                match opts.nan_policy {
-                    NanPolicy::Stop => bail!("non-finite {what} at epoch {epoch} batch {bi}: stopped; the last checkpoint in {} is intact", opts.out.display()),
-                    NanPolicy::Skip => {
-                        prog.skipped_batches += 1;
-                        summary.skipped_batches = prog.skipped_batches;
-                        if prog.skipped_batches > opts.max_skipped {
-                            bail!("non-finite {what} at epoch {epoch} batch {bi}: {} batches skipped, more than --max-skipped {}; the last checkpoint in {} is intact", prog.skipped_batches, opts.max_skipped, opts.out.display());
-                        }
-                        continue;
-                    }
-                }
-            }
-            // The reference advances the epoch counter before the step and sets lr from it.
-            let epoch_f = epoch as f32 + prog.batch as f32 / nb as f32;
-            let lr = cfg.optim.lr_at(epoch_f);
-            prog.step += 1;
-            let ap = AdamParams {
-                lr,
-                beta1: cfg.optim.beta1,
-                beta2: cfg.optim.beta2,
-                eps: cfg.optim.eps,
-                step: prog.step as u32,
+            let rot = rotated(self.cfg, seed, epoch, bi, &refs);
+            let refs = rot.as_ref().map_or(refs, |r| r.iter().collect());
+            let Some(st) = self.step(be, &refs, nb)? else {
+                continue;
             };
-            guarded(|| be.adam_step_all(&mut model.params, &grads, &mut m, &mut v, &ap)).map_err(
-                |e| {
-                    anyhow::anyhow!(
-                    "Adam step failed at epoch {} batch {bi} on {}: {e}\nThe checkpoints in {} \
-                     are intact: resume with --resume {}.",
-                    epoch + 1,
-                    be.name(),
-                    opts.out.display(),
-                    opts.out.join("last.safetensors").display()
-                )
-                },
-            )?;
-            drop(grads);
-            steps_here += 1;
-            summary.steps += 1;
-            summary.first_loss.get_or_insert(loss);
-            summary.last_loss = Some(loss);
             seen += bs;
             let sps = seen as f64 / t_epoch.elapsed().as_secs_f64().max(1e-9);
             if let Some(b) = &bar {
-                b.set_message(format!("loss {loss:.4} lr {lr:.0e} {sps:.1} scen/s"));
-                b.set_position(prog.batch as u64);
+                b.set_message(format!(
+                    "loss {:.4} lr {:.0e} {sps:.1} scen/s",
+                    st.loss, st.lr
+                ));
+                b.set_position(self.prog.batch as u64);
             }
-            if prog.step % opts.log_every.max(1) as u64 == 0 || prog.batch == nb {
-                log.write(serde_json::json!({
-                    "kind": "train", "step": prog.step, "epoch": epoch_f, "loss": loss,
-                    "cls_loss": terms[0], "num_cls": terms[1], "reg_loss": terms[2], "num_reg": terms[3],
-                    "lr": lr, "scenarios_per_s": sps,
+            let (prog, t) = (&self.prog, &st.terms);
+            if prog.step % self.opts.log_every.max(1) as u64 == 0 || prog.batch == nb {
+                self.log.write(serde_json::json!({
+                    "kind": "train", "step": prog.step, "epoch": st.epoch_f, "loss": st.loss,
+                    "cls_loss": t[0], "num_cls": t[1], "reg_loss": t[2], "num_reg": t[3],
+                    "lr": st.lr, "scenarios_per_s": sps,
                 }))?;
             }
-            if opts.checkpoint_every > 0 && prog.step % opts.checkpoint_every as u64 == 0 {
-                save(be, &model, &m, &v, &prog, "last.safetensors")?;
+            let every = self.opts.checkpoint_every as u64;
+            if every > 0 && self.prog.step % every == 0 {
+                self.save(be, "last.safetensors")?;
             }
         }
         if let Some(b) = bar {
             b.finish();
         }
-        if prog.batch < nb {
-            break;
+        Ok(true)
+    }
+
+    /// Forward, backward and Adam on the batch `prog.batch` of the epoch; `None` when a
+    /// non-finite loss or gradient skipped it.
+    fn step(&mut self, be: &mut B, refs: &[&Scenario], nb: usize) -> Result<Option<Step>> {
+        let (cfg, epoch, bi) = (self.cfg, self.prog.epoch, self.prog.batch);
+        let mc = &cfg.model;
+        let model = &self.model;
+        // A device fault inside the step becomes an error; the parameters are untouched
+        // (Adam has not run) and the checkpoints on disk are complete files.
+        let (terms, grads, loss, bad) = guarded(|| {
+            let batch = Batch::new(refs, mc);
+            let bt = DevBatch::upload(be, &batch, mc);
+            let (terms, grads, fw) = model.loss_and_grads(be, &bt, &cfg.loss);
+            drop(fw);
+            let terms: Vec<f64> = be.download(&terms).iter().map(|&x| x as f64).collect();
+            let loss = loss_from_terms(&terms);
+            // Guard: nothing non-finite reaches the parameters.
+            let bad = if !loss.is_finite() {
+                Some("loss".to_string())
+            } else {
+                let refs: Vec<&B::T> = grads.iter().collect();
+                be.first_non_finite(&refs)
+                    .map(|i| format!("gradient of `{}`", model.names[i]))
+            };
+            (terms, grads, loss, bad)
+        })
+        .map_err(|e| self.step_error("training step", bi, be.name(), e, true))?;
+        self.prog.batch += 1;
+        if let Some(what) = bad {
+            self.non_finite(&what, epoch, bi)?;
+            return Ok(None);
         }
-        prog.epoch += 1;
-        prog.batch = 0;
-        if let Some(val) = val {
-            let (preds, vloss) = predict(be, &model, cfg, val, bs);
-            let met = evaluate_preds(&preds, val, mc.obs_steps == 50);
-            let mut line = serde_json::to_value(&met)?;
-            line["kind"] = "val".into();
-            line["epoch"] = (prog.epoch).into();
-            line["loss"] = vloss.into();
-            line["scenarios"] = val.len().into();
-            log.write(line)?;
-            if opts.progress {
-                eprintln!(
-                    "val epoch {}: loss {vloss:.4} minADE1 {:.3} minFDE1 {:.3} MR1 {:.3} | minADE6 {:.3} minFDE6 {:.3} MR6 {:.3}",
-                    prog.epoch, met.minADE1, met.minFDE1, met.MR1, met.minADE6, met.minFDE6, met.MR6
-                );
+        // The reference advances the epoch counter before the step and sets lr from it.
+        let epoch_f = epoch as f32 + self.prog.batch as f32 / nb as f32;
+        let lr = cfg.optim.lr_at(epoch_f);
+        self.prog.step += 1;
+        let ap = AdamParams {
+            lr,
+            beta1: cfg.optim.beta1,
+            beta2: cfg.optim.beta2,
+            eps: cfg.optim.eps,
+            step: self.prog.step as u32,
+        };
+        let (params, m, v) = (&mut self.model.params, &mut self.m, &mut self.v);
+        guarded(|| be.adam_step_all(params, &grads, m, v, &ap))
+            .map_err(|e| self.step_error("Adam step", bi, be.name(), e, false))?;
+        drop(grads);
+        self.steps_here += 1;
+        self.summary.steps += 1;
+        self.summary.first_loss.get_or_insert(loss);
+        self.summary.last_loss = Some(loss);
+        Ok(Some(Step {
+            terms,
+            loss,
+            lr,
+            epoch_f,
+        }))
+    }
+
+    /// The error of a device fault in the step on batch `bi`, with how to resume.
+    fn step_error(
+        &self,
+        what: &str,
+        bi: usize,
+        backend: String,
+        e: String,
+        advice: bool,
+    ) -> anyhow::Error {
+        let out = &self.opts.out;
+        anyhow::anyhow!(
+            "{what} failed at epoch {} batch {bi} on {backend}: {e}\n\
+             The checkpoints in {} are intact: resume with --resume {}{}",
+            self.prog.epoch + 1,
+            out.display(),
+            out.join("last.safetensors").display(),
+            if advice {
+                " (with a smaller --batch-size, another --adapter or --device cpu, as the message suggests)."
+            } else {
+                "."
             }
-            let improved = prog.best_fde6.is_none_or(|b| met.minFDE6 < b);
-            if improved {
-                prog.best_fde6 = Some(met.minFDE6);
+        )
+    }
+
+    /// Log a non-finite batch and apply the NaN policy: an error to stop, or count it skipped.
+    fn non_finite(&mut self, what: &str, epoch: usize, bi: usize) -> Result<()> {
+        self.log.write(
+            serde_json::json!({"kind": "non_finite", "epoch": epoch, "batch": bi, "tensor": what}),
+        )?;
+        let out = self.opts.out.display();
+        match self.opts.nan_policy {
+            NanPolicy::Stop => bail!("non-finite {what} at epoch {epoch} batch {bi}: stopped; the last checkpoint in {out} is intact"),
+            NanPolicy::Skip => {
+                self.prog.skipped_batches += 1;
+                self.summary.skipped_batches = self.prog.skipped_batches;
+                if self.prog.skipped_batches > self.opts.max_skipped {
+                    bail!("non-finite {what} at epoch {epoch} batch {bi}: {} batches skipped, more than --max-skipped {}; the last checkpoint in {out} is intact", self.prog.skipped_batches, self.opts.max_skipped);
+                }
+                Ok(())
             }
-            summary.val.push((prog.epoch, met));
-            save(be, &model, &m, &v, &prog, "last.safetensors")?;
-            if improved {
-                save(be, &model, &m, &v, &prog, "best.safetensors")?;
-            }
-        } else {
-            save(be, &model, &m, &v, &prog, "last.safetensors")?;
         }
     }
-    if opts.max_steps.is_some() && prog.epoch < opts.epochs {
-        save(be, &model, &m, &v, &prog, "last.safetensors")?;
+
+    /// Close a completed epoch: validate (keeping the best checkpoint) and checkpoint.
+    fn end_epoch(&mut self, be: &mut B, val: Option<&[Scenario]>, bs: usize) -> Result<()> {
+        self.prog.epoch += 1;
+        self.prog.batch = 0;
+        let Some(val) = val else {
+            return self.save(be, "last.safetensors");
+        };
+        let (preds, vloss) = predict(be, &self.model, self.cfg, val, bs);
+        let met = evaluate_preds(&preds, val, self.cfg.model.obs_steps == 50);
+        let mut line = serde_json::to_value(&met)?;
+        line["kind"] = "val".into();
+        line["epoch"] = (self.prog.epoch).into();
+        line["loss"] = vloss.into();
+        line["scenarios"] = val.len().into();
+        self.log.write(line)?;
+        if self.opts.progress {
+            eprintln!(
+                "val epoch {}: loss {vloss:.4} minADE1 {:.3} minFDE1 {:.3} MR1 {:.3} | minADE6 {:.3} minFDE6 {:.3} MR6 {:.3}",
+                self.prog.epoch, met.minADE1, met.minFDE1, met.MR1, met.minADE6, met.minFDE6, met.MR6
+            );
+        }
+        let improved = self.prog.best_fde6.is_none_or(|b| met.minFDE6 < b);
+        if improved {
+            self.prog.best_fde6 = Some(met.minFDE6);
+        }
+        self.summary.val.push((self.prog.epoch, met));
+        self.save(be, "last.safetensors")?;
+        if improved {
+            self.save(be, "best.safetensors")?;
+        }
+        Ok(())
     }
-    summary.params = model.to_param_set(be, &params);
-    Ok(summary)
 }
