@@ -402,7 +402,7 @@ impl<'a, B: Backend> Run<'a, B> {
                 }))?;
             }
             let every = self.opts.checkpoint_every as u64;
-            if every > 0 && self.prog.step % every == 0 {
+            if every > 0 && self.prog.step.is_multiple_of(every) {
                 self.save(be, "last.safetensors")?;
             }
         }
