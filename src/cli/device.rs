@@ -38,7 +38,8 @@ pub enum OnSoftware {
 /// The backend a command runs on.
 pub enum Dev {
     Cpu(CpuBackend<f32>),
-    Gpu(GpuBackend),
+    // Boxed: the GPU backend's state is large next to the CPU backend's.
+    Gpu(Box<GpuBackend>),
 }
 
 impl Dev {
@@ -58,7 +59,7 @@ pub fn open_device(args: &DeviceArgs, on_software: OnSoftware) -> Result<Dev> {
     }
     let named = args.adapter.is_some() || std::env::var_os("WGPU_ADAPTER_NAME").is_some();
     if named || on_software == OnSoftware::KeepAdapter {
-        return Ok(Dev::Gpu(open_gpu(args.adapter.as_deref())?));
+        return Ok(Dev::Gpu(Box::new(open_gpu(args.adapter.as_deref())?)));
     }
     let list = list_adapters();
     match list.first() {
@@ -70,7 +71,7 @@ pub fn open_device(args: &DeviceArgs, on_software: OnSoftware) -> Result<Dev> {
             Ok(Dev::Cpu(CpuBackend::new()))
         }
         _ => match open_gpu(None) {
-            Ok(g) => Ok(Dev::Gpu(g)),
+            Ok(g) => Ok(Dev::Gpu(Box::new(g))),
             Err(e) => {
                 eprintln!("device: no usable GPU ({e:#}); running on the CPU backend");
                 Ok(Dev::Cpu(CpuBackend::new()))
@@ -129,7 +130,7 @@ macro_rules! with_backend {
                 $body
             }),
             $crate::cli::device::Dev::Gpu(b) => lanegcn::guard::guarded(|| {
-                let $be = b;
+                let $be = &mut **b;
                 $body
             }),
         };

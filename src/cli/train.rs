@@ -117,7 +117,7 @@ impl TrainArgs {
         };
         let val = val_set.as_deref();
         let summary = match dev {
-            Dev::Gpu(mut g) => train_on(&mut g, &cfg, &opts, &train_set, val)?,
+            Dev::Gpu(mut g) => train_on(&mut *g, &cfg, &opts, &train_set, val)?,
             Dev::Cpu(mut c) => train_on(&mut c, &cfg, &opts, &train_set, val)?,
         };
         eprintln!(
