@@ -39,6 +39,15 @@ impl DataArgs {
     }
 }
 
+/// clap value parser of every `--batch-size`: refuses 0 (and absurd sizes) at parse time.
+pub fn parse_batch_size(s: &str) -> std::result::Result<usize, String> {
+    let n: usize = s
+        .parse()
+        .map_err(|_| format!("`{s}` is not a number of scenarios"))?;
+    lanegcn::config::validate_batch_size(n).map_err(|e| e.to_string())?;
+    Ok(n)
+}
+
 pub fn load_config(path: Option<&PathBuf>) -> Result<Config> {
     let Some(p) = path else {
         return Ok(Config::default());

@@ -12,7 +12,7 @@ use std::path::PathBuf;
 /// Batch size of the inference commands.
 #[derive(clap::Args, Clone, Debug)]
 pub struct BatchArgs {
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 32, value_parser = super::data::parse_batch_size)]
     pub batch_size: usize,
 }
 

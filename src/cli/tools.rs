@@ -39,6 +39,11 @@ pub struct ReferenceCheckArgs {
     maps: Option<PathBuf>,
     #[command(flatten)]
     device: DeviceArgs,
+    /// f32: the chosen backend, judged against the fixture's float64 companion by the
+    /// reference's own float32 deviation. f64: the CPU backend in float64, which must agree
+    /// with the companion to float64 rounding (a proof of every op's arithmetic).
+    #[arg(long, default_value = "f32")]
+    precision: reference_check::Precision,
     #[arg(long)]
     json: bool,
 }
@@ -57,18 +62,32 @@ impl ReferenceCheckArgs {
                 self.maps.as_deref(),
             )?);
         }
-        // Checking the GPU backend is the point of `--device gpu` here, software adapter or not.
-        let mut dev = open_device(&self.device, OnSoftware::KeepAdapter)?;
+        let opts = reference_check::Options {
+            precision: self.precision,
+        };
         let fixture = &self.fixture;
-        items.extend(with_backend!(&mut dev, |be| {
-            reference_check::check_model(be, fixture, &sc)
-        })?);
+        let mut report = if self.precision == reference_check::Precision::F64 {
+            if self.device.device == super::device::Device::Gpu {
+                bail!("--precision f64 runs on the CPU backend only: drop --device gpu");
+            }
+            let mut be = lanegcn::backend::cpu::CpuBackend::<f64>::new();
+            lanegcn::guard::guarded(|| reference_check::run(&mut be, fixture, &sc, &opts))
+                .map_err(anyhow::Error::msg)??
+        } else {
+            // Checking the GPU backend is the point of `--device gpu` here, software adapter or not.
+            let mut dev = open_device(&self.device, OnSoftware::KeepAdapter)?;
+            with_backend!(&mut dev, |be| reference_check::run(be, fixture, &sc, &opts))?
+        };
+        report.items.splice(0..0, items);
         let ok = if self.json {
-            let pass = items.iter().all(|i| i.pass);
-            println!("{}", serde_json::json!({"items": items, "pass": pass}));
+            let pass = report.items.iter().all(|i| i.info || i.pass);
+            println!(
+                "{}",
+                serde_json::json!({"notes": report.notes, "items": report.items, "pass": pass})
+            );
             pass
         } else {
-            reference_check::print_items(&items)
+            reference_check::print_report(&report)
         };
         if !ok {
             std::process::exit(2);
@@ -81,7 +100,7 @@ impl ReferenceCheckArgs {
 pub struct BenchArgs {
     #[command(flatten)]
     device: DeviceArgs,
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 4, value_parser = super::data::parse_batch_size)]
     batch_size: usize,
     /// Timed steps after two warm-up steps (the figures are medians).
     #[arg(long, default_value_t = 5)]

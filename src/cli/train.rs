@@ -20,7 +20,7 @@ pub struct TrainArgs {
     val: Option<String>,
     #[arg(long)]
     epochs: Option<usize>,
-    #[arg(long)]
+    #[arg(long, value_parser = super::data::parse_batch_size)]
     batch_size: Option<usize>,
     /// Learning rates of the step schedule, comma separated (e.g. 1e-3,1e-4).
     #[arg(long, value_delimiter = ',')]
