@@ -1,6 +1,6 @@
 // Element-wise, copy and index ops; one thread per output element, each a fixed-order sum.
-// Names match the CPU functions in src/backend/cpu/ops.rs. A 2-D grid of 256-thread groups
-// (gidx) lets one launch cover more than 65535 groups.
+// Names match the CPU functions in src/backend/cpu/ops.rs. A 2-D grid of WG-thread groups
+// (gidx, in the prelude) lets one launch pass the per-dimension workgroup limit.
 
 struct Params {
     n: u32,
@@ -17,12 +17,8 @@ struct Params {
 @group(0) @binding(5) var<storage, read> ib: array<u32>;
 @group(0) @binding(6) var<storage, read> z: array<f32>;
 
-fn gidx(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
-    return (wid.y * nwg.x + wid.x) * 256u + lid;
-}
-
 // out = max(x, 0).
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn relu_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     if i >= P.n {
@@ -32,7 +28,7 @@ fn relu_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
 }
 
 // out = y where x > 0 (x = forward output, y = dy).
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn relu_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     if i >= P.n {
@@ -42,7 +38,7 @@ fn relu_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups)
 }
 
 // out = x + y, then ReLU if p0 != 0.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn add_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     if i >= P.n {
@@ -56,7 +52,7 @@ fn add_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
 }
 
 // out += x (add_n beyond two terms and the LaneConv dx accumulation, left to right).
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn add_acc(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     if i >= P.n {
@@ -80,7 +76,7 @@ fn taps(o: u32, t: u32) -> Taps {
 }
 
 // out[N, 2T, C] from x[N, T, C]; p0 = T, p1 = C.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn upsample2_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     if i >= P.n {
@@ -97,7 +93,7 @@ fn upsample2_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
 
 // out[N, T, C] from dy = x[N, 2T, C]; p0 = T, p1 = C. Gathers the outputs that read step t,
 // in ascending output order like the CPU scatter.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn upsample2_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     if i >= P.n {
@@ -128,7 +124,7 @@ fn upsample2_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgr
 }
 
 // out[N, C] = x[N, T, C] at t = T − 1; p0 = T, p1 = C.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn last_step_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     if i >= P.n {
@@ -140,7 +136,7 @@ fn last_step_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
 }
 
 // out[N, T, C] = x (= dy[N, C]) at t = T − 1, zero elsewhere; p0 = T, p1 = C.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn last_step_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     if i >= P.n {
@@ -157,7 +153,7 @@ fn last_step_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgr
 }
 
 // One block of concat_cols: x[N, w] into columns [p2, p2 + w) of out[N, p1]; p0 = w.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn concat_cols(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     if i >= P.n {
@@ -168,7 +164,7 @@ fn concat_cols(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
 }
 
 // One part of split_cols: out[N, w] = columns [p2, p2 + w) of x[N, p1]; p0 = w.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn split_cols(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     if i >= P.n {
@@ -179,7 +175,7 @@ fn split_cols(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
 }
 
 // out[N·K, C]: row n·K + k = x[n]; p0 = K, p1 = C.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn repeat_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     if i >= P.n {
@@ -190,7 +186,7 @@ fn repeat_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
 }
 
 // out[N, C] = Σ_k x[n·K + k] in k order; p0 = K, p1 = C.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn sum_row_groups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     if i >= P.n {
@@ -208,7 +204,7 @@ fn sum_row_groups(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups
 
 // out[N·K, 2] = ctr − (ctr + off[n, k, T−1]) for off = x[N, p2], ctrs = y[N, 2];
 // p0 = K, p1 = per-mode width (T·2), p2 = row width.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn dest_offsets(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     if i >= P.n {
@@ -224,7 +220,7 @@ fn dest_offsets(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
 }
 
 // out[P, W] = x[p] + y[ia[p]] + z[ib[p]]; p0 = W.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn pair_add(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     if i >= P.n {
@@ -239,19 +235,19 @@ fn pair_add(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg:
 // The non-finite guard: out[p0] = 1 if x[0..n] holds a NaN or ±Inf, else 0. One workgroup per
 // tensor strides over it; the exponent bits are tested directly because WGSL may assume finite
 // math in float comparisons. Fixed-order tree reduction, no atomics.
-var<workgroup> nf_flags: array<u32, 256>;
+var<workgroup> nf_flags: array<u32, WG>;
 
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn non_finite_flag(@builtin(local_invocation_index) lid: u32) {
     var f = 0u;
-    for (var i = lid; i < P.n; i += 256u) {
+    for (var i = lid; i < P.n; i += WG) {
         if (bitcast<u32>(x[i]) & 0x7f800000u) == 0x7f800000u {
             f = 1u;
         }
     }
     nf_flags[lid] = f;
     workgroupBarrier();
-    for (var s = 128u; s > 0u; s >>= 1u) {
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
         if lid < s {
             nf_flags[lid] = max(nf_flags[lid], nf_flags[lid + s]);
         }
@@ -267,9 +263,9 @@ fn non_finite_flag(@builtin(local_invocation_index) lid: u32) {
 // out[t] = 1 when tensor t has a non-finite element (several invocations may write the
 // same 1.0: no race on the value). P.n = elements, P.p0 = tensors.
 
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn non_finite_flags_packed(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let i = (wid.y * nwg.x + wid.x) * 256u + lid;
+    let i = gidx(wid, nwg, lid);
     if i >= P.n {
         return;
     }

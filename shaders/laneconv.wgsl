@@ -2,7 +2,7 @@
 // backward are the same kernel: the backward runs it over the transposed CSR, so there is
 // no scatter and no float atomic. Each output element sums its row's sources in CSR order.
 //
-// lane_conv_forward / lane_conv_backward (src/backend/gpu/mod.rs) are composed on the host
+// lane_conv_forward / lane_conv_backward (src/backend/gpu/laneconv.rs) are composed on the host
 // from this gather and the grouped GEMM modes in matmul.wgsl, in a sender-compacted stacked
 // form: block j of Z has one row q per sender v = ridx[q] of relation j (the centre, j = 0:
 // every node), so only the products that some receiver reads are computed (81% of N·R rows on
@@ -26,12 +26,8 @@ struct Params {
 @group(0) @binding(4) var<storage, read> offsets: array<u32>;
 @group(0) @binding(5) var<storage, read> idx: array<u32>;
 
-fn gidx(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
-    return (wid.y * nwg.x + wid.x) * 256u + lid;
-}
-
 // out[R, C]: out[r] = Σ_{j ∈ offsets[r]..offsets[r+1]} x[idx[j]]; n = R·C.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn csr_gather_sum(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     if i >= P.n {

@@ -36,10 +36,6 @@ struct Params {
 
 const NONE: u32 = 0xffffffffu;
 
-fn gidx(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
-    return (wid.y * nwg.x + wid.x) * 256u + lid;
-}
-
 // World position of offset o of actor a: (o + ctr)·R + orig.
 fn to_world(a: u32, o: vec2<f32>) -> vec2<f32> {
     let lx = o.x + ctrs[2u * a];
@@ -56,7 +52,7 @@ fn off_at(a: u32, m: u32, ti: u32) -> vec2<f32> {
     return vec2<f32>(off[b], off[b + 1u]);
 }
 
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn pred_loss_actor(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let a = gidx(wid, nwg, lid);
     if a >= P.n {
@@ -132,18 +128,18 @@ fn pred_loss_actor(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroup
     info_out[a] = kh | (mask << 8u);
 }
 
-var<workgroup> red: array<vec4<f32>, 256>;
+var<workgroup> red: array<vec4<f32>, WG>;
 
 // One workgroup: thread j sums actors j, j + 256, … in order; then a fixed tree.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn pred_loss_reduce(@builtin(local_invocation_index) lid: u32) {
     var s = vec4<f32>(0.0);
-    for (var a = lid; a < P.n; a += 256u) {
+    for (var a = lid; a < P.n; a += WG) {
         s = s + vec4<f32>(part[4u * a], part[4u * a + 1u], part[4u * a + 2u], part[4u * a + 3u]);
     }
     red[lid] = s;
     workgroupBarrier();
-    for (var st = 128u; st > 0u; st = st / 2u) {
+    for (var st = WG / 2u; st > 0u; st = st / 2u) {
         if lid < st {
             red[lid] = red[lid] + red[lid + st];
         }
@@ -163,7 +159,7 @@ fn pred_loss_reduce(@builtin(local_invocation_index) lid: u32) {
 }
 
 // d_cls[N, K]: −scale on the positive mode and +scale on each violator, in mode order.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn pred_loss_grad_cls(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let a = gidx(wid, nwg, lid);
     if a >= P.n {
@@ -193,7 +189,7 @@ fn pred_loss_grad_cls(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgr
 
 // d_off[N, K·T·2], one thread per (actor, mode, step): SmoothL1 gradient of the positive mode
 // in world coordinates, rotated back (d local = d world · Rᵀ).
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn pred_loss_grad_off(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = gidx(wid, nwg, lid);
     let t = P.t;

@@ -13,14 +13,15 @@ struct Params {
     csa: u32,
     rsb: u32,
     csb: u32,
-    // bit 0: add bias, bit 1: accumulate into C, bit 2: write split partial [split, M, N].
-    // `gemm` only, the grouped products of the sender-compacted LaneConv (see laneconv.wgsl):
-    // bit 3: row tiles from `table` (per tile: first row, end row of its block, and the
-    //        element offset of the block's B; `splits` = the number of tiles), instead of
-    //        64·y and M;
-    // bit 4: A's rows through `ridx` (A(m, k) = A[ridx[m]·rsa + k·csa]);
-    // bit 5: K ranges from `table` (per z: begin, end) instead of split z of `kchunk`, and
-    //        B's rows through `ridx` (B(k, n) = B[ridx[k]·rsb + n·csb]).
+    // GEMM_BIAS: add bias, GEMM_ACCUMULATE: accumulate into C, GEMM_PARTIALS: write split
+    // partial [split, M, N]. `gemm` only, the grouped products of the sender-compacted
+    // LaneConv (see laneconv.wgsl):
+    // GEMM_ROW_TILES: row tiles from `table` (per tile: first row, end row of its block, and
+    //        the element offset of the block's B; `splits` = the number of tiles), instead of
+    //        GEMM_TM·y and M;
+    // GEMM_A_ROWS: A's rows through `ridx` (A(m, k) = A[ridx[m]·rsa + k·csa]);
+    // GEMM_K_RANGES: K ranges from `table` (per z: begin, end) instead of split z of
+    //        `kchunk`, and B's rows through `ridx` (B(k, n) = B[ridx[k]·rsb + n·csb]).
     flags: u32,
     kchunk: u32,
     splits: u32,
@@ -35,27 +36,29 @@ struct Params {
 @group(0) @binding(6) var<storage, read> ridx: array<u32>;
 @group(0) @binding(7) var<storage, read> table: array<u32>;
 
-const TM: u32 = 64u;
-const TN: u32 = 64u;
-const TK: u32 = 16u;
+// The tile sizes GEMM_TM × GEMM_TN × GEMM_TK come from the prelude (the Rust launcher's
+// constants); the 8×8 invocations with an 8×8 register block each are written for 64 × 64.
+// vec4s per k row of a tile, and tile elements each invocation loads per k step:
+const TILE_V4: u32 = GEMM_TM / 4u;
+const LOADS: u32 = GEMM_TM * GEMM_TK / 64u;
 
 // Tiles stored k-major as vec4 so each thread reads its 8 rows / 8 columns with 2 + 2 vector
 // loads per k: 64 FMAs per 4 shared loads (the 8×8 register tile is what makes it fast).
-var<workgroup> As: array<vec4<f32>, 256>;
-var<workgroup> Bs: array<vec4<f32>, 256>;
+var<workgroup> As: array<vec4<f32>, GEMM_TK * GEMM_TM / 4u>;
+var<workgroup> Bs: array<vec4<f32>, GEMM_TK * GEMM_TN / 4u>;
 
 // Epilogue of both GEMM kernels for output (gm, gn) of split `split`: a split-K partial
-// (flags bit 2), or C (+)= v (+ bias).
+// (GEMM_PARTIALS), or C (+)= v (+ bias).
 fn store(gm: u32, gn: u32, split: u32, v: f32) {
-    if (P.flags & 4u) != 0u {
+    if (P.flags & GEMM_PARTIALS) != 0u {
         C[(split * P.m + gm) * P.n + gn] = v;
         return;
     }
     var o = v;
-    if (P.flags & 2u) != 0u {
+    if (P.flags & GEMM_ACCUMULATE) != 0u {
         o = C[gm * P.n + gn] + o;
     }
-    if (P.flags & 1u) != 0u {
+    if (P.flags & GEMM_BIAS) != 0u {
         o = o + bias[gn];
     }
     C[gm * P.n + gn] = o;
@@ -69,13 +72,13 @@ fn gemm(
     @builtin(local_invocation_id) lid3: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
-    var m0 = wid.y * TM;
+    var m0 = wid.y * GEMM_TM;
     var mend = P.m;
     var boff = 0u;
     var kbeg = wid.z * P.kchunk;
     var kend = min(P.k, kbeg + P.kchunk);
-    if (P.flags & 8u) != 0u {
-        // Row tile number wid.z·(grid y) + wid.y (more than 65,535 tiles use grid z), all of K.
+    if (P.flags & GEMM_ROW_TILES) != 0u {
+        // Row tile number wid.z·(grid y) + wid.y (more tiles than the grid limit use grid z), all of K.
         let t = wid.z * nwg.y + wid.y;
         if t >= P.splits {
             return;
@@ -86,8 +89,8 @@ fn gemm(
         kbeg = 0u;
         kend = P.k;
     }
-    let n0 = wid.x * TN;
-    if (P.flags & 32u) != 0u {
+    let n0 = wid.x * GEMM_TN;
+    if (P.flags & GEMM_K_RANGES) != 0u {
         kbeg = table[2u * wid.z];
         kend = table[2u * wid.z + 1u];
     }
@@ -104,58 +107,58 @@ fn gemm(
             break;
         }
         // Load mapping follows the unit-stride dimension so global reads coalesce.
-        for (var r = 0u; r < 16u; r++) {
+        for (var r = 0u; r < LOADS; r++) {
             let e = lid + r * 64u;
             var mm: u32;
             var kk: u32;
             if P.csa == 1u {
-                kk = e % TK;
-                mm = e / TK;
+                kk = e % GEMM_TK;
+                mm = e / GEMM_TK;
             } else {
-                mm = e % TM;
-                kk = e / TM;
+                mm = e % GEMM_TM;
+                kk = e / GEMM_TM;
             }
             let gm = m0 + mm;
             let gk = k0 + kk;
             var v = 0.0;
             if gm < mend && gk < kend {
                 var ar = gm;
-                if (P.flags & 16u) != 0u {
+                if (P.flags & GEMM_A_ROWS) != 0u {
                     ar = ridx[gm];
                 }
                 v = A[ar * P.rsa + gk * P.csa];
             }
-            As[kk * 16u + mm / 4u][mm % 4u] = v;
+            As[kk * TILE_V4 + mm / 4u][mm % 4u] = v;
         }
-        for (var r = 0u; r < 16u; r++) {
+        for (var r = 0u; r < LOADS; r++) {
             let e = lid + r * 64u;
             var nn: u32;
             var kk: u32;
             if P.csb == 1u {
-                nn = e % TN;
-                kk = e / TN;
+                nn = e % GEMM_TN;
+                kk = e / GEMM_TN;
             } else {
-                kk = e % TK;
-                nn = e / TK;
+                kk = e % GEMM_TK;
+                nn = e / GEMM_TK;
             }
             let gn = n0 + nn;
             let gk = k0 + kk;
             var v = 0.0;
             if gn < P.n && gk < kend {
                 var br = gk;
-                if (P.flags & 32u) != 0u {
+                if (P.flags & GEMM_K_RANGES) != 0u {
                     br = ridx[gk];
                 }
                 v = B[boff + br * P.rsb + gn * P.csb];
             }
-            Bs[kk * 16u + nn / 4u][nn % 4u] = v;
+            Bs[kk * TILE_V4 + nn / 4u][nn % 4u] = v;
         }
         workgroupBarrier();
-        for (var kk = 0u; kk < TK; kk++) {
-            let a0 = As[kk * 16u + ty * 2u];
-            let a1 = As[kk * 16u + ty * 2u + 1u];
-            let b0 = Bs[kk * 16u + tx * 2u];
-            let b1 = Bs[kk * 16u + tx * 2u + 1u];
+        for (var kk = 0u; kk < GEMM_TK; kk++) {
+            let a0 = As[kk * TILE_V4 + ty * 2u];
+            let a1 = As[kk * TILE_V4 + ty * 2u + 1u];
+            let b0 = Bs[kk * TILE_V4 + tx * 2u];
+            let b1 = Bs[kk * TILE_V4 + tx * 2u + 1u];
             var av = array<f32, 8>(a0.x, a0.y, a0.z, a0.w, a1.x, a1.y, a1.z, a1.w);
             for (var i = 0u; i < 8u; i++) {
                 acc[2u * i] = acc[2u * i] + av[i] * b0;
@@ -163,7 +166,7 @@ fn gemm(
             }
         }
         workgroupBarrier();
-        k0 += TK;
+        k0 += GEMM_TK;
     }
     for (var i = 0u; i < 8u; i++) {
         let gm = m0 + ty * 8u + i;
@@ -180,16 +183,12 @@ fn gemm(
     }
 }
 
-fn gidx(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
-    return (wid.y * nwg.x + wid.x) * 256u + lid;
-}
-
 // The same product for thin shapes (min(M, N) ≤ 32: narrow models, the 2-wide inputs, their
 // weight gradients), a 4×4 register block per invocation straight from global memory: no
 // workgroup memory and no barriers, which a 64×64 tile would mostly waste here (and which
 // software rasterisers such as lavapipe execute slowly). Same k order, same flags, same
 // split-K partials (grid z = split) as `gemm`.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn gemm_small(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -199,7 +198,7 @@ fn gemm_small(
     // element per invocation needed 2 loads per FMA, which was the whole cost on lavapipe).
     let mb = (P.m + 3u) / 4u;
     let nb = (P.n + 3u) / 4u;
-    let i = (wid.y * nwg.x + wid.x) * 256u + lid;
+    let i = gidx(wid, nwg, lid);
     if i >= mb * nb {
         return;
     }
@@ -238,7 +237,7 @@ fn gemm_small(
 }
 
 // Second stage of split-K: C = (C +) Σ_split part[split] (+ bias), splits in order.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn gemm_reduce(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -253,10 +252,10 @@ fn gemm_reduce(
     for (var s = 0u; s < P.splits; s++) {
         v = v + part[s * mn + i];
     }
-    if (P.flags & 2u) != 0u {
+    if (P.flags & GEMM_ACCUMULATE) != 0u {
         v = C[i] + v;
     }
-    if (P.flags & 1u) != 0u {
+    if (P.flags & GEMM_BIAS) != 0u {
         v = v + bias[i % P.n];
     }
     C[i] = v;
@@ -264,7 +263,7 @@ fn gemm_reduce(
 
 // Second stage of the grouped weight gradient: C[g·M, N] with block j = row / M summing the
 // K-range partials part[z, M, N] of its own ranges z ∈ table[j] .. table[j + 1], in order.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn gemm_reduce_grouped(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -286,12 +285,12 @@ fn gemm_reduce_grouped(
 
 // db stage 1: partial column sums of A[M = rows, N = cols] over row chunks of `kchunk` rows,
 // written to C[chunk, N]; grid (ceil(N / 64), chunks).
-@compute @workgroup_size(64, 1, 1)
+@compute @workgroup_size(WG_ROW, 1, 1)
 fn col_sums_partial(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
-    let c = wid.x * 64u + lid;
+    let c = wid.x * WG_ROW + lid;
     if c >= P.n {
         return;
     }
@@ -305,12 +304,12 @@ fn col_sums_partial(
 }
 
 // db stage 2: C[c] = Σ_chunk part[chunk, c], chunks in order.
-@compute @workgroup_size(64, 1, 1)
+@compute @workgroup_size(WG_ROW, 1, 1)
 fn col_sums_reduce(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
-    let c = wid.x * 64u + lid;
+    let c = wid.x * WG_ROW + lid;
     if c >= P.n {
         return;
     }

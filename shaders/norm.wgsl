@@ -35,14 +35,13 @@ struct Params {
 @group(0) @binding(13) var<storage, read_write> dbeta: array<f32>;
 @group(0) @binding(14) var<storage, read> res: array<f32>;
 
-const WG: u32 = 64u;
-var<workgroup> red: array<f32, 64>;
+var<workgroup> red: array<f32, WG_ROW>;
 
 // Fixed-shape tree sum over the workgroup (identical order on every adapter).
 fn wg_sum(v: f32, lid: u32) -> f32 {
     red[lid] = v;
     workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s = s / 2u) {
+    for (var s = WG_ROW / 2u; s > 0u; s = s / 2u) {
         if lid < s {
             red[lid] = red[lid] + red[lid + s];
         }
@@ -53,7 +52,7 @@ fn wg_sum(v: f32, lid: u32) -> f32 {
     return r;
 }
 
-@compute @workgroup_size(64, 1, 1)
+@compute @workgroup_size(WG_ROW, 1, 1)
 fn group_norm_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let row = wid.y * nwg.x + wid.x;
     if row >= P.n {
@@ -63,18 +62,18 @@ fn group_norm_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgr
     let base = row * f;
     let nf = f32(f);
     var s = 0.0;
-    for (var j = lid; j < f; j += WG) {
+    for (var j = lid; j < f; j += WG_ROW) {
         s = s + x[base + j];
     }
     let mean = wg_sum(s, lid) / nf;
     var q = 0.0;
-    for (var j = lid; j < f; j += WG) {
+    for (var j = lid; j < f; j += WG_ROW) {
         let d = x[base + j] - mean;
         q = q + d * d;
     }
     let variance = wg_sum(q, lid) / nf;
     let rstd = 1.0 / sqrt(variance + 1e-5);
-    for (var j = lid; j < f; j += WG) {
+    for (var j = lid; j < f; j += WG_ROW) {
         y_out[base + j] = gn_out(base, j, mean, rstd);
     }
     if lid == 0u {
@@ -122,7 +121,7 @@ fn store_dx(i: u32, v: f32) {
 }
 
 // dx = rstd·(g − mean(g) − x̂·mean(g·x̂)), g = dy·γ.
-@compute @workgroup_size(64, 1, 1)
+@compute @workgroup_size(WG_ROW, 1, 1)
 fn group_norm_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let row = wid.y * nwg.x + wid.x;
     if row >= P.n {
@@ -135,7 +134,7 @@ fn group_norm_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workg
     let rstd = stats[2u * row + 1u];
     var sg = 0.0;
     var sgx = 0.0;
-    for (var j = lid; j < f; j += WG) {
+    for (var j = lid; j < f; j += WG_ROW) {
         let g = masked_dy(base + j) * gamma[j % P.c];
         let xh = (x[base + j] - mean) * rstd;
         sg = sg + g;
@@ -143,7 +142,7 @@ fn group_norm_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workg
     }
     let mg = wg_sum(sg, lid) / nf;
     let mgx = wg_sum(sgx, lid) / nf;
-    for (var j = lid; j < f; j += WG) {
+    for (var j = lid; j < f; j += WG_ROW) {
         store_dx(base + j, gn_dx(base, j, mean, rstd, mg, mgx));
     }
 }
@@ -152,9 +151,9 @@ fn group_norm_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workg
 // 128-channel node and actor features): no workgroup memory and no barriers, which cost more
 // than the arithmetic on short rows (on lavapipe the 14 barriers per row were ~40% of a step).
 // Each row is summed in ascending order by its thread: a fixed order, so results repeat.
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn group_norm_forward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let row = (wid.y * nwg.x + wid.x) * 256u + lid;
+    let row = gidx(wid, nwg, lid);
     if row >= P.n {
         return;
     }
@@ -179,9 +178,9 @@ fn group_norm_forward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_w
     stats_out[2u * row + 1u] = rstd;
 }
 
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG_ROW, 1, 1)
 fn group_norm_backward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let row = (wid.y * nwg.x + wid.x) * 256u + lid;
+    let row = gidx(wid, nwg, lid);
     if row >= P.n {
         return;
     }
@@ -206,9 +205,9 @@ fn group_norm_backward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_
 
 // Stage 1 of dγ/dβ: part_out[chunk, 2C] = (Σ d·x̂, Σ d) over the chunk's rows, per channel;
 // grid (ceil(C / 64), chunks), one thread per channel.
-@compute @workgroup_size(64, 1, 1)
+@compute @workgroup_size(WG_ROW, 1, 1)
 fn group_norm_backward_params(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let ch = wid.x * WG + lid;
+    let ch = wid.x * WG_ROW + lid;
     let c = P.c;
     if ch >= c {
         return;
@@ -234,9 +233,9 @@ fn group_norm_backward_params(@builtin(workgroup_id) wid: vec3<u32>, @builtin(lo
 }
 
 // Stage 2: dγ, dβ = Σ over chunks in order; one thread per value of [2C].
-@compute @workgroup_size(64, 1, 1)
+@compute @workgroup_size(WG_ROW, 1, 1)
 fn group_norm_backward_reduce(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let i = wid.x * WG + lid;
+    let i = wid.x * WG_ROW + lid;
     let c = P.c;
     if i >= 2u * c {
         return;

@@ -1,0 +1,284 @@
+//! Matrix products (matmul.wgsl) and the linear layer built from them.
+//!
+//! C[M, N] (+)= A·B (+ bias) with arbitrary strides, so one kernel serves y = x·wᵀ, dx = dy·w
+//! and dw = dyᵀ·x. Every output element is summed over k in ascending order by one
+//! invocation (no atomics), so a repeated launch is bit-identical.
+//!
+//! Design rule: thin products (min(M, N) ≤ 32) take the barrier-free `gemm_small`, the rest
+//! the 64×64-tiled `gemm`; a long reduction into few output tiles (K ≥ 2048, < 256 tiles) is
+//! split along K into partials that `gemm_reduce` adds in split order. The grouped modes of
+//! `gemm` (row tiles / K ranges from a table, rows through an index) serve the compacted
+//! LaneConv (see laneconv.rs). Column sums (the bias gradient) are chunk partials, then a sum
+//! over chunks in order.
+
+use super::runtime::{Arg, GpuBackend, GpuIdx, GpuTensor};
+use super::shader::{
+    kernel, params, Kernel, GEMM_ACCUMULATE, GEMM_BIAS, GEMM_PARTIALS, GEMM_ROW_TILES, GEMM_TK,
+    GEMM_TM, GEMM_TN, WG_ROW,
+};
+
+/// The GEMM kernel choice (`GpuBackend::set_gemm_kernel`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GemmChoice {
+    Auto,
+    /// The 64×64 workgroup-tiled `gemm`.
+    Tiled,
+    /// The barrier-free 4×4-per-invocation `gemm_small`.
+    Small,
+}
+
+params!(MatmulParams for Matmul {
+    m: u32,
+    n: u32,
+    k: u32,
+    rsa: u32,
+    csa: u32,
+    rsb: u32,
+    csb: u32,
+    flags: u32,
+    kchunk: u32,
+    splits: u32,
+});
+
+pub(super) const GEMM: Kernel = kernel!(Matmul, gemm, [
+    A: 1 r, B: 2 r, C: 3 rw, bias: 4 r, ridx: 6 r, table: 7 r,
+]);
+const GEMM_SMALL: Kernel = kernel!(Matmul, gemm_small, [A: 1 r, B: 2 r, C: 3 rw, bias: 4 r]);
+const GEMM_REDUCE: Kernel = kernel!(Matmul, gemm_reduce, [C: 3 rw, bias: 4 r, part: 5 r]);
+pub(super) const GEMM_REDUCE_GROUPED: Kernel =
+    kernel!(Matmul, gemm_reduce_grouped, [C: 3 rw, part: 5 r, table: 7 r]);
+const COL_SUMS_PARTIAL: Kernel = kernel!(Matmul, col_sums_partial, [A: 1 r, C: 3 rw]);
+const COL_SUMS_REDUCE: Kernel = kernel!(Matmul, col_sums_reduce, [C: 3 rw, part: 5 r]);
+
+pub(super) const KERNELS: &[&Kernel] = &[
+    &GEMM,
+    &GEMM_SMALL,
+    &GEMM_REDUCE,
+    &GEMM_REDUCE_GROUPED,
+    &COL_SUMS_PARTIAL,
+    &COL_SUMS_REDUCE,
+];
+
+impl MatmulParams {
+    /// The problem (m, n, k) with A's and B's strides.
+    pub(super) fn product(
+        (m, n, k): (usize, usize, usize),
+        sa: (usize, usize),
+        sb: (usize, usize),
+    ) -> Self {
+        MatmulParams {
+            m: m as u32,
+            n: n as u32,
+            k: k as u32,
+            rsa: sa.0 as u32,
+            csa: sa.1 as u32,
+            rsb: sb.0 as u32,
+            csb: sb.1 as u32,
+            ..Default::default()
+        }
+    }
+}
+
+impl GpuBackend {
+    /// Which GEMM kernel products use (`Auto`: the shape and adapter decide, see `gemm`);
+    /// the others force one kernel, for benchmarks and experiments.
+    pub fn set_gemm_kernel(&mut self, k: GemmChoice) {
+        self.gemm_choice = k;
+    }
+
+    /// C[M, N] (+)= A·B (+ bias) with A(m, k) = a[m·sa.0 + k·sa.1], B(k, n) = b[k·sb.0 + n·sb.1].
+    /// Long reductions with few output tiles (dw = dyᵀ·x over many rows) are split along K
+    /// into partials reduced in split order: deterministic, and enough workgroups to fill a GPU.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn gemm(
+        &mut self,
+        (m, n, k): (usize, usize, usize),
+        a: &GpuTensor,
+        sa: (usize, usize),
+        b: &GpuTensor,
+        sb: (usize, usize),
+        c: &GpuTensor,
+        accumulate: bool,
+        bias: Option<&GpuTensor>,
+    ) {
+        if m == 0 || n == 0 {
+            return;
+        }
+        let (tm, tn) = (m.div_ceil(GEMM_TM as usize), n.div_ceil(GEMM_TN as usize));
+        let lim = self.grid_limit();
+        assert!(
+            tm <= lim && tn <= lim,
+            "GPU backend: a {m}×{n} matrix product has more than {lim} row or column tiles"
+        );
+        let mut splits = 1;
+        if k >= 2048 && tm * tn < 256 {
+            // A long reduction into few tiles (dw = dyᵀ·x over all rows of a batch): split K so
+            // that ~1,024 workgroups share it (a 128 × 128 dw of a 48k-row batch had 4 tiles,
+            // and 4 × 47 splits of ~1k rows left most of a large GPU idle), each summing at
+            // least 256 rows, with the partials within 64 MiB.
+            let cap = (64 << 20) / (m * n * 4).max(1);
+            splits = 1024usize.div_ceil(tm * tn).min(k / 256).min(cap).max(1);
+        }
+        let tk = GEMM_TK as usize;
+        let kchunk = k.div_ceil(splits).div_ceil(tk).max(1) * tk;
+        let splits = k.div_ceil(kchunk).max(1);
+        let flags = if bias.is_some() { GEMM_BIAS } else { 0 }
+            | if accumulate { GEMM_ACCUMULATE } else { 0 };
+        let p = |flags: u32| MatmulParams {
+            flags,
+            kchunk: kchunk as u32,
+            splits: splits as u32,
+            ..MatmulParams::product((m, n, k), sa, sb)
+        };
+        // Thin products go to the barrier-free kernel (see matmul.wgsl).
+        let small = match self.gemm_choice {
+            GemmChoice::Auto => m.min(n) <= 32,
+            GemmChoice::Tiled => false,
+            GemmChoice::Small => true,
+        };
+        let grid = if small {
+            self.grid1(m.div_ceil(4) * n.div_ceil(4))
+        } else {
+            [tn as u32, tm as u32, 1]
+        };
+        let launch = |be: &mut Self, out: &GpuTensor, bias: Arg, p: &MatmulParams, grid| {
+            if small {
+                be.launch(
+                    &GEMM_SMALL,
+                    p,
+                    &[a.into(), b.into(), out.into(), bias],
+                    grid,
+                );
+            } else {
+                let args = [
+                    a.into(),
+                    b.into(),
+                    out.into(),
+                    bias,
+                    Arg::Unused,
+                    Arg::Unused,
+                ];
+                be.launch(&GEMM, p, &args, grid);
+            }
+        };
+        if splits == 1 {
+            launch(self, c, bias.into(), &p(flags), grid);
+        } else {
+            let part = self.alloc(&[splits, m, n], "split-K partials");
+            let grid_z = [grid[0], grid[1], splits as u32];
+            launch(self, &part, Arg::Unused, &p(GEMM_PARTIALS), grid_z);
+            let grid = self.grid1(m * n);
+            let args = [c.into(), bias.into(), (&part).into()];
+            self.launch(&GEMM_REDUCE, &p(flags), &args, grid);
+        }
+    }
+
+    /// One launch of the tiled `gemm` in a grouped mode (GEMM_ROW_TILES, GEMM_A_ROWS,
+    /// GEMM_K_RANGES): `table` holds its row tiles or K ranges, `ridx` the compact rows'
+    /// source nodes; C[M, N] with (grid y, grid z) given by the table.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn gemm_grouped(
+        &mut self,
+        (m, n, k): (usize, usize, usize),
+        a: &GpuTensor,
+        sa: (usize, usize),
+        b: &GpuTensor,
+        sb: (usize, usize),
+        c: &GpuTensor,
+        flags: u32,
+        (ridx, table): (&GpuIdx, &GpuIdx),
+        grid_yz: (usize, usize),
+    ) {
+        let lim = self.grid_limit();
+        // Row tiles may pass the grid limit: they fill grid y, then z (`splits` = their count).
+        let (splits, grid_yz) = if flags & GEMM_ROW_TILES != 0 {
+            let y = grid_yz.0.clamp(1, self.grid_y_limit.unwrap_or(lim));
+            (grid_yz.0, (y, grid_yz.0.div_ceil(y)))
+        } else {
+            (1, grid_yz)
+        };
+        let p = MatmulParams {
+            flags,
+            kchunk: k.max(1) as u32,
+            splits: splits as u32,
+            ..MatmulParams::product((m, n, k), sa, sb)
+        };
+        assert!(
+            grid_yz.0 <= lim && grid_yz.1 <= lim,
+            "GPU backend: a grouped product of {m}×{n} has more than {lim} K ranges"
+        );
+        let grid = [
+            n.div_ceil(GEMM_TN as usize) as u32,
+            grid_yz.0 as u32,
+            grid_yz.1 as u32,
+        ];
+        let args = [
+            a.into(),
+            b.into(),
+            c.into(),
+            Arg::Unused,
+            ridx.into(),
+            table.into(),
+        ];
+        self.launch(&GEMM, &p, &args, grid);
+    }
+
+    /// db[C] = column sums of dy[N, C]: chunk partials, then a sum over chunks in order.
+    pub(super) fn col_sums(&mut self, dy: &GpuTensor, n: usize, c: usize) -> GpuTensor {
+        let db = self.alloc(&[c], "bias gradient");
+        let rpc = n.div_ceil(1024).max(64);
+        let chunks = n.div_ceil(rpc);
+        let part = self.alloc(&[chunks.max(1), c], "column-sum partials");
+        let p = MatmulParams {
+            m: n as u32,
+            n: c as u32,
+            kchunk: rpc as u32,
+            splits: chunks as u32,
+            ..Default::default()
+        };
+        let cg = c.div_ceil(WG_ROW as usize) as u32;
+        let grid = [cg, chunks as u32, 1];
+        self.launch(&COL_SUMS_PARTIAL, &p, &[dy.into(), (&part).into()], grid);
+        let args = [(&db).into(), (&part).into()];
+        self.launch(&COL_SUMS_REDUCE, &p, &args, [cg, 1, 1]);
+        db
+    }
+
+    pub(super) fn linear_fwd(
+        &mut self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        b: Option<&GpuTensor>,
+    ) -> GpuTensor {
+        let (n, i) = (x.rows(), x.cols());
+        let o = w.shape[0];
+        assert_eq!(w.cols(), i, "linear: x has {i} columns, w is {:?}", w.shape);
+        let y = self.alloc(&[n, o], "linear output");
+        self.gemm((n, o, i), x, (i, 1), w, (1, i), &y, false, b);
+        y
+    }
+
+    /// The linear backward: dx (if `need_dx`, or added into `acc` when given), dw and db.
+    pub(super) fn linear_bwd(
+        &mut self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        dy: &GpuTensor,
+        need_dx: bool,
+        acc: Option<GpuTensor>,
+        bias: bool,
+    ) -> (Option<GpuTensor>, GpuTensor, Option<GpuTensor>) {
+        let (n, i) = (x.rows(), x.cols());
+        let o = w.shape[0];
+        assert_eq!(dy.len(), n * o, "linear_backward: dy shape {:?}", dy.shape);
+        let add = acc.is_some();
+        let dx = self.dx_target(x, need_dx, acc, "linear dx");
+        if let Some(dx) = dx.as_ref() {
+            self.gemm((n, i, o), dy, (o, 1), w, (i, 1), dx, add, None);
+        }
+        let dw = self.alloc(&w.shape, "linear dw");
+        self.gemm((o, i, n), dy, (1, o), x, (i, 1), &dw, false, None);
+        let db = bias.then(|| self.col_sums(dy, n, o));
+        (dx, dw, db)
+    }
+}

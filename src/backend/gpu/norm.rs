@@ -1,0 +1,189 @@
+//! GroupNorm over rows of f values with c channels (norm.wgsl): y = (x − mean)·rstd·γ + β
+//! (+ residual, + ReLU), with (mean, rstd) per row kept for the backward.
+//!
+//! Design rule: rows of at most `GN_ROW_MAX` values on a software adapter get one invocation
+//! each (no barriers, which lavapipe executes slowly); longer rows, or any row on a hardware
+//! adapter, one `WG_ROW`-invocation workgroup with a fixed tree sum (coalesced reads). dγ/dβ
+//! are chunk partials over rows, then a sum over chunks in order.
+
+use super::runtime::{GpuBackend, GpuTensor};
+use super::shader::{kernel, params, Kernel, WG_ROW};
+
+/// The GroupNorm kernel choice (`GpuBackend::set_norm_kernel`). `Auto`: one thread per row
+/// on software adapters for rows of up to 256 values, else a workgroup per row.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NormChoice {
+    Auto,
+    /// One invocation per row, no workgroup memory (fast on lavapipe; its reads are strided
+    /// across a warp on a hardware GPU).
+    ThreadPerRow,
+    /// A 64-invocation workgroup per row with a fixed tree sum (coalesced reads).
+    WorkgroupPerRow,
+}
+
+/// Rows of at most this many values get one invocation each in GroupNorm (no barriers);
+/// longer rows (ActorNet's T×C maps) one 64-thread workgroup each (see norm.wgsl).
+const GN_ROW_MAX: usize = 256;
+
+params!(NormParams for Norm {
+    n: u32,
+    f: u32,
+    c: u32,
+    relu: u32,
+    rows_per_chunk: u32,
+    chunks: u32,
+    has_res: u32,
+    acc_dx: u32,
+});
+
+const FORWARD: Kernel = kernel!(Norm, group_norm_forward, [
+    x: 1 r, gamma: 2 r, beta: 3 r, y_out: 4 rw, stats_out: 5 rw, res: 14 r,
+]);
+const FORWARD_ROWS: Kernel = kernel!(Norm, group_norm_forward_rows, [
+    x: 1 r, gamma: 2 r, beta: 3 r, y_out: 4 rw, stats_out: 5 rw, res: 14 r,
+]);
+const BACKWARD: Kernel = kernel!(Norm, group_norm_backward, [
+    x: 1 r, gamma: 2 r, stats: 6 r, y: 7 r, dy: 8 r, dx: 9 rw,
+]);
+const BACKWARD_ROWS: Kernel = kernel!(Norm, group_norm_backward_rows, [
+    x: 1 r, gamma: 2 r, stats: 6 r, y: 7 r, dy: 8 r, dx: 9 rw,
+]);
+const BACKWARD_PARAMS: Kernel = kernel!(Norm, group_norm_backward_params, [
+    x: 1 r, stats: 6 r, y: 7 r, dy: 8 r, part_out: 10 rw,
+]);
+const BACKWARD_REDUCE: Kernel = kernel!(Norm, group_norm_backward_reduce, [
+    part: 11 r, dgamma: 12 rw, dbeta: 13 rw,
+]);
+
+pub(super) const KERNELS: &[&Kernel] = &[
+    &FORWARD,
+    &FORWARD_ROWS,
+    &BACKWARD,
+    &BACKWARD_ROWS,
+    &BACKWARD_PARAMS,
+    &BACKWARD_REDUCE,
+];
+
+impl GpuBackend {
+    /// Which GroupNorm kernels rows use (`Auto`: see `NormChoice`); the others force one form,
+    /// for benchmarks and experiments.
+    pub fn set_norm_kernel(&mut self, k: NormChoice) {
+        self.norm_choice = k;
+    }
+
+    /// The GroupNorm kernel and grid for n rows of f values: `rows` (one invocation per row)
+    /// or `per_wg` (one workgroup per row).
+    fn gn_entry(
+        &self,
+        n: usize,
+        f: usize,
+        per_wg: &'static Kernel,
+        rows: &'static Kernel,
+    ) -> (&'static Kernel, [u32; 3]) {
+        let per_row = match self.norm_choice {
+            // One thread per row is 2.6× faster on lavapipe (16 against 42 ms, 4,000 × 128,
+            // forward + backward), where barriers are costly; on hardware its reads are strided
+            // across a warp (32 rows at once), so hardware adapters take the coalesced
+            // workgroup-per-row form. Not yet measured on a hardware GPU: the device check's
+            // gpu_kernels bench times both.
+            NormChoice::Auto => self.ctx.is_software && f <= GN_ROW_MAX,
+            NormChoice::ThreadPerRow => true,
+            NormChoice::WorkgroupPerRow => false,
+        };
+        if per_row {
+            (rows, self.grid1(n))
+        } else {
+            (per_wg, self.grid_rows(n))
+        }
+    }
+
+    pub(super) fn group_norm_fwd(
+        &mut self,
+        x: &GpuTensor,
+        gamma: &GpuTensor,
+        beta: &GpuTensor,
+        res: Option<&GpuTensor>,
+        relu: bool,
+    ) -> (GpuTensor, GpuTensor) {
+        let (n, fw) = (x.rows(), x.cols());
+        let c = gamma.len();
+        assert_eq!(fw % c, 0, "group_norm: row of {fw} values, {c} channels");
+        if let Some(r) = res {
+            assert_eq!(r.len(), x.len(), "group_norm: residual of another size");
+        }
+        let y = self.alloc(&x.shape, "group_norm output");
+        let stats = self.alloc(&[n, 2], "group_norm stats");
+        let p = NormParams {
+            n: n as u32,
+            f: fw as u32,
+            c: c as u32,
+            relu: relu as u32,
+            has_res: res.is_some() as u32,
+            ..Default::default()
+        };
+        let args = [
+            x.into(),
+            gamma.into(),
+            beta.into(),
+            (&y).into(),
+            (&stats).into(),
+            // Without a residual the kernel never reads it; x stands in for the binding.
+            res.unwrap_or(x).into(),
+        ];
+        let (k, grid) = self.gn_entry(n, fw, &FORWARD, &FORWARD_ROWS);
+        self.launch(k, &p, &args, grid);
+        (y, stats)
+    }
+
+    /// The GroupNorm backward: dx (or dx added into `acc` when given), dγ and dβ.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn group_norm_bwd(
+        &mut self,
+        x: &GpuTensor,
+        gamma: &GpuTensor,
+        stats: &GpuTensor,
+        y: &GpuTensor,
+        dy: &GpuTensor,
+        relu: bool,
+        acc: Option<GpuTensor>,
+    ) -> (GpuTensor, GpuTensor, GpuTensor) {
+        let add = acc.is_some();
+        let dx = self
+            .dx_target(x, true, acc, "group_norm dx")
+            .expect("dx wanted");
+        let (n, fw) = (x.rows(), x.cols());
+        let c = gamma.len();
+        let rpc = n.div_ceil(1024).max(32);
+        let chunks = n.div_ceil(rpc);
+        let p = NormParams {
+            n: n as u32,
+            f: fw as u32,
+            c: c as u32,
+            relu: relu as u32,
+            rows_per_chunk: rpc as u32,
+            chunks: chunks as u32,
+            has_res: 0,
+            acc_dx: add as u32,
+        };
+        let args = [
+            x.into(),
+            gamma.into(),
+            stats.into(),
+            y.into(),
+            dy.into(),
+            (&dx).into(),
+        ];
+        let (k, grid) = self.gn_entry(n, fw, &BACKWARD, &BACKWARD_ROWS);
+        self.launch(k, &p, &args, grid);
+        let part = self.alloc(&[chunks.max(1), 2 * c], "group_norm dγ/dβ partials");
+        let args = [x.into(), stats.into(), y.into(), dy.into(), (&part).into()];
+        let cg = c.div_ceil(WG_ROW as usize) as u32;
+        self.launch(&BACKWARD_PARAMS, &p, &args, [cg, chunks as u32, 1]);
+        let dg = self.alloc(&gamma.shape, "group_norm dγ");
+        let db = self.alloc(&gamma.shape, "group_norm dβ");
+        let args = [(&part).into(), (&dg).into(), (&db).into()];
+        let g2 = (2 * c).div_ceil(WG_ROW as usize) as u32;
+        self.launch(&BACKWARD_REDUCE, &p, &args, [g2, 1, 1]);
+        (dx, dg, db)
+    }
+}
