@@ -178,7 +178,7 @@ fn group_norm_forward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_w
     stats_out[2u * row + 1u] = rstd;
 }
 
-@compute @workgroup_size(WG_ROW, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn group_norm_backward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let row = gidx(wid, nwg, lid);
     if row >= P.n {

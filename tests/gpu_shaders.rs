@@ -3,7 +3,7 @@
 //! the Rust side of its interface: the `Params` structs field for field, and each kernel's
 //! storage bindings (slot and access) exactly the globals its entry point uses.
 
-use lanegcn::backend::gpu::{kernels, params_layouts, Shader, Slot, SHARED_CONSTS};
+use lanegcn::backend::gpu::{kernels, params_layouts, Shader, Slot, SHARED_CONSTS, WG};
 
 fn parsed(sh: Shader) -> (naga::Module, naga::valid::ModuleInfo) {
     let src = sh.source();
@@ -251,6 +251,32 @@ fn kernel_bindings_match_the_globals_each_entry_point_uses() {
                 sh.file(),
                 e.name
             );
+        }
+    }
+}
+
+#[test]
+fn entry_points_on_the_flat_grid_have_wg_invocations() {
+    // `gidx` numbers invocations as if each workgroup had WG of them (and the launcher's
+    // `grid1` sizes the grid so); a smaller workgroup would silently skip outputs.
+    for sh in Shader::ALL {
+        let src = sh.source();
+        for e in &module(sh).entry_points {
+            let at = src
+                .find(&format!("fn {}(", e.name))
+                .expect("entry point in source");
+            let body = &src[at..];
+            let body = &body[..body.find("@compute").unwrap_or(body.len())];
+            if body.contains("gidx(") {
+                let n: u32 = e.workgroup_size.iter().product();
+                assert_eq!(
+                    n,
+                    WG,
+                    "{}: {} uses gidx with {n} invocations",
+                    sh.file(),
+                    e.name
+                );
+            }
         }
     }
 }

@@ -28,7 +28,7 @@ pub use matmul::GemmChoice;
 pub use norm::NormChoice;
 pub use pool::PoolStats;
 pub use runtime::{GpuBackend, GpuIdx, GpuTensor, KernelTiming};
-pub use shader::{prelude, Kernel, Params, ParamsLayout, Shader, Slot, SHARED_CONSTS};
+pub use shader::{prelude, Kernel, Params, ParamsLayout, Shader, Slot, SHARED_CONSTS, WG};
 
 use crate::backend::Csr;
 use crate::backend::{AdamParams, Backend, LossInputs, LossParams};

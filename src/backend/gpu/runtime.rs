@@ -566,6 +566,44 @@ impl GpuBackend {
             return;
         }
         let t0 = std::time::Instant::now();
+        self.stage_params();
+        let dev = &self.ctx.device;
+        let mut enc = dev.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        let n_disp = self
+            .cmds
+            .iter()
+            .filter(|c| matches!(c, Cmd::Dispatch { .. }))
+            .count();
+        let qs = (self.timing && n_disp > 0).then(|| {
+            dev.create_query_set(&wgpu::QuerySetDescriptor {
+                label: None,
+                ty: wgpu::QueryType::Timestamp,
+                count: 2 * n_disp as u32,
+            })
+        });
+        let labels = self.encode(&mut enc, qs.as_ref());
+        let resolve = qs
+            .as_ref()
+            .map(|q| self.resolve_timestamps(&mut enc, q, labels.len()));
+        let cb = enc.finish();
+        // The submit call is not counted as recording: lavapipe executes the work inside it.
+        self.host_ns += t0.elapsed().as_nanos() as u64;
+        self.ctx.queue.submit([cb]);
+        self.cmds.clear();
+        // The next submission takes the next region of the ring, so its parameters never
+        // overwrite those of a submission the GPU may still be running.
+        self.param_base += self.params.len() / PARAM_WORDS;
+        if self.param_base + MAX_TIMED > MAX_SLOTS {
+            self.param_base = 0;
+        }
+        self.params.clear();
+        if let Some(read) = resolve {
+            self.add_timings(&read, &labels);
+        }
+    }
+
+    /// Upload the pending dispatches' parameters to their slots of the arena.
+    fn stage_params(&mut self) {
         let stride_words = (self.param_stride / 4) as usize;
         let mut staged = vec![0u32; self.params.len() / PARAM_WORDS * stride_words];
         for (s, w) in staged
@@ -574,27 +612,21 @@ impl GpuBackend {
         {
             s[..PARAM_WORDS].copy_from_slice(w);
         }
-        let q = &self.ctx.queue;
         if !staged.is_empty() {
             // Applied before this submission's commands, after the previous submissions.
             let off = self.param_base as u64 * self.param_stride;
+            let q = &self.ctx.queue;
             q.write_buffer(&self.param_buf, off, bytemuck::cast_slice(&staged));
         }
-        let dev = &self.ctx.device;
-        let mut enc = dev.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
-        let n_disp = self
-            .cmds
-            .iter()
-            .filter(|c| matches!(c, Cmd::Dispatch { .. }))
-            .count();
-        let timed = self.timing && n_disp > 0;
-        let qs = timed.then(|| {
-            dev.create_query_set(&wgpu::QuerySetDescriptor {
-                label: None,
-                ty: wgpu::QueryType::Timestamp,
-                count: 2 * n_disp as u32,
-            })
-        });
+    }
+
+    /// Encode the pending commands: one compute pass per run of dispatches, or with
+    /// timestamps one per dispatch; returns the timed dispatches' labels.
+    fn encode(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        qs: Option<&wgpu::QuerySet>,
+    ) -> Vec<&'static str> {
         let mut labels = Vec::new();
         let mut i = 0;
         while i < self.cmds.len() {
@@ -602,13 +634,12 @@ impl GpuBackend {
                 Cmd::Dispatch { .. } => {
                     let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                         label: None,
-                        timestamp_writes: qs.as_ref().map(|q| wgpu::ComputePassTimestampWrites {
+                        timestamp_writes: qs.map(|q| wgpu::ComputePassTimestampWrites {
                             query_set: q,
                             beginning_of_pass_write_index: Some(2 * labels.len() as u32),
                             end_of_pass_write_index: Some(2 * labels.len() as u32 + 1),
                         }),
                     });
-                    // One pass for a run of dispatches; with timing, one pass per dispatch.
                     while let Some(Cmd::Dispatch {
                         pipe,
                         bg,
@@ -620,7 +651,7 @@ impl GpuBackend {
                         pass.set_bind_group(0, bg, &[]);
                         pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
                         i += 1;
-                        if timed {
+                        if qs.is_some() {
                             labels.push(*label);
                             break;
                         }
@@ -642,46 +673,45 @@ impl GpuBackend {
                 }
             }
         }
-        let resolve = qs.as_ref().map(|q| {
-            let bytes = 16 * labels.len() as u64;
-            let rb = dev.create_buffer(&wgpu::BufferDescriptor {
-                label: None,
-                size: bytes,
-                usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
-                mapped_at_creation: false,
-            });
-            let read = dev.create_buffer(&wgpu::BufferDescriptor {
-                label: None,
-                size: bytes,
-                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
-            enc.resolve_query_set(q, 0..2 * labels.len() as u32, &rb, 0);
-            enc.copy_buffer_to_buffer(&rb, 0, &read, 0, bytes);
-            read
+        labels
+    }
+
+    /// Resolve `n` timestamp pairs into a mappable buffer.
+    fn resolve_timestamps(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        q: &wgpu::QuerySet,
+        n: usize,
+    ) -> wgpu::Buffer {
+        let dev = &self.ctx.device;
+        let bytes = 16 * n as u64;
+        let rb = dev.create_buffer(&wgpu::BufferDescriptor {
+            label: None,
+            size: bytes,
+            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
         });
-        let cb = enc.finish();
-        // The submit call is not counted as recording: lavapipe executes the work inside it.
-        self.host_ns += t0.elapsed().as_nanos() as u64;
-        q.submit([cb]);
-        self.cmds.clear();
-        // The next submission takes the next region of the ring, so its parameters never
-        // overwrite those of a submission the GPU may still be running.
-        self.param_base += self.params.len() / PARAM_WORDS;
-        if self.param_base + MAX_TIMED > MAX_SLOTS {
-            self.param_base = 0;
-        }
-        self.params.clear();
-        if let Some(read) = resolve {
-            let ticks: Vec<u64> =
-                bytemuck::cast_slice(&self.map_read(&read, 16 * labels.len() as u64)).to_vec();
-            let period = self.ctx.queue.get_timestamp_period() as f64;
-            for (j, l) in labels.iter().enumerate() {
-                let ns = ticks[2 * j + 1].saturating_sub(ticks[2 * j]) as f64 * period;
-                let e = self.timings.entry(l).or_insert((0, 0.0));
-                e.0 += 1;
-                e.1 += ns;
-            }
+        let read = dev.create_buffer(&wgpu::BufferDescriptor {
+            label: None,
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        enc.resolve_query_set(q, 0..2 * n as u32, &rb, 0);
+        enc.copy_buffer_to_buffer(&rb, 0, &read, 0, bytes);
+        read
+    }
+
+    /// Add the resolved GPU time of each timed dispatch to its kernel's total.
+    fn add_timings(&mut self, read: &wgpu::Buffer, labels: &[&'static str]) {
+        let ticks: Vec<u64> =
+            bytemuck::cast_slice(&self.map_read(read, 16 * labels.len() as u64)).to_vec();
+        let period = self.ctx.queue.get_timestamp_period() as f64;
+        for (j, l) in labels.iter().enumerate() {
+            let ns = ticks[2 * j + 1].saturating_sub(ticks[2 * j]) as f64 * period;
+            let e = self.timings.entry(l).or_insert((0, 0.0));
+            e.0 += 1;
+            e.1 += ns;
         }
     }
 
