@@ -135,6 +135,15 @@ impl<T> DxInto<T> {
     pub fn wanted(&self) -> bool {
         !matches!(self, DxInto::Skip)
     }
+
+    /// (dx wanted, accumulator): the form a launcher with an optional accumulator takes.
+    pub fn split(self) -> (bool, Option<T>) {
+        match self {
+            DxInto::Skip => (false, None),
+            DxInto::New => (true, None),
+            DxInto::Add(acc) => (true, Some(acc)),
+        }
+    }
 }
 
 /// Gradients of `linear_backward`.
