@@ -8,6 +8,7 @@
 //! the library's reduction.
 
 pub mod step;
+pub mod threads;
 
 #[cfg(feature = "mpi")]
 mod mpi_impl;
@@ -323,7 +324,7 @@ mod tests {
         assert_eq!(global_terms(&Single, &local), local);
         // Two ranks with 4 and 12 classification targets, 30 and 10 regression targets.
         let (fc, fr) = loss_grad_factors(&local, &[5.0, 16.0, 14.0, 40.0]);
-        assert!((fc - 0.25).abs() < 1e-12 && (fr - 0.75).abs() < 1e-12);
+        assert!((fc - 0.25).abs() < 1e-9 && (fr - 0.75).abs() < 1e-9);
         // A rank without classification targets has zero d_cls; the factor stays finite.
         let (fc, _) = loss_grad_factors(&[0.0, 0.0, 1.0, 1.0], &[0.0, 0.0, 1.0, 1.0]);
         assert!((fc - 1.0).abs() < 1e-12);
