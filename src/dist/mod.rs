@@ -100,7 +100,7 @@ pub fn piece(len: usize, n: usize, i: usize) -> Range<usize> {
 /// share of `global / size`. The global batch must divide evenly, so every rank runs the same
 /// batch shape and the run means the same thing on any number of ranks.
 pub fn batch_share(global: usize, rank: usize, size: usize) -> Result<Range<usize>> {
-    if size == 0 || global % size != 0 || global < size {
+    if size == 0 || !global.is_multiple_of(size) || global < size {
         bail!(
             "--batch-size {global} (the global batch, summed over all ranks) does not divide \
              evenly among {size} ranks: use a multiple of {size}"

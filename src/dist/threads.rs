@@ -102,7 +102,8 @@ mod tests {
     #[test]
     fn threads_sum_in_rank_order() {
         let n = 3;
-        let out: Vec<(Vec<f32>, Vec<u64>, Vec<u8>, Vec<Vec<u8>>)> = std::thread::scope(|s| {
+        type Seen = (Vec<f32>, Vec<u64>, Vec<u8>, Vec<Vec<u8>>);
+        let out: Vec<Seen> = std::thread::scope(|s| {
             let hs: Vec<_> = group(n)
                 .into_iter()
                 .map(|c| {
