@@ -200,3 +200,43 @@ fn two_ranks_match_one_process_and_repeat_exactly() {
         "two 2-rank runs differ"
     );
 }
+
+/// Validation split over 3 thread ranks (the last, short batch leaves a rank without
+/// scenarios): every rank gets all predictions in scenario order, equal to one process's up to
+/// rounding, and the same loss.
+#[test]
+fn split_validation_matches_one_process() {
+    let cfg = config();
+    let init = lanegcn::model::torch_init::init_params(&cfg.model, cfg.init.rng, 4);
+    let val = scenarios(10);
+    let bs = 4;
+    let mut be = CpuBackend::<f32>::new();
+    let model = LaneGcn::new(&mut be, &cfg.model, &init);
+    let (p1, l1) = lanegcn::train::predict(&mut be, &model, &cfg, &val, bs);
+    let outs: Vec<_> = std::thread::scope(|s| {
+        let hs: Vec<_> = dist::threads::group(3)
+            .into_iter()
+            .map(|c| {
+                let (cfg, init, val) = (&cfg, &init, &val);
+                s.spawn(move || {
+                    let mut be = CpuBackend::<f32>::new();
+                    let model = LaneGcn::new(&mut be, &cfg.model, init);
+                    dist::step::predict(&mut be, &model, cfg, val, bs, &c)
+                })
+            })
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for (p3, l3) in &outs {
+        assert!((l1 - l3).abs() <= 1e-5 * l1.abs(), "loss {l1} vs {l3}");
+        assert_eq!(p3.len(), p1.len());
+        for (a, b) in p1.iter().zip(p3) {
+            assert_eq!(a.modes.len(), b.modes.len());
+            for (ma, mb) in a.modes.iter().zip(&b.modes) {
+                for (x, y) in ma.iter().zip(mb) {
+                    assert!((x[0] - y[0]).abs() < 1e-3 && (x[1] - y[1]).abs() < 1e-3);
+                }
+            }
+        }
+    }
+}
