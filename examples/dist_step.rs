@@ -53,7 +53,7 @@ fn main() -> anyhow::Result<()> {
             beta1: cfg.optim.beta1,
             beta2: cfg.optim.beta2,
             eps: cfg.optim.eps,
-            step: step as u32 + 1,
+            step: step as u64 + 1,
         };
         be.adam_step_all(&mut model.params, &grads, &mut m, &mut v, &ap);
         c.barrier();

@@ -103,7 +103,7 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
         })
         .collect();
     let mut v: Vec<B::T> = m.clone();
-    let mut step = 0u32;
+    let mut step = 0u64;
     let lp = loss_params(&cfg.model, &cfg.loss);
     let n_params = model.params.len();
 

@@ -6,7 +6,7 @@ use crate::files::write_atomic;
 use crate::model::ParamSet;
 use anyhow::{anyhow, bail, Context, Result};
 use safetensors::tensor::TensorView;
-use std::collections::HashMap;
+use std::collections::BTreeMap;
 use std::path::Path;
 
 pub const FORMAT: &str = "lanegcn-checkpoint-v1";
@@ -24,6 +24,8 @@ pub struct Progress {
     pub best_fde6: Option<f64>,
     /// Batches skipped for non-finite values so far.
     pub skipped_batches: usize,
+    /// Scenarios per batch of the run (part of its data order; absent in older checkpoints).
+    pub batch_size: Option<usize>,
 }
 
 /// Everything a checkpoint holds.
@@ -34,6 +36,35 @@ pub struct Checkpoint {
     pub v: Vec<Vec<f32>>,
     pub progress: Progress,
     pub config: Config,
+}
+
+/// `bytes` (a safetensors file) with its JSON header rewritten in a fixed order: safetensors
+/// writes the metadata from a `HashMap`, whose order changes from process to process, so two
+/// identical runs would give files that differ. Keys are sorted, the header padded with
+/// spaces to a multiple of 8 bytes as safetensors does, the tensor data unchanged.
+fn with_ordered_header(bytes: &[u8], meta: &BTreeMap<String, String>) -> Result<Vec<u8>> {
+    let n = u64::from_le_bytes(bytes[..8].try_into()?) as usize;
+    let header: BTreeMap<String, serde_json::Value> = serde_json::from_slice(&bytes[8..8 + n])?;
+    let mut ordered: BTreeMap<String, serde_json::Value> = BTreeMap::new();
+    for (k, v) in header {
+        let v = if k == "__metadata__" {
+            serde_json::to_value(meta)?
+        } else {
+            // Tensor entries: {dtype, shape, data_offsets}, keys sorted the same way.
+            let fields: BTreeMap<String, serde_json::Value> = serde_json::from_value(v)?;
+            serde_json::to_value(fields)?
+        };
+        ordered.insert(k, v);
+    }
+    let mut h = serde_json::to_vec(&ordered)?;
+    while h.len() % 8 != 0 {
+        h.push(b' ');
+    }
+    let mut out = Vec::with_capacity(8 + h.len() + bytes.len() - 8 - n);
+    out.extend_from_slice(&(h.len() as u64).to_le_bytes());
+    out.extend_from_slice(&h);
+    out.extend_from_slice(&bytes[8 + n..]);
+    Ok(out)
 }
 
 impl Checkpoint {
@@ -68,15 +99,17 @@ impl Checkpoint {
                 ));
             }
         }
-        let mut meta = HashMap::new();
+        let mut meta = BTreeMap::new();
         meta.insert("format".to_string(), FORMAT.to_string());
         meta.insert(
             "progress".to_string(),
             serde_json::to_string(&self.progress)?,
         );
         meta.insert("config".to_string(), serde_json::to_string(&self.config)?);
-        let bytes = safetensors::serialize(views, &Some(meta))?;
+        let bytes = safetensors::serialize(views, &Some(meta.clone().into_iter().collect()))?;
+        let bytes = with_ordered_header(&bytes, &meta)?;
         write_atomic(path, &bytes)
+            .with_context(|| format!("saving checkpoint {}", path.display()))
     }
 
     /// Load a checkpoint written by `save`, or a plain weights file with the official names

@@ -733,6 +733,10 @@ pub fn read_run(path: &Path) -> Result<RunCurves> {
             _ => {}
         }
     }
+    // A killed run resumed from an earlier checkpoint writes some steps again: each step
+    // (and each validated epoch) counts once, its last line winning.
+    rc.train = last_per_key(std::mem::take(&mut rc.train), |t| t.0);
+    rc.val = last_per_key(std::mem::take(&mut rc.val), |v| v.0);
     if rc.train.is_empty() && rc.val.is_empty() {
         bail!(
             "{}: no training (\"kind\":\"train\" with step, loss) or validation (\"kind\":\"val\" with epoch, minADE6, minFDE6, MR6) lines{}",
@@ -741,6 +745,16 @@ pub fn read_run(path: &Path) -> Result<RunCurves> {
         );
     }
     Ok(rc)
+}
+
+/// The rows in order of `key`, keeping the last row of each key.
+fn last_per_key<T>(rows: Vec<T>, key: impl Fn(&T) -> f64) -> Vec<T> {
+    let mut by: std::collections::BTreeMap<u64, T> = std::collections::BTreeMap::new();
+    for r in rows {
+        // Keys are steps or epochs (non-negative); total order through the bits of the f64.
+        by.insert(key(&r).max(0.0).to_bits(), r);
+    }
+    by.into_values().collect()
 }
 
 fn range_of(vals: impl Iterator<Item = f64>, zero: bool) -> (f64, f64) {

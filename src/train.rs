@@ -52,6 +52,8 @@ pub struct TrainOptions {
     pub progress: bool,
     /// Stop after this many steps in this invocation (tests of interruption).
     pub max_steps: Option<u64>,
+    /// A new run may replace the run files already in `out` (otherwise it is refused).
+    pub overwrite: bool,
 }
 
 /// For library callers and tests: one epoch, batch 32, seed 0, `runs/latest`, a log line
@@ -72,6 +74,7 @@ impl Default for TrainOptions {
             max_skipped: 0,
             progress: false,
             max_steps: None,
+            overwrite: false,
         }
     }
 }
@@ -126,8 +129,9 @@ pub fn train<B: Backend>(
     if opts.init.is_some() && opts.resume.is_some() {
         bail!("--init and --resume exclude each other: --resume continues a run, --init starts one from given weights");
     }
-    let log = open_run_dir(cfg, opts)?;
-    let state = initial_state(cfg, opts)?;
+    // The resume is checked before anything in the run directory is touched.
+    let state = initial_state(cfg, opts, bs)?;
+    let log = open_run_dir(cfg, opts, &state.progress)?;
     let mut run = Run::new(be, cfg, opts, state, log);
     preflight(be, &run.model, cfg, opts, train, bs)?;
     while run.prog.epoch < opts.epochs {
@@ -139,14 +143,33 @@ pub fn train<B: Backend>(
     if opts.max_steps.is_some() && run.prog.epoch < opts.epochs {
         run.save(be, "last.safetensors")?;
     }
+    if run.summary.steps == 0 && run.skipped_here > 0 {
+        bail!(
+            "every batch of this run was skipped for non-finite values ({} batches; the last: {}){}: \
+             nothing was trained. Check the data of those scenarios, or lower --lr.",
+            run.skipped_here,
+            run.last_skipped,
+            run.checkpoint_note()
+        );
+    }
     run.summary.params = run.model.to_param_set(be, &run.params);
     Ok(run.summary)
 }
 
-/// Create the run directory, write its config.json and open its metrics log (appending).
-fn open_run_dir(cfg: &Config, opts: &TrainOptions) -> Result<Log> {
+/// Create the run directory (refusing to mix a new run into another's files, dropping the
+/// metrics lines a resumed run writes again, removing dead processes' temp files), write its
+/// config.json and open its metrics log (appending).
+fn open_run_dir(cfg: &Config, opts: &TrainOptions, prog: &Progress) -> Result<Log> {
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("creating {}", opts.out.display()))?;
+    for p in crate::run_dir::clean_stale_temp_files(&opts.out) {
+        eprintln!("removed {}, left by a run that was stopped", p.display());
+    }
+    if opts.resume.is_some() {
+        crate::run_dir::truncate_metrics(&opts.out, prog)?;
+    } else {
+        crate::run_dir::prepare_new(&opts.out, opts.overwrite)?;
+    }
     crate::files::write_atomic(
         &opts.out.join("config.json"),
         serde_json::to_string_pretty(cfg)?.as_bytes(),
@@ -170,7 +193,7 @@ struct InitialState {
 
 /// The initial state: from `--resume`'s checkpoint, or fresh (`--init`'s weights or the
 /// seeded initialisation).
-fn initial_state(cfg: &Config, opts: &TrainOptions) -> Result<InitialState> {
+fn initial_state(cfg: &Config, opts: &TrainOptions, bs: usize) -> Result<InitialState> {
     let mc = &cfg.model;
     if let Some(p) = &opts.resume {
         let ck = Checkpoint::load(p, cfg)?;
@@ -184,17 +207,15 @@ fn initial_state(cfg: &Config, opts: &TrainOptions) -> Result<InitialState> {
                 p.display()
             );
         }
-        if ck.config.model != cfg.model {
-            bail!(
-                "{}: the checkpoint's model config differs from this run's",
-                p.display()
-            );
-        }
+        crate::run_dir::check_resume(p, &ck.config, &ck.progress, cfg, opts.seed, bs)?;
         return Ok(InitialState {
             params: ck.params,
             m: ck.m,
             v: ck.v,
-            progress: ck.progress,
+            progress: Progress {
+                batch_size: Some(bs),
+                ..ck.progress
+            },
         });
     }
     let params = match &opts.init {
@@ -214,6 +235,7 @@ fn initial_state(cfg: &Config, opts: &TrainOptions) -> Result<InitialState> {
         v: Vec::new(),
         progress: Progress {
             seed: opts.seed,
+            batch_size: Some(bs),
             ..Default::default()
         },
     })
@@ -293,6 +315,9 @@ struct Run<'a, B: Backend> {
     summary: TrainSummary,
     /// Steps taken by this invocation (for `max_steps`).
     steps_here: u64,
+    /// Batches skipped by this invocation, and the last one (position and scenarios).
+    skipped_here: usize,
+    last_skipped: String,
 }
 
 impl<'a, B: Backend> Run<'a, B> {
@@ -330,6 +355,8 @@ impl<'a, B: Backend> Run<'a, B> {
             log,
             summary,
             steps_here: 0,
+            skipped_here: 0,
+            last_skipped: String::new(),
         }
     }
 
@@ -342,7 +369,40 @@ impl<'a, B: Backend> Run<'a, B> {
             progress: self.prog.clone(),
             config: self.cfg.clone(),
         };
-        ck.save(&self.opts.out.join(name))
+        ck.save(&self.opts.out.join(name)).map_err(|e| {
+            anyhow::anyhow!(
+                "{e:#}\nThe run stopped at step {}{}. Free disk space (or fix the run directory) \
+                 and resume.",
+                self.prog.step,
+                self.checkpoint_note()
+            )
+        })
+    }
+
+    /// Write best.safetensors; a failure is the caller's to report (the run goes on).
+    fn save_best(&self, be: &mut B) -> Result<()> {
+        let ck = Checkpoint {
+            params: self.model.to_param_set(be, &self.params),
+            m: self.m.iter().map(|t| be.download(t)).collect(),
+            v: self.v.iter().map(|t| be.download(t)).collect(),
+            progress: self.prog.clone(),
+            config: self.cfg.clone(),
+        };
+        ck.save(&self.opts.out.join("best.safetensors"))
+    }
+
+    /// What a stopped run leaves to resume from: said only when there is a checkpoint.
+    fn checkpoint_note(&self) -> String {
+        let last = self.opts.out.join("last.safetensors");
+        if last.is_file() {
+            format!(
+                "; the last checkpoint {} is intact: resume with --resume {}",
+                last.display(),
+                last.display()
+            )
+        } else {
+            format!("; no checkpoint was written in {} yet", self.opts.out.display())
+        }
     }
 
     fn progress_bar(&self, nb: usize) -> Option<indicatif::ProgressBar> {
@@ -396,7 +456,7 @@ impl<'a, B: Backend> Run<'a, B> {
             let (prog, t) = (&self.prog, &st.terms);
             if prog.step % self.opts.log_every.max(1) as u64 == 0 || prog.batch == nb {
                 self.log.write(serde_json::json!({
-                    "kind": "train", "step": prog.step, "epoch": st.epoch_f, "loss": st.loss,
+                    "kind": "train", "step": prog.step, "pos": [prog.epoch, prog.batch], "epoch": st.epoch_f, "loss": st.loss,
                     "cls_loss": t[0], "num_cls": t[1], "reg_loss": t[2], "num_reg": t[3],
                     "lr": st.lr, "scenarios_per_s": sps,
                 }))?;
@@ -440,7 +500,7 @@ impl<'a, B: Backend> Run<'a, B> {
         .map_err(|e| self.step_error("training step", bi, be.name(), e, true))?;
         self.prog.batch += 1;
         if let Some(what) = bad {
-            self.non_finite(&what, epoch, bi)?;
+            self.non_finite(&what, epoch, bi, refs)?;
             return Ok(None);
         }
         // The reference advances the epoch counter before the step and sets lr from it.
@@ -452,11 +512,27 @@ impl<'a, B: Backend> Run<'a, B> {
             beta1: cfg.optim.beta1,
             beta2: cfg.optim.beta2,
             eps: cfg.optim.eps,
-            step: self.prog.step as u32,
+            step: self.prog.step,
         };
         let (params, m, v) = (&mut self.model.params, &mut self.m, &mut self.v);
-        guarded(|| be.adam_step_all(params, &grads, m, v, &ap))
-            .map_err(|e| self.step_error("Adam step", bi, be.name(), e, false))?;
+        let bad_param = guarded(|| {
+            be.adam_step_all(params, &grads, m, v, &ap);
+            // The gradients were finite, yet the update can overflow (a huge learning rate):
+            // a non-finite parameter must never reach a checkpoint.
+            let refs: Vec<&B::T> = params.iter().collect();
+            be.first_non_finite(&refs)
+        })
+        .map_err(|e| self.step_error("Adam step", bi, be.name(), e, false))?;
+        if let Some(i) = bad_param {
+            bail!(
+                "the Adam step {} (lr {lr:e}) made parameter `{}` non-finite at epoch {} batch {bi}: \
+                 stopped before writing anything{}. Lower --lr.",
+                self.prog.step,
+                self.model.names[i],
+                epoch + 1,
+                self.checkpoint_note()
+            );
+        }
         drop(grads);
         self.steps_here += 1;
         self.summary.steps += 1;
@@ -479,13 +555,11 @@ impl<'a, B: Backend> Run<'a, B> {
         e: String,
         advice: bool,
     ) -> anyhow::Error {
-        let out = &self.opts.out;
         anyhow::anyhow!(
             "{what} failed at epoch {} batch {bi} on {backend}: {e}\n\
-             The checkpoints in {} are intact: resume with --resume {}{}",
+             Stopped{}{}",
             self.prog.epoch + 1,
-            out.display(),
-            out.join("last.safetensors").display(),
+            self.checkpoint_note(),
             if advice {
                 " (with a smaller --batch-size, another --adapter or --device cpu, as the message suggests)."
             } else {
@@ -495,18 +569,42 @@ impl<'a, B: Backend> Run<'a, B> {
     }
 
     /// Log a non-finite batch and apply the NaN policy: an error to stop, or count it skipped.
-    fn non_finite(&mut self, what: &str, epoch: usize, bi: usize) -> Result<()> {
-        self.log.write(
-            serde_json::json!({"kind": "non_finite", "epoch": epoch, "batch": bi, "tensor": what}),
-        )?;
-        let out = self.opts.out.display();
+    fn non_finite(
+        &mut self,
+        what: &str,
+        epoch: usize,
+        bi: usize,
+        refs: &[&Scenario],
+    ) -> Result<()> {
+        let ids: Vec<&str> = refs.iter().map(|s| s.id.as_str()).collect();
+        let (p, step) = (&self.prog, self.prog.step);
+        self.log.write(serde_json::json!({
+            "kind": "non_finite", "step": step, "pos": [p.epoch, p.batch], "epoch": epoch,
+            "batch": bi, "tensor": what, "scenarios": ids,
+        }))?;
+        let shown = if ids.len() > 8 {
+            format!("{} and {} more", ids[..8].join(", "), ids.len() - 8)
+        } else {
+            ids.join(", ")
+        };
+        let at = format!("epoch {epoch} batch {bi} (scenarios {shown})");
         match self.opts.nan_policy {
-            NanPolicy::Stop => bail!("non-finite {what} at epoch {epoch} batch {bi}: stopped; the last checkpoint in {out} is intact"),
+            NanPolicy::Stop => bail!(
+                "non-finite {what} at {at}: stopped{}",
+                self.checkpoint_note()
+            ),
             NanPolicy::Skip => {
                 self.prog.skipped_batches += 1;
+                self.skipped_here += 1;
+                self.last_skipped = at.clone();
                 self.summary.skipped_batches = self.prog.skipped_batches;
                 if self.prog.skipped_batches > self.opts.max_skipped {
-                    bail!("non-finite {what} at epoch {epoch} batch {bi}: {} batches skipped, more than --max-skipped {}; the last checkpoint in {out} is intact", self.prog.skipped_batches, self.opts.max_skipped);
+                    bail!(
+                        "non-finite {what} at {at}: {} batches skipped, more than --max-skipped {}{}",
+                        self.prog.skipped_batches,
+                        self.opts.max_skipped,
+                        self.checkpoint_note()
+                    );
                 }
                 Ok(())
             }
@@ -524,6 +622,8 @@ impl<'a, B: Backend> Run<'a, B> {
         let met = evaluate_preds(&preds, val, self.cfg.model.obs_steps == 50);
         let mut line = serde_json::to_value(&met)?;
         line["kind"] = "val".into();
+        line["step"] = self.prog.step.into();
+        line["pos"] = serde_json::json!([self.prog.epoch, self.prog.batch]);
         line["epoch"] = (self.prog.epoch).into();
         line["loss"] = vloss.into();
         line["scenarios"] = val.len().into();
@@ -535,14 +635,22 @@ impl<'a, B: Backend> Run<'a, B> {
             );
         }
         let improved = self.prog.best_fde6.is_none_or(|b| met.minFDE6 < b);
-        if improved {
-            self.prog.best_fde6 = Some(met.minFDE6);
-        }
+        let fde6 = met.minFDE6;
         self.summary.val.push((self.prog.epoch, met));
-        self.save(be, "last.safetensors")?;
+        // The best is recorded (in last.safetensors) only once best.safetensors is on disk:
+        // otherwise a failed write would stop every later epoch from writing it.
         if improved {
-            self.save(be, "best.safetensors")?;
+            let old = self.prog.best_fde6.replace(fde6);
+            if let Err(e) = self.save_best(be) {
+                self.prog.best_fde6 = old;
+                eprintln!(
+                    "warning: {e:#}\nminFDE6 {fde6:.4} of epoch {} is not recorded as the best; \
+                     the next epoch that beats {} writes best.safetensors.",
+                    self.prog.epoch,
+                    old.map_or("it".to_string(), |b| format!("{b:.4}"))
+                );
+            }
         }
-        Ok(())
+        self.save(be, "last.safetensors")
     }
 }

@@ -96,7 +96,7 @@ fn run(cfg: &Config, init: &ParamSet, data: &[Scenario], bs: usize, coll: &dyn C
             beta1: cfg.optim.beta1,
             beta2: cfg.optim.beta2,
             eps: cfg.optim.eps,
-            step: step as u32 + 1,
+            step: step as u64 + 1,
         };
         be.adam_step_all(&mut model.params, &grads, &mut m, &mut v, &ap);
     }
@@ -212,7 +212,7 @@ fn split_validation_matches_one_process() {
     let bs = 4;
     let mut be = CpuBackend::<f32>::new();
     let model = LaneGcn::new(&mut be, &cfg.model, &init);
-    let (p1, l1) = lanegcn::train::predict(&mut be, &model, &cfg, &val, bs);
+    let (p1, l1) = lanegcn::infer::predict(&mut be, &model, &cfg, &val, bs);
     let outs: Vec<_> = std::thread::scope(|s| {
         let hs: Vec<_> = dist::threads::group(3)
             .into_iter()

@@ -614,7 +614,7 @@ fn pred_loss_terms_and_gradients() {
 
 // ---------------------------------------------------------------- Adam
 
-fn adam_case<B: Backend>(be: &mut B, n: usize, step: u32) -> Outs {
+fn adam_case<B: Backend>(be: &mut B, n: usize, step: u64) -> Outs {
     let s = n as u64 + step as u64;
     let mut p = be.upload(&rnd(s, n, -1.0, 1.0), &[n]);
     let g = be.upload(&rnd(s + 1, n, -1e-2, 1e-2), &[n]);
@@ -651,7 +651,7 @@ fn adam_case<B: Backend>(be: &mut B, n: usize, step: u32) -> Outs {
 /// The training loop's Adam over all parameters at once (one dispatch over packed buffers
 /// on the GPU): several odd-sized tensors, v sharing m's buffers at the start, and a clone
 /// of one parameter held across a step (which must keep its old values and force a repack).
-fn adam_all_case<B: Backend>(be: &mut B, steps: u32) -> Outs {
+fn adam_all_case<B: Backend>(be: &mut B, steps: u64) -> Outs {
     let sizes = [1usize, 1000, 0, 12345, 64, 65];
     let mut ps: Vec<B::T> = Vec::new();
     let mut gs: Vec<B::T> = Vec::new();

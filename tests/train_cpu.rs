@@ -69,7 +69,7 @@ fn adam_three_steps_match_a_hand_computation() {
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-8,
-            step: t as u32 + 1,
+            step: t as u64 + 1,
         };
         cpu::adam_step(
             &mut pt,

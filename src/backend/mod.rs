@@ -96,19 +96,24 @@ pub struct AdamParams {
     pub beta1: f32,
     pub beta2: f32,
     pub eps: f32,
-    /// 1-based step count (for bias correction).
-    pub step: u32,
+    /// 1-based step count (for bias correction), 64-bit like the checkpoint's.
+    pub step: u64,
 }
 
 impl AdamParams {
     /// (1 − β1ᵗ, 1 − β2ᵗ) in f64: every backend rounds the step size and √(1 − β2ᵗ) from
     /// these same values, so their Adam steps agree bit for bit.
+    ///
+    /// `powi` takes an i32: beyond that the power is taken with `powf`, where βᵗ has long
+    /// underflowed to 0 (a step cut to 32 bits would wrap to 0 and give 1 − β⁰ = 0, a
+    /// division by zero). Step 0 is treated as step 1 for the same reason.
     pub fn bias_corrections(&self) -> (f64, f64) {
-        let t = self.step as i32;
-        (
-            1.0 - (self.beta1 as f64).powi(t),
-            1.0 - (self.beta2 as f64).powi(t),
-        )
+        let t = self.step.max(1);
+        let pow = |b: f32| match i32::try_from(t) {
+            Ok(t) => (b as f64).powi(t),
+            Err(_) => (b as f64).powf(t as f64),
+        };
+        (1.0 - pow(self.beta1), 1.0 - pow(self.beta2))
     }
 }
 

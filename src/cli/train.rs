@@ -46,9 +46,14 @@ pub struct TrainArgs {
     /// Run directory (config, metrics.jsonl, checkpoints).
     #[arg(long, default_value = "runs/latest")]
     out: PathBuf,
-    /// Resume from a checkpoint (e.g. RUN_DIR/last.safetensors).
+    /// Resume from a checkpoint (e.g. RUN_DIR/last.safetensors). Refused when the config,
+    /// --seed or --batch-size differ from the checkpoint's.
     #[arg(long, conflicts_with = "init")]
     resume: Option<PathBuf>,
+    /// Let a new run replace the run files (config, metrics, checkpoints) already in --out;
+    /// without it a new run refuses a directory that holds one.
+    #[arg(long, conflicts_with = "resume")]
+    overwrite: bool,
     /// Start a new run from these weights instead of the seeded initialisation: a checkpoint
     /// of this project, or a safetensors file with the official LaneGCN parameter names
     /// (e.g. a converted PyTorch state_dict, or the fixture's initial weights). Adam starts
@@ -114,6 +119,7 @@ impl TrainArgs {
             max_skipped: self.max_skipped,
             progress: true,
             max_steps: None,
+            overwrite: self.overwrite,
         };
         let val = val_set.as_deref();
         let summary = match dev {
