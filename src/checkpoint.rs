@@ -108,8 +108,7 @@ impl Checkpoint {
         meta.insert("config".to_string(), serde_json::to_string(&self.config)?);
         let bytes = safetensors::serialize(views, &Some(meta.clone().into_iter().collect()))?;
         let bytes = with_ordered_header(&bytes, &meta)?;
-        write_atomic(path, &bytes)
-            .with_context(|| format!("saving checkpoint {}", path.display()))
+        write_atomic(path, &bytes).with_context(|| format!("saving checkpoint {}", path.display()))
     }
 
     /// Load a checkpoint written by `save`, or a plain weights file with the official names

@@ -125,7 +125,8 @@ pub fn prepare_new(dir: &Path, overwrite: bool) -> Result<()> {
         );
     }
     for p in found {
-        std::fs::remove_file(&p).with_context(|| format!("--overwrite: removing {}", p.display()))?;
+        std::fs::remove_file(&p)
+            .with_context(|| format!("--overwrite: removing {}", p.display()))?;
     }
     Ok(())
 }
@@ -199,8 +200,12 @@ pub fn truncate_metrics(dir: &Path, prog: &Progress) -> Result<usize> {
         }
     }
     if dropped > 0 || !text.ends_with('\n') && !text.is_empty() {
-        crate::files::write_atomic(&path, kept.as_bytes())
-            .with_context(|| format!("dropping the lines of {} past the checkpoint", path.display()))?;
+        crate::files::write_atomic(&path, kept.as_bytes()).with_context(|| {
+            format!(
+                "dropping the lines of {} past the checkpoint",
+                path.display()
+            )
+        })?;
     }
     Ok(dropped)
 }

@@ -129,6 +129,9 @@ pub fn train<B: Backend>(
     if opts.init.is_some() && opts.resume.is_some() {
         bail!("--init and --resume exclude each other: --resume continues a run, --init starts one from given weights");
     }
+    for s in train.iter().chain(val.unwrap_or_default()) {
+        crate::model::lanegcn::check_scene_size(s, &cfg.model)?;
+    }
     // The resume is checked before anything in the run directory is touched.
     let state = initial_state(cfg, opts, bs)?;
     let log = open_run_dir(cfg, opts, &state.progress)?;
@@ -241,8 +244,8 @@ fn initial_state(cfg: &Config, opts: &TrainOptions, bs: usize) -> Result<Initial
     })
 }
 
-/// One forward + backward on the batch of the `bs` scenarios with the most lane nodes (the
-/// largest tensors scale with the nodes), so a device too small for this batch size fails
+/// One forward + backward on the batch of the `bs` largest scenarios (by lane nodes and
+/// actor pairs, which the largest tensors scale with), so a device too small for this batch size fails
 /// now, with advice, and not hours into the run.
 fn preflight<B: Backend>(
     be: &mut B,
@@ -254,7 +257,11 @@ fn preflight<B: Backend>(
 ) -> Result<()> {
     let mc = &cfg.model;
     let mut by_size: Vec<usize> = (0..train.len()).collect();
-    by_size.sort_by_key(|&i| std::cmp::Reverse(train[i].graph.num_nodes));
+    // The largest tensors scale with the lane nodes and the A2A pairs (up to actors²).
+    by_size.sort_by_key(|&i| {
+        let s = &train[i];
+        std::cmp::Reverse(s.graph.num_nodes + s.num_actors * s.num_actors)
+    });
     let refs: Vec<&Scenario> = by_size[..bs].iter().map(|&i| &train[i]).collect();
     guarded(|| {
         let batch = Batch::new(&refs, mc);
@@ -401,7 +408,10 @@ impl<'a, B: Backend> Run<'a, B> {
                 last.display()
             )
         } else {
-            format!("; no checkpoint was written in {} yet", self.opts.out.display())
+            format!(
+                "; no checkpoint was written in {} yet",
+                self.opts.out.display()
+            )
         }
     }
 

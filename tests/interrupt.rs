@@ -49,6 +49,9 @@ fn train_cmd(dir: &Path, cfg: &Path, resume: bool) -> Command {
     .stderr(std::process::Stdio::null());
     if resume {
         c.arg("--resume").arg(dir.join("last.safetensors"));
+    } else {
+        // A run killed before its first checkpoint is started again over its files.
+        c.arg("--overwrite");
     }
     c
 }
@@ -105,7 +108,8 @@ fn killed_and_resumed_run_equals_an_uninterrupted_one() {
                 kills += 1;
             }
         }
-        // Whatever checkpoint is on disk must be readable.
+        // No temp file of a dead run survives the next start; whatever checkpoint is on
+        // disk must be readable.
         if dir.join("last.safetensors").exists() {
             Checkpoint::load(&dir.join("last.safetensors"), &Config::default()).unwrap_or_else(
                 |e| panic!("attempt {attempt}: unreadable checkpoint after a kill: {e:#}"),
@@ -151,4 +155,57 @@ fn atomic_write_keeps_the_old_file_when_the_write_fails() {
         .collect();
     assert!(leftovers.is_empty(), "no temp file is left behind");
     let _ = std::fs::remove_dir_all(d);
+}
+
+/// Temp files (`.NAME.tmpPID`) in `d`.
+fn temp_files(d: &Path) -> Vec<String> {
+    std::fs::read_dir(d)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(".tmp"))
+        .collect()
+}
+
+#[test]
+fn a_failed_rename_removes_the_temp_file() {
+    let d = tmp("rename");
+    // A non-empty directory under the target name: the rename fails after the write.
+    let p = d.join("ck.safetensors");
+    std::fs::create_dir_all(p.join("x")).unwrap();
+    let e = lanegcn::files::write_atomic(&p, &[7u8; 4096]).unwrap_err();
+    assert!(format!("{e:#}").contains("ck.safetensors"), "{e:#}");
+    assert!(
+        temp_files(&d).is_empty(),
+        "temp file left: {:?}",
+        temp_files(&d)
+    );
+    let _ = std::fs::remove_dir_all(d);
+}
+
+#[test]
+fn a_full_disk_leaves_nothing_partial() {
+    let d = tmp("full-disk");
+    let mounted = Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=1m", "tmpfs"])
+        .arg(&d)
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !mounted {
+        eprintln!("skipped: mounting a 1 MiB tmpfs needs root (mount -t tmpfs failed)");
+        let _ = std::fs::remove_dir_all(d);
+        return;
+    }
+    let p = d.join("last.safetensors");
+    lanegcn::files::write_atomic(&p, b"old").unwrap();
+    let e = lanegcn::files::write_atomic(&p, &vec![1u8; 2 << 20]).unwrap_err();
+    let msg = format!("{e:#}");
+    let left = temp_files(&d);
+    let old = std::fs::read(&p).unwrap();
+    let _ = Command::new("umount").arg(&d).status();
+    let _ = std::fs::remove_dir_all(&d);
+    assert!(msg.contains("last.safetensors was not written"), "{msg}");
+    assert!(left.is_empty(), "partial temp file left: {left:?}");
+    assert_eq!(old, b"old");
 }

@@ -82,7 +82,8 @@ fn refused_resume_names_the_setting_and_leaves_the_directory_untouched() {
     other.augment.rot_deg = 10.0;
     let e = resume(&other, 7, 2);
     assert!(
-        e.contains("augment.rot_deg: checkpoint 0.0, this run 10.0") && e.contains("last.safetensors"),
+        e.contains("augment.rot_deg: checkpoint 0.0, this run 10.0")
+            && e.contains("last.safetensors"),
         "{e}"
     );
     // Another seed or batch size would mix two data orders.
@@ -102,14 +103,27 @@ fn new_run_in_an_existing_run_directory_is_refused_unless_overwrite() {
     run(&cfg, &opts(&dir, 1), &data, &val).unwrap();
     let before = snapshot(&dir);
     let e = format!("{:#}", run(&cfg, &opts(&dir, 1), &data, &val).unwrap_err());
-    assert!(e.contains("already holds a run") && e.contains("--overwrite"), "{e}");
+    assert!(
+        e.contains("already holds a run") && e.contains("--overwrite"),
+        "{e}"
+    );
     assert_eq!(before, snapshot(&dir));
     let mut o = opts(&dir, 1);
     o.overwrite = true;
     run(&cfg, &o, &data, &val).unwrap();
     // One run's lines only, not two runs appended.
-    let lines = |d: &Path| std::fs::read_to_string(d.join("metrics.jsonl")).unwrap().lines().count();
-    assert_eq!(lines(&dir), String::from_utf8_lossy(&before["metrics.jsonl"]).lines().count());
+    let lines = |d: &Path| {
+        std::fs::read_to_string(d.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .count()
+    };
+    assert_eq!(
+        lines(&dir),
+        String::from_utf8_lossy(&before["metrics.jsonl"])
+            .lines()
+            .count()
+    );
     let _ = std::fs::remove_dir_all(dir);
 }
 
@@ -124,8 +138,23 @@ fn cli_refuses_an_existing_run_directory_and_accepts_overwrite() {
     .unwrap();
     let train = |extra: &[&str]| {
         std::process::Command::new(env!("CARGO_BIN_EXE_lanegcn"))
-            .args(["train", "--device", "cpu", "--data", "synthetic", "--scenarios", "8"])
-            .args(["--val", "synthetic:4:5", "--epochs", "1", "--batch-size", "4"])
+            .args([
+                "train",
+                "--device",
+                "cpu",
+                "--data",
+                "synthetic",
+                "--scenarios",
+                "8",
+            ])
+            .args([
+                "--val",
+                "synthetic:4:5",
+                "--epochs",
+                "1",
+                "--batch-size",
+                "4",
+            ])
             .arg("--config")
             .arg(&cfg)
             .arg("--out")
@@ -171,7 +200,10 @@ fn best_is_recorded_only_once_best_safetensors_is_on_disk() {
     std::fs::create_dir_all(dir.join("best.safetensors/x")).unwrap();
     run(&cfg, &opts(&dir, 1), &data, &val).unwrap();
     let ck = Checkpoint::load(&dir.join("last.safetensors"), &cfg).unwrap();
-    assert_eq!(ck.progress.best_fde6, None, "a best that is not on disk is not recorded");
+    assert_eq!(
+        ck.progress.best_fde6, None,
+        "a best that is not on disk is not recorded"
+    );
     std::fs::remove_dir_all(dir.join("best.safetensors")).unwrap();
     let mut o = opts(&dir, 2);
     o.resume = Some(dir.join("last.safetensors"));
@@ -221,7 +253,11 @@ fn a_run_resumed_from_an_earlier_checkpoint_logs_each_step_once() {
         .unwrap();
     o.max_steps = None;
     run(&cfg, &o, &data, &val).unwrap();
-    assert_eq!(lines_of(&dir), lines_of(&full), "each line once, as in an uninterrupted run");
+    assert_eq!(
+        lines_of(&dir),
+        lines_of(&full),
+        "each line once, as in an uninterrupted run"
+    );
     // A reader given a file with a repeated step sees it once (the last line).
     let f = dir.join("dup.jsonl");
     std::fs::write(
@@ -296,7 +332,10 @@ fn an_update_that_makes_a_parameter_non_finite_stops_before_writing() {
     let e = format!("{:#}", run(&cfg, &opts(&dir, 1), &data, &val).unwrap_err());
     assert!(e.contains("non-finite") && e.contains("Lower --lr"), "{e}");
     assert!(e.contains("no checkpoint was written"), "{e}");
-    assert!(!dir.join("last.safetensors").exists(), "nothing non-finite is written");
+    assert!(
+        !dir.join("last.safetensors").exists(),
+        "nothing non-finite is written"
+    );
     let _ = std::fs::remove_dir_all(dir);
 }
 
@@ -312,11 +351,20 @@ fn a_run_that_skips_every_batch_fails_naming_the_scenarios() {
     let mut o = opts(&dir, 1);
     o.max_skipped = 100;
     let e = format!("{:#}", run(&cfg, &o, &data, &val).unwrap_err());
-    assert!(e.contains("every batch") && data.iter().any(|s| e.contains(&s.id)), "{e}");
+    assert!(
+        e.contains("every batch") && data.iter().any(|s| e.contains(&s.id)),
+        "{e}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
     o.max_skipped = 0;
     let e = format!("{:#}", run(&cfg, &o, &data, &val).unwrap_err());
-    assert!(e.contains("more than --max-skipped 0") && e.contains("scenarios "), "{e}");
-    assert!(e.contains("no checkpoint was written"), "only an existing checkpoint is called intact: {e}");
+    assert!(
+        e.contains("more than --max-skipped 0") && e.contains("scenarios "),
+        "{e}"
+    );
+    assert!(
+        e.contains("no checkpoint was written"),
+        "only an existing checkpoint is called intact: {e}"
+    );
     let _ = std::fs::remove_dir_all(dir);
 }

@@ -103,6 +103,11 @@ pub fn load(src: &DataSource, limit: Option<usize>, cfg: &Config) -> Result<Vec<
             s.id, s.obs_steps, s.pred_steps, cfg.model.obs_steps, cfg.model.pred_steps
         );
     }
+    // A crowded scene would abort the process on allocation: refuse it by name instead.
+    for s in &sc {
+        lanegcn::model::lanegcn::check_scene_size(s, &cfg.model)
+            .map_err(|e| anyhow::anyhow!("data {src}: {e}"))?;
+    }
     Ok(sc)
 }
 

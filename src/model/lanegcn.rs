@@ -529,3 +529,45 @@ pub fn loss_params(cfg: &ModelConfig, lc: &LossConfig) -> LossParams {
         cls_ignore: lc.cls_ignore,
     }
 }
+
+/// Most A2A pairs one scene may bring. A2A pairs grow with the square of the actor count
+/// (every actor pair within `a2a_radius`), and each holds several channel-wide rows on the
+/// tape: a scene of 1,000 crowded actors needs gigabytes and aborts the process. Real scenes
+/// stay far below (a few hundred actors at most, most of them far apart).
+pub const MAX_SCENE_A2A_PAIRS: usize = 200_000;
+
+/// The A2A pairs of one scene: ordered actor pairs (self included) within `radius`.
+pub fn scene_a2a_pairs(s: &crate::data::Scenario, radius: f32) -> usize {
+    let c = &s.ctrs;
+    let r2 = radius * radius;
+    let mut n = 0;
+    for i in 0..s.num_actors {
+        for j in 0..s.num_actors {
+            let (dx, dy) = (c[2 * i] - c[2 * j], c[2 * i + 1] - c[2 * j + 1]);
+            n += usize::from(dx * dx + dy * dy <= r2);
+        }
+    }
+    n
+}
+
+/// Refuse a scene whose A2A pairs exceed [`MAX_SCENE_A2A_PAIRS`], naming it and its actor
+/// count, before any memory is sized by it.
+pub fn check_scene_size(s: &crate::data::Scenario, cfg: &ModelConfig) -> anyhow::Result<()> {
+    // Below this many actors the pairs cannot exceed the bound: no need to count them.
+    if s.num_actors * s.num_actors <= MAX_SCENE_A2A_PAIRS {
+        return Ok(());
+    }
+    let pairs = scene_a2a_pairs(s, cfg.a2a_radius);
+    if pairs > MAX_SCENE_A2A_PAIRS {
+        anyhow::bail!(
+            "scenario {} has {} actors with {pairs} actor pairs within model.a2a_radius {} m, \
+             more than the {MAX_SCENE_A2A_PAIRS} one scene may bring (the memory of the \
+             actor-to-actor block grows with their square): remove this scenario from the \
+             data, or drop the actors far from the agent",
+            s.id,
+            s.num_actors,
+            cfg.a2a_radius
+        );
+    }
+    Ok(())
+}
