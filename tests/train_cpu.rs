@@ -188,6 +188,8 @@ fn init_from_a_weights_file_starts_a_fresh_run_from_those_weights() {
     .unwrap();
     let mut o = opts(dir.join("from-init"), 2, 3);
     o.init = Some(weights.clone());
+    // Each run below starts anew in the same directory.
+    o.overwrite = true;
     let from_init = train(&mut CpuBackend::<f32>::new(), &cfg, &o, &set, None).unwrap();
     assert_eq!(from_init.steps, full.steps);
     common::assert_same_params(
