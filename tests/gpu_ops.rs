@@ -615,7 +615,7 @@ fn pred_loss_terms_and_gradients() {
 // ---------------------------------------------------------------- Adam
 
 fn adam_case<B: Backend>(be: &mut B, n: usize, step: u64) -> Outs {
-    let s = n as u64 + step as u64;
+    let s = n as u64 + step;
     let mut p = be.upload(&rnd(s, n, -1.0, 1.0), &[n]);
     let g = be.upload(&rnd(s + 1, n, -1e-2, 1e-2), &[n]);
     let mut m = be.upload(&rnd(s + 2, n, -1e-3, 1e-3), &[n]);
