@@ -258,7 +258,8 @@ impl ParamSet {
     /// be present with the right shape and dtype F32; extra tensors are an error too.
     pub fn load_safetensors(&mut self, path: &std::path::Path) -> anyhow::Result<()> {
         use anyhow::Context;
-        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        let bytes = crate::data::fsutil::read_regular(path)
+            .with_context(|| format!("reading {}", path.display()))?;
         let st = safetensors::SafeTensors::deserialize(&bytes)
             .with_context(|| format!("{}: not a valid safetensors file", path.display()))?;
         self.load_from(&st, path)
@@ -274,19 +275,19 @@ impl ParamSet {
                 anyhow::anyhow!("{}: parameter `{name}` is missing", path.display())
             })?;
             anyhow::ensure!(
-                t.dtype() == safetensors::Dtype::F32,
-                "{}: `{name}` has dtype {:?}, expected F32",
-                path.display(),
-                t.dtype()
-            );
-            anyhow::ensure!(
                 t.shape() == self.shapes[i].as_slice(),
                 "{}: `{name}` has shape {:?}, expected {:?}",
                 path.display(),
                 t.shape(),
                 self.shapes[i]
             );
-            self.values[i] = bytemuck::pod_collect_to_vec::<u8, f32>(t.data());
+            self.values[i] = to_f32(t.dtype(), t.data()).ok_or_else(|| {
+                anyhow::anyhow!(
+                    "{}: `{name}` has dtype {:?}: expected F32, F16, BF16 or F64",
+                    path.display(),
+                    t.dtype()
+                )
+            })?;
         }
         Ok(())
     }
@@ -328,4 +329,27 @@ mod tests {
             assert_eq!((n.as_str(), *c), (en, ec));
         }
     }
+}
+
+/// Little-endian tensor bytes as f32. Half-precision weights (F16, BF16: PyTorch checkpoints
+/// saved with `.half()` or in bfloat16) widen exactly through `half`; F64 rounds to nearest,
+/// as PyTorch's `.float()` does. Training and every kernel stay in f32 (see docs/design.md).
+fn to_f32(dtype: safetensors::Dtype, data: &[u8]) -> Option<Vec<f32>> {
+    use safetensors::Dtype;
+    Some(match dtype {
+        Dtype::F32 => bytemuck::pod_collect_to_vec::<u8, f32>(data),
+        Dtype::F16 => bytemuck::pod_collect_to_vec::<u8, half::f16>(data)
+            .into_iter()
+            .map(f32::from)
+            .collect(),
+        Dtype::BF16 => bytemuck::pod_collect_to_vec::<u8, half::bf16>(data)
+            .into_iter()
+            .map(f32::from)
+            .collect(),
+        Dtype::F64 => bytemuck::pod_collect_to_vec::<u8, f64>(data)
+            .into_iter()
+            .map(|v| v as f32)
+            .collect(),
+        _ => return None,
+    })
 }
