@@ -24,6 +24,13 @@ pub struct Progress {
     pub best_fde6: Option<f64>,
     /// Batches skipped for non-finite values so far.
     pub skipped_batches: usize,
+    /// The number of data-parallel ranks that wrote it (1 for files without the field).
+    #[serde(default = "one_rank")]
+    pub ranks: usize,
+}
+
+fn one_rank() -> usize {
+    1
 }
 
 /// Everything a checkpoint holds.

@@ -7,6 +7,7 @@ use crate::config::Config;
 use crate::data::augment::{rotate_scenario, rotation_angle};
 use crate::data::batch::Batch;
 use crate::data::Scenario;
+use crate::dist::{self, Collective, Single};
 use crate::guard::guarded;
 use crate::infer::{evaluate_preds, predict};
 use crate::loss::loss_from_terms;
@@ -97,13 +98,16 @@ pub fn epoch_order(n: usize, seed: u64, epoch: usize) -> Vec<usize> {
     idx
 }
 
+/// The metrics log; `None` on ranks other than 0, which write nothing.
 struct Log {
-    f: std::fs::File,
+    f: Option<std::fs::File>,
 }
 impl Log {
     fn write(&mut self, v: serde_json::Value) -> Result<()> {
-        writeln!(self.f, "{v}").context("writing metrics.jsonl")?;
-        self.f.flush()?;
+        if let Some(f) = &mut self.f {
+            writeln!(f, "{v}").context("writing metrics.jsonl")?;
+            f.flush()?;
+        }
         Ok(())
     }
 }
@@ -116,7 +120,22 @@ pub fn train<B: Backend>(
     train: &[Scenario],
     val: Option<&[Scenario]>,
 ) -> Result<TrainSummary> {
+    train_with(be, cfg, opts, train, val, &Single)
+}
+
+/// `train` as one rank of a data-parallel job (`coll`; see `dist`): `opts.batch_size` is the
+/// global batch, each rank steps on its share of it with the gradients summed over the ranks,
+/// and only rank 0 writes the run directory and the progress bar.
+pub fn train_with<B: Backend>(
+    be: &mut B,
+    cfg: &Config,
+    opts: &TrainOptions,
+    train: &[Scenario],
+    val: Option<&[Scenario]>,
+    coll: &dyn Collective,
+) -> Result<TrainSummary> {
     let bs = opts.batch_size.max(1);
+    let share = dist::batch_share(bs, coll.rank(), coll.size())?;
     if train.len() < bs {
         bail!(
             "{} training scenarios are fewer than one batch of {bs}",
@@ -126,10 +145,18 @@ pub fn train<B: Backend>(
     if opts.init.is_some() && opts.resume.is_some() {
         bail!("--init and --resume exclude each other: --resume continues a run, --init starts one from given weights");
     }
-    let log = open_run_dir(cfg, opts)?;
-    let state = initial_state(cfg, opts)?;
-    let mut run = Run::new(be, cfg, opts, state, log);
-    preflight(be, &run.model, cfg, opts, train, bs)?;
+    let log = if coll.rank() == 0 {
+        open_run_dir(cfg, opts)?
+    } else {
+        Log { f: None }
+    };
+    let mut state = initial_state(cfg, opts)?;
+    if opts.resume.is_some() {
+        dist::check_resume_ranks(&mut state.progress.ranks, coll);
+    }
+    state.progress.ranks = coll.size();
+    let mut run = Run::new(be, cfg, opts, state, log, coll, share.clone());
+    preflight(be, &run.model, cfg, opts, train, bs, share)?;
     while run.prog.epoch < opts.epochs {
         if !run.epoch(be, train, bs)? {
             break;
@@ -152,11 +179,13 @@ fn open_run_dir(cfg: &Config, opts: &TrainOptions) -> Result<Log> {
         serde_json::to_string_pretty(cfg)?.as_bytes(),
     )?;
     Ok(Log {
-        f: std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(opts.out.join("metrics.jsonl"))
-            .context("opening metrics.jsonl")?,
+        f: Some(
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(opts.out.join("metrics.jsonl"))
+                .context("opening metrics.jsonl")?,
+        ),
     })
 }
 
@@ -214,6 +243,7 @@ fn initial_state(cfg: &Config, opts: &TrainOptions) -> Result<InitialState> {
         v: Vec::new(),
         progress: Progress {
             seed: opts.seed,
+            ranks: 1,
             ..Default::default()
         },
     })
@@ -221,7 +251,7 @@ fn initial_state(cfg: &Config, opts: &TrainOptions) -> Result<InitialState> {
 
 /// One forward + backward on the batch of the `bs` scenarios with the most lane nodes (the
 /// largest tensors scale with the nodes), so a device too small for this batch size fails
-/// now, with advice, and not hours into the run.
+/// now, with advice, and not hours into the run. A rank tries its `share` of that batch.
 fn preflight<B: Backend>(
     be: &mut B,
     model: &LaneGcn<B>,
@@ -229,11 +259,12 @@ fn preflight<B: Backend>(
     opts: &TrainOptions,
     train: &[Scenario],
     bs: usize,
+    share: std::ops::Range<usize>,
 ) -> Result<()> {
     let mc = &cfg.model;
     let mut by_size: Vec<usize> = (0..train.len()).collect();
     by_size.sort_by_key(|&i| std::cmp::Reverse(train[i].graph.num_nodes));
-    let refs: Vec<&Scenario> = by_size[..bs].iter().map(|&i| &train[i]).collect();
+    let refs: Vec<&Scenario> = by_size[share].iter().map(|&i| &train[i]).collect();
     guarded(|| {
         let batch = Batch::new(&refs, mc);
         let bt = DevBatch::upload(be, &batch, mc);
@@ -254,19 +285,21 @@ fn preflight<B: Backend>(
 }
 
 /// The batch's scenarios rotated by the augmentation, when it is on. The angles depend on
-/// (seed, epoch, batch, slot) only, so resuming draws the same ones.
+/// (seed, epoch, batch, slot) only, so resuming draws the same ones; `slot0` is the slot of
+/// `refs[0]` in the global batch, so the angles do not depend on the number of ranks either.
 fn rotated(
     cfg: &Config,
     seed: u64,
     epoch: usize,
     bi: usize,
+    slot0: usize,
     refs: &[&Scenario],
 ) -> Option<Vec<Scenario>> {
     let deg = cfg.augment.rot_deg;
     (deg > 0.0).then(|| {
         refs.iter()
             .enumerate()
-            .map(|(slot, s)| rotate_scenario(s, rotation_angle(seed, epoch, bi, slot, deg)))
+            .map(|(i, s)| rotate_scenario(s, rotation_angle(seed, epoch, bi, slot0 + i, deg)))
             .collect()
     })
 }
@@ -293,10 +326,21 @@ struct Run<'a, B: Backend> {
     summary: TrainSummary,
     /// Steps taken by this invocation (for `max_steps`).
     steps_here: u64,
+    coll: &'a dyn Collective,
+    /// This rank's slots of every global batch.
+    share: std::ops::Range<usize>,
 }
 
 impl<'a, B: Backend> Run<'a, B> {
-    fn new(be: &mut B, cfg: &'a Config, opts: &'a TrainOptions, s: InitialState, log: Log) -> Self {
+    fn new(
+        be: &mut B,
+        cfg: &'a Config,
+        opts: &'a TrainOptions,
+        s: InitialState,
+        log: Log,
+        coll: &'a dyn Collective,
+        share: std::ops::Range<usize>,
+    ) -> Self {
         let model = LaneGcn::new(be, &cfg.model, &s.params);
         let (m_host, v_host) = if s.m.is_empty() {
             let z: Vec<Vec<f32>> = s.params.values.iter().map(|v| vec![0.0; v.len()]).collect();
@@ -330,11 +374,17 @@ impl<'a, B: Backend> Run<'a, B> {
             log,
             summary,
             steps_here: 0,
+            coll,
+            share,
         }
     }
 
     /// Write the current state as `name` in the run directory (atomically).
     fn save(&self, be: &mut B, name: &str) -> Result<()> {
+        // Every rank holds the same state; rank 0 writes it.
+        if self.coll.rank() != 0 {
+            return Ok(());
+        }
         let ck = Checkpoint {
             params: self.model.to_param_set(be, &self.params),
             m: self.m.iter().map(|t| be.download(t)).collect(),
@@ -375,11 +425,12 @@ impl<'a, B: Backend> Run<'a, B> {
                 return Ok(false);
             }
             let bi = self.prog.batch;
-            let refs: Vec<&Scenario> = order[bi * bs..(bi + 1) * bs]
+            let sh = &self.share;
+            let refs: Vec<&Scenario> = order[bi * bs + sh.start..bi * bs + sh.end]
                 .iter()
                 .map(|&i| &train[i])
                 .collect();
-            let rot = rotated(self.cfg, seed, epoch, bi, &refs);
+            let rot = rotated(self.cfg, seed, epoch, bi, sh.start, &refs);
             let refs = rot.as_ref().map_or(refs, |r| r.iter().collect());
             let Some(st) = self.step(be, &refs, nb)? else {
                 continue;
@@ -417,15 +468,24 @@ impl<'a, B: Backend> Run<'a, B> {
     fn step(&mut self, be: &mut B, refs: &[&Scenario], nb: usize) -> Result<Option<Step>> {
         let (cfg, epoch, bi) = (self.cfg, self.prog.epoch, self.prog.batch);
         let mc = &cfg.model;
-        let model = &self.model;
+        let (model, coll) = (&self.model, self.coll);
         // A device fault inside the step becomes an error; the parameters are untouched
         // (Adam has not run) and the checkpoints on disk are complete files.
         let (terms, grads, loss, bad) = guarded(|| {
             let batch = Batch::new(refs, mc);
             let bt = DevBatch::upload(be, &batch, mc);
-            let (terms, grads, fw) = model.loss_and_grads(be, &bt, &cfg.loss);
-            drop(fw);
-            let terms: Vec<f64> = be.download(&terms).iter().map(|&x| x as f64).collect();
+            // With several ranks: the global batch's loss terms and summed gradients, the
+            // same on every rank, so the guard below decides alike everywhere.
+            let (terms, grads) = if coll.size() > 1 {
+                dist::step::loss_and_grads(model, be, &bt, &cfg.loss, coll)
+            } else {
+                let (terms, grads, fw) = model.loss_and_grads(be, &bt, &cfg.loss);
+                drop(fw);
+                (
+                    be.download(&terms).iter().map(|&x| x as f64).collect(),
+                    grads,
+                )
+            };
             let loss = loss_from_terms(&terms);
             // Guard: nothing non-finite reaches the parameters.
             let bad = if !loss.is_finite() {
@@ -520,7 +580,11 @@ impl<'a, B: Backend> Run<'a, B> {
         let Some(val) = val else {
             return self.save(be, "last.safetensors");
         };
-        let (preds, vloss) = predict(be, &self.model, self.cfg, val, bs);
+        let (preds, vloss) = if self.coll.size() > 1 {
+            dist::step::predict(be, &self.model, self.cfg, val, bs, self.coll)
+        } else {
+            predict(be, &self.model, self.cfg, val, bs)
+        };
         let met = evaluate_preds(&preds, val, self.cfg.model.obs_steps == 50);
         let mut line = serde_json::to_value(&met)?;
         line["kind"] = "val".into();

@@ -80,6 +80,57 @@ pub fn open_device(args: &DeviceArgs, on_software: OnSoftware) -> Result<Dev> {
     }
 }
 
+/// `open_device` for one rank of a data-parallel run (`train` under MPI). Alone: exactly
+/// `open_device(args, OnSoftware::UseCpu)`. With several ranks and `--device gpu`, the
+/// rank with node-local index i takes the i-th hardware adapter of its machine (best first)
+/// whose name contains `--adapter` (or WGPU_ADAPTER_NAME; a named software adapter counts
+/// too), so every rank has its own device; too few is an error naming the rank. Without a
+/// hardware adapter and none named, every rank runs on the CPU backend, as one process would.
+pub fn open_rank_device(args: &DeviceArgs, coll: &dyn lanegcn::dist::Collective) -> Result<Dev> {
+    if coll.size() == 1 || args.device == Device::Cpu {
+        return open_device(args, OnSoftware::UseCpu);
+    }
+    let want = args
+        .adapter
+        .clone()
+        .or_else(|| std::env::var("WGPU_ADAPTER_NAME").ok());
+    if want
+        .as_deref()
+        .is_some_and(|w| w.trim().parse::<usize>().is_ok())
+    {
+        anyhow::bail!(
+            "--adapter {}: with several ranks, name the adapters by a name substring (each \
+             rank takes the i-th matching adapter of its machine), not by an index",
+            want.unwrap_or_default()
+        );
+    }
+    let list = list_adapters();
+    let wl = want.as_deref().map(str::to_lowercase);
+    let matching: Vec<usize> = (0..list.len())
+        .filter(|&i| match &wl {
+            Some(w) => list[i].name.to_lowercase().contains(w.as_str()),
+            None => !list[i].is_software,
+        })
+        .collect();
+    if matching.is_empty() && want.is_none() {
+        if coll.rank() == 0 {
+            eprintln!("device: no hardware GPU adapter; every rank runs on the CPU backend");
+        }
+        return Ok(Dev::Cpu(CpuBackend::new()));
+    }
+    let local = lanegcn::dist::local_rank(coll);
+    let Some(&i) = matching.get(local) else {
+        anyhow::bail!(
+            "node-local rank {local} needs its own GPU adapter, but only {} on this machine \
+             match{}: start at most {} ranks per machine, or use --device cpu",
+            matching.len(),
+            want.map_or(" (hardware adapters)".to_string(), |w| format!(" `{w}`")),
+            matching.len()
+        );
+    };
+    Ok(Dev::Gpu(Box::new(open_gpu(Some(&i.to_string()))?)))
+}
+
 /// Keep adapter probing quiet on a machine without a display server. Mesa's implicit Vulkan
 /// layer `VK_LAYER_MESA_device_select` connects to Wayland on every adapter enumeration, to
 /// find the GPU that drives the display, and on a headless machine prints

@@ -1,11 +1,12 @@
 //! `lanegcn train`.
 
 use super::data::{load, load_config, DataArgs};
-use super::device::{open_device, Dev, DeviceArgs, OnSoftware};
+use super::device::{open_rank_device, Dev, DeviceArgs};
 use anyhow::{bail, Result};
 use lanegcn::backend::Backend;
 use lanegcn::config::{Config, InitRng, LrSchedule, OptimConfig};
 use lanegcn::data::Scenario;
+use lanegcn::dist::{self, Collective};
 use lanegcn::train::{NanPolicy, TrainOptions, TrainSummary};
 use std::path::PathBuf;
 
@@ -76,13 +77,27 @@ pub struct TrainArgs {
 }
 
 impl TrainArgs {
+    /// Under an MPI launcher (feature `mpi`) this process is one rank of a data-parallel run;
+    /// a failure on any rank ends every rank with a message naming it.
     pub fn run(self) -> Result<()> {
+        let coll = dist::init()?;
+        let coll = &*coll;
+        dist::or_abort(coll, || self.run_rank(coll))
+    }
+
+    fn run_rank(self, coll: &dyn Collective) -> Result<()> {
+        let lead = coll.rank() == 0;
         let mut cfg = self.config()?;
-        let dev = open_device(&self.device, OnSoftware::UseCpu)?;
+        let dev = open_rank_device(&self.device, coll)?;
         let synthetic = self.data.synthetic();
         // The synthetic demo is sized to finish in minutes: 512 scenarios on a GPU, fewer on the CPU.
         let on_cpu = dev.is_cpu();
-        if synthetic && on_cpu && self.data.scenarios.is_none() && !self.data.data.contains(':') {
+        if lead
+            && synthetic
+            && on_cpu
+            && self.data.scenarios.is_none()
+            && !self.data.data.contains(':')
+        {
             eprintln!("synthetic demo on the CPU backend: 192 scenarios, batch 16 (use --scenarios / --batch-size for more)");
         }
         let bs = self
@@ -112,14 +127,17 @@ impl TrainArgs {
             checkpoint_every: self.checkpoint_every,
             nan_policy: self.on_nan,
             max_skipped: self.max_skipped,
-            progress: true,
+            progress: lead,
             max_steps: None,
         };
         let val = val_set.as_deref();
         let summary = match dev {
-            Dev::Gpu(mut g) => train_on(&mut *g, &cfg, &opts, &train_set, val)?,
-            Dev::Cpu(mut c) => train_on(&mut c, &cfg, &opts, &train_set, val)?,
+            Dev::Gpu(mut g) => train_on(&mut *g, &cfg, &opts, &train_set, val, coll)?,
+            Dev::Cpu(mut c) => train_on(&mut c, &cfg, &opts, &train_set, val, coll)?,
         };
+        if !lead {
+            return Ok(());
+        }
         eprintln!(
             "done: {} steps, loss {:.4} -> {:.4}, {} batches skipped; run directory {}",
             summary.steps,
@@ -188,7 +206,11 @@ fn train_on<B: Backend>(
     opts: &TrainOptions,
     train: &[Scenario],
     val: Option<&[Scenario]>,
+    coll: &dyn Collective,
 ) -> Result<TrainSummary> {
-    eprintln!("backend: {}", be.name());
-    lanegcn::train::train(be, cfg, opts, train, val)
+    match coll.size() {
+        1 => eprintln!("backend: {}", be.name()),
+        _ => eprintln!("{}: backend {}", coll.describe(), be.name()),
+    }
+    lanegcn::train::train_with(be, cfg, opts, train, val, coll)
 }

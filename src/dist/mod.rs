@@ -152,6 +152,42 @@ pub fn init() -> Result<Box<dyn Collective>> {
     Ok(Box::new(Single))
 }
 
+/// A resume by another number of ranks than the checkpoint's (`recorded`; 1 for files that
+/// predate the field) is allowed: the scenario order of an epoch depends on (seed, epoch) only,
+/// the batches on the global batch size, the rotation angles on the global slot, and the
+/// step on the global batch, so only the f32 summation order changes. Rank 0 notes it; the
+/// checkpoint then records the new number.
+pub fn check_resume_ranks(recorded: &mut usize, coll: &dyn Collective) {
+    let n = coll.size();
+    if *recorded != n && coll.rank() == 0 {
+        eprintln!(
+            "note: the checkpoint was written by {} rank(s), this run has {n}: the data order \
+             and batches depend only on the seed and the global --batch-size, so the run \
+             continues as it would have, up to float rounding (not bit for bit)",
+            *recorded
+        );
+    }
+    *recorded = n;
+}
+
+/// This process's rank among the ranks on its own machine, from the launcher's environment
+/// (Open MPI, MPICH/Hydra, Slurm, PMI); with none of them, the world rank (every rank on one
+/// machine). It picks the rank's GPU adapter.
+pub fn local_rank(coll: &dyn Collective) -> usize {
+    for var in [
+        "OMPI_COMM_WORLD_LOCAL_RANK",
+        "MPI_LOCALRANKID",
+        "MV2_COMM_WORLD_LOCAL_RANK",
+        "SLURM_LOCALID",
+        "PMI_LOCAL_RANK",
+    ] {
+        if let Some(r) = std::env::var(var).ok().and_then(|v| v.parse().ok()) {
+            return r;
+        }
+    }
+    coll.rank()
+}
+
 /// Run `f`; with several ranks, an error or a panic in it ends the whole job through
 /// `abort`, with this rank's number and the cause, since the other ranks would otherwise wait
 /// in their next collective forever. With one rank the error is returned as it is.
