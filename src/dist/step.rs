@@ -67,7 +67,7 @@ pub fn sum_grads<B: Backend>(be: &mut B, coll: &dyn Collective, grads: &mut [B::
     }
 }
 
-/// `train::predict` split over the ranks: each global batch of `batch_size` validation
+/// `infer::predict` split over the ranks: each global batch of `batch_size` validation
 /// scenarios is shared among the ranks as in training (near-equal contiguous pieces; the last,
 /// short batch may leave a rank without scenarios), its loss terms are combined into the
 /// global batch's, and every rank gets all predictions in scenario order. The loss is the mean
