@@ -300,3 +300,77 @@ pub fn forward_flops(cfg: &Config, b: &Batch) -> f64 {
     f += 2.0 * n * km * (2.0 * c + c * c + 2.0 * c * c + 2.0 * c * c + c);
     f
 }
+
+/// What the data pipeline supplies (`lanegcn bench --data SOURCE`).
+#[derive(Clone, Debug, Serialize)]
+pub struct DataBench {
+    pub scenarios: usize,
+    pub batches: usize,
+    pub batch_size: usize,
+    pub workers: usize,
+    pub seconds: f64,
+    pub scenarios_per_s: f64,
+    /// Scenarios/s per preparing thread (the calling thread when `workers` is 0).
+    pub scenarios_per_s_per_core: f64,
+    /// VmHWM at the end, bytes.
+    pub peak_rss_bytes: Option<u64>,
+}
+
+impl DataBench {
+    pub fn table(&self) -> String {
+        format!(
+            "data pipeline: {} scenarios in {} batches of {} with {} workers: {:.2} s, {:.0} scenarios/s ({:.0} per core), peak resident set {}\n",
+            self.scenarios,
+            self.batches,
+            self.batch_size,
+            self.workers,
+            self.seconds,
+            self.scenarios_per_s,
+            self.scenarios_per_s_per_core,
+            self.peak_rss_bytes
+                .map_or("unknown".to_string(), |b| format!("{:.0} MiB", b as f64 / 1048576.0)),
+        )
+    }
+}
+
+/// Prepares up to `max_batches` training batches of `set` (epoch 0's order, rotation
+/// augmentation as configured) through the pipeline and times them; nothing is trained.
+pub fn bench_data(
+    set: &dyn crate::data::pipeline::ScenarioSet,
+    cfg: &crate::config::Config,
+    batch_size: usize,
+    pipe: &crate::data::pipeline::PipelineOptions,
+    max_batches: Option<usize>,
+) -> anyhow::Result<DataBench> {
+    use crate::data::pipeline::{prepare, run_ordered, Rotation};
+    let bs = batch_size.max(1);
+    let nb = max_batches.map_or(set.len() / bs, |m| m.min(set.len() / bs));
+    let order = crate::train::epoch_order(set.len(), 0, 0);
+    let t = std::time::Instant::now();
+    run_ordered(
+        0..nb,
+        pipe,
+        |bi| {
+            let rot = Rotation {
+                seed: 0,
+                epoch: 0,
+                batch: bi,
+                max_deg: cfg.augment.rot_deg,
+            };
+            prepare(set, &order[bi * bs..(bi + 1) * bs], &cfg.model, Some(rot)).map(|p| p.batch)
+        },
+        |_, b| b.map(|_| true),
+    )?;
+    let secs = t.elapsed().as_secs_f64().max(1e-9);
+    let sps = (nb * bs) as f64 / secs;
+    Ok(DataBench {
+        scenarios: nb * bs,
+        batches: nb,
+        batch_size: bs,
+        workers: pipe.workers,
+        seconds: secs,
+        scenarios_per_s: sps,
+        scenarios_per_s_per_core: sps / pipe.workers.max(1) as f64,
+        peak_rss_bytes: crate::data::pipeline::peak_rss_bytes(),
+    })
+}

@@ -4,8 +4,9 @@ use crate::backend::Backend;
 use crate::baselines::{constant_velocity, lane_following};
 use crate::config::Config;
 use crate::data::Scenario;
-use crate::infer::{evaluate_preds, predict};
-use crate::metrics::Metrics;
+use crate::data::pipeline::{PipelineOptions, ScenarioSet};
+use crate::infer::{agent_predictions, agent_truth, forward_set};
+use crate::metrics::{AgentPred, MetricSums, Metrics};
 use crate::model::{LaneGcn, ParamSet};
 use serde::Serialize;
 
@@ -24,20 +25,42 @@ pub fn evaluate<B: Backend>(
     set: &[Scenario],
     batch_size: usize,
 ) -> EvalReport {
+    evaluate_set(be, cfg, params, &set, batch_size, &PipelineOptions::default())
+        .expect("scenarios in memory cannot fail to load")
+}
+
+/// [`evaluate`] over a scenario set, streaming: only the batches being prepared are held.
+pub fn evaluate_set<B: Backend>(
+    be: &mut B,
+    cfg: &Config,
+    params: &ParamSet,
+    set: &dyn ScenarioSet,
+    batch_size: usize,
+    pipe: &PipelineOptions,
+) -> anyhow::Result<EvalReport> {
     let model = LaneGcn::new(be, &cfg.model, params);
-    let brier = cfg.model.obs_steps == 50;
-    let (preds, _) = predict(be, &model, cfg, set, batch_size);
-    let cv: Vec<_> = set.iter().map(|s| constant_velocity(s, 1)).collect();
-    let lf: Vec<_> = set
-        .iter()
-        .map(|s| lane_following(s, 1, cfg.model.num_modes))
-        .collect();
-    EvalReport {
-        lanegcn: evaluate_preds(&preds, set, brier),
-        constant_velocity: evaluate_preds(&cv, set, brier),
-        lane_following: evaluate_preds(&lf, set, brier),
+    let mc = &cfg.model;
+    let [mut lg, mut cv, mut lf] = [(); 3].map(|_| MetricSums::default());
+    let add = |m: &mut MetricSums, p: &AgentPred, s: &Scenario| {
+        let (gt, has) = agent_truth(s);
+        m.add(p, &gt, &has);
+    };
+    forward_set(be, &model, cfg, set, batch_size, false, pipe, |sc, o| {
+        let preds = agent_predictions(&o.off, &o.cls, sc, mc.num_modes, mc.pred_steps);
+        for (p, s) in preds.iter().zip(sc) {
+            add(&mut lg, p, s);
+            add(&mut cv, &constant_velocity(s, 1), s);
+            add(&mut lf, &lane_following(s, 1, mc.num_modes), s);
+        }
+        Ok(())
+    })?;
+    let brier = mc.obs_steps == 50;
+    Ok(EvalReport {
+        lanegcn: lg.finish(brier),
+        constant_velocity: cv.finish(brier),
+        lane_following: lf.finish(brier),
         scenarios: set.len(),
-    }
+    })
 }
 
 impl EvalReport {

@@ -5,6 +5,7 @@
 use crate::backend::Backend;
 use crate::config::Config;
 use crate::data::batch::Batch;
+use crate::data::pipeline::{prepare, run_ordered, PipelineOptions, ScenarioSet};
 use crate::data::Scenario;
 use crate::loss::loss_from_terms;
 use crate::metrics::{softmax, AgentPred, MetricSums, Metrics};
@@ -33,21 +34,10 @@ pub fn forward_batches<'a, B: Backend>(
     with_loss: bool,
     mut each: impl FnMut(BatchOutput<'a>),
 ) {
-    let mc = &cfg.model;
-    let lp = loss_params(mc, &cfg.loss);
     for chunk in scenarios.chunks(batch_size.max(1)) {
         let refs: Vec<&Scenario> = chunk.iter().collect();
-        let batch = Batch::new(&refs, mc);
-        let bt = DevBatch::upload(be, &batch, mc);
-        let fw = model.forward(be, &bt);
-        let loss = with_loss.then(|| {
-            let (terms, _, _) =
-                be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
-            let terms: Vec<f64> = be.download(&terms).iter().map(|&v| v as f64).collect();
-            loss_from_terms(&terms)
-        });
-        let off = be.download(fw.tape.val(fw.off));
-        let cls = be.download(fw.tape.val(fw.cls));
+        let batch = Batch::new(&refs, &cfg.model);
+        let (off, cls, loss) = forward_one(be, model, cfg, &batch, with_loss);
         each(BatchOutput {
             scenarios: refs,
             off,
@@ -55,6 +45,89 @@ pub fn forward_batches<'a, B: Backend>(
             loss,
         });
     }
+}
+
+/// The forward of one batch: (regression offsets, mode scores, loss when asked for).
+fn forward_one<B: Backend>(
+    be: &mut B,
+    model: &LaneGcn<B>,
+    cfg: &Config,
+    batch: &Batch,
+    with_loss: bool,
+) -> (Vec<f32>, Vec<f32>, Option<f64>) {
+    let mc = &cfg.model;
+    let lp = loss_params(mc, &cfg.loss);
+    let bt = DevBatch::upload(be, batch, mc);
+    let fw = model.forward(be, &bt);
+    let loss = with_loss.then(|| {
+        let (terms, _, _) = be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
+        let terms: Vec<f64> = be.download(&terms).iter().map(|&v| v as f64).collect();
+        loss_from_terms(&terms)
+    });
+    let off = be.download(fw.tape.val(fw.off));
+    let cls = be.download(fw.tape.val(fw.cls));
+    (off, cls, loss)
+}
+
+/// [`forward_batches`] over a scenario set (in memory or streamed from a cache), its batches
+/// prepared by the pipeline `pipe`; `each` gets the batch's scenarios and outputs.
+pub fn forward_set<B: Backend>(
+    be: &mut B,
+    model: &LaneGcn<B>,
+    cfg: &Config,
+    set: &dyn ScenarioSet,
+    batch_size: usize,
+    with_loss: bool,
+    pipe: &PipelineOptions,
+    mut each: impl FnMut(&[&Scenario], BatchOutput<'_>) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    let bs = batch_size.max(1);
+    let n = set.len();
+    let produce = |bi: usize| {
+        let idx: Vec<usize> = (bi * bs..((bi + 1) * bs).min(n)).collect();
+        prepare(set, &idx, &cfg.model, None)
+    };
+    run_ordered(0..n.div_ceil(bs), pipe, produce, |_, p| {
+        let p = p?;
+        let (off, cls, loss) = forward_one(be, model, cfg, &p.batch, with_loss);
+        let refs: Vec<&Scenario> = p.scenarios.iter().map(|s| s.as_ref()).collect();
+        each(
+            &refs,
+            BatchOutput {
+                scenarios: Vec::new(),
+                off,
+                cls,
+                loss,
+            },
+        )?;
+        Ok(true)
+    })
+}
+
+/// Metrics of the model's agent predictions on `set` and the mean batch loss, streaming: only
+/// the batches being prepared are held. The same figures as [`predict`] + [`evaluate_preds`].
+pub fn evaluate_set<B: Backend>(
+    be: &mut B,
+    model: &LaneGcn<B>,
+    cfg: &Config,
+    set: &dyn ScenarioSet,
+    batch_size: usize,
+    pipe: &PipelineOptions,
+) -> anyhow::Result<(Metrics, f64)> {
+    let mc = &cfg.model;
+    let mut m = MetricSums::default();
+    let (mut loss_sum, mut nb) = (0.0, 0usize);
+    forward_set(be, model, cfg, set, batch_size, true, pipe, |sc, o| {
+        loss_sum += o.loss.unwrap_or(f64::NAN);
+        nb += 1;
+        let preds = agent_predictions(&o.off, &o.cls, sc, mc.num_modes, mc.pred_steps);
+        for (p, s) in preds.iter().zip(sc) {
+            let (gt, has) = agent_truth(s);
+            m.add(p, &gt, &has);
+        }
+        Ok(())
+    })?;
+    Ok((m.finish(mc.obs_steps == 50), loss_sum / nb.max(1) as f64))
 }
 
 /// Agent predictions of `scenarios` and the mean batch loss.

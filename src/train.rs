@@ -4,11 +4,11 @@
 use crate::backend::{AdamParams, Backend};
 use crate::checkpoint::{Checkpoint, Progress};
 use crate::config::Config;
-use crate::data::augment::{rotate_scenario, rotation_angle};
 use crate::data::batch::Batch;
+use crate::data::pipeline::{prepare, run_ordered, PipelineOptions, Rotation, ScenarioSet};
 use crate::data::Scenario;
 use crate::guard::guarded;
-use crate::infer::{evaluate_preds, predict};
+use crate::infer::evaluate_set;
 use crate::loss::loss_from_terms;
 use crate::metrics::Metrics;
 use crate::model::{DevBatch, LaneGcn, ParamSet};
@@ -116,6 +116,20 @@ pub fn train<B: Backend>(
     train: &[Scenario],
     val: Option<&[Scenario]>,
 ) -> Result<TrainSummary> {
+    let val = val.as_ref().map(|v| v as &dyn ScenarioSet);
+    train_sets(be, cfg, opts, &PipelineOptions::default(), &train, val)
+}
+
+/// [`train`] on scenario sets (in memory or streamed from a cache), with batches prepared by
+/// the pipeline `pipe`.
+pub fn train_sets<B: Backend>(
+    be: &mut B,
+    cfg: &Config,
+    opts: &TrainOptions,
+    pipe: &PipelineOptions,
+    train: &dyn ScenarioSet,
+    val: Option<&dyn ScenarioSet>,
+) -> Result<TrainSummary> {
     let bs = opts.batch_size.max(1);
     if train.len() < bs {
         bail!(
@@ -131,10 +145,10 @@ pub fn train<B: Backend>(
     let mut run = Run::new(be, cfg, opts, state, log);
     preflight(be, &run.model, cfg, opts, train, bs)?;
     while run.prog.epoch < opts.epochs {
-        if !run.epoch(be, train, bs)? {
+        if !run.epoch(be, train, bs, pipe)? {
             break;
         }
-        run.end_epoch(be, val, bs)?;
+        run.end_epoch(be, val, bs, pipe)?;
     }
     if opts.max_steps.is_some() && run.prog.epoch < opts.epochs {
         run.save(be, "last.safetensors")?;
@@ -227,13 +241,17 @@ fn preflight<B: Backend>(
     model: &LaneGcn<B>,
     cfg: &Config,
     opts: &TrainOptions,
-    train: &[Scenario],
+    train: &dyn ScenarioSet,
     bs: usize,
 ) -> Result<()> {
     let mc = &cfg.model;
     let mut by_size: Vec<usize> = (0..train.len()).collect();
-    by_size.sort_by_key(|&i| std::cmp::Reverse(train[i].graph.num_nodes));
-    let refs: Vec<&Scenario> = by_size[..bs].iter().map(|&i| &train[i]).collect();
+    by_size.sort_by_key(|&i| std::cmp::Reverse(train.num_nodes(i)));
+    let held = by_size[..bs]
+        .iter()
+        .map(|&i| train.get(i))
+        .collect::<Result<Vec<_>>>()?;
+    let refs: Vec<&Scenario> = held.iter().map(|s| s.as_ref()).collect();
     guarded(|| {
         let batch = Batch::new(&refs, mc);
         let bt = DevBatch::upload(be, &batch, mc);
@@ -250,24 +268,6 @@ fn preflight<B: Backend>(
                 None => String::new(),
             }
         )
-    })
-}
-
-/// The batch's scenarios rotated by the augmentation, when it is on. The angles depend on
-/// (seed, epoch, batch, slot) only, so resuming draws the same ones.
-fn rotated(
-    cfg: &Config,
-    seed: u64,
-    epoch: usize,
-    bi: usize,
-    refs: &[&Scenario],
-) -> Option<Vec<Scenario>> {
-    let deg = cfg.augment.rot_deg;
-    (deg > 0.0).then(|| {
-        refs.iter()
-            .enumerate()
-            .map(|(slot, s)| rotate_scenario(s, rotation_angle(seed, epoch, bi, slot, deg)))
-            .collect()
     })
 }
 
@@ -364,25 +364,40 @@ impl<'a, B: Backend> Run<'a, B> {
 
     /// The rest of the current epoch, from `prog.batch` on; false when `max_steps` stopped
     /// the run inside it.
-    fn epoch(&mut self, be: &mut B, train: &[Scenario], bs: usize) -> Result<bool> {
+    fn epoch(
+        &mut self,
+        be: &mut B,
+        train: &dyn ScenarioSet,
+        bs: usize,
+        pipe: &PipelineOptions,
+    ) -> Result<bool> {
         let (epoch, seed, nb) = (self.prog.epoch, self.prog.seed, train.len() / bs);
         let order = epoch_order(train.len(), seed, epoch);
         let bar = self.progress_bar(nb);
         let t_epoch = Instant::now();
         let mut seen = 0usize;
-        while self.prog.batch < nb {
+        let (mc, max_deg) = (&self.cfg.model, self.cfg.augment.rot_deg);
+        // Batch bi of the epoch, built by the pipeline's workers ahead of its step; the
+        // rotation angles depend on (seed, epoch, bi, slot) only, so resuming draws the same.
+        let produce = |bi: usize| {
+            let rot = Rotation {
+                seed,
+                epoch,
+                batch: bi,
+                max_deg,
+            };
+            prepare(train, &order[bi * bs..(bi + 1) * bs], mc, Some(rot)).map(|p| p.batch)
+        };
+        let mut finished = true;
+        run_ordered(self.prog.batch..nb, pipe, produce, |bi, batch| {
+            debug_assert_eq!(bi, self.prog.batch);
             if self.opts.max_steps.is_some_and(|ms| self.steps_here >= ms) {
+                finished = false;
                 return Ok(false);
             }
-            let bi = self.prog.batch;
-            let refs: Vec<&Scenario> = order[bi * bs..(bi + 1) * bs]
-                .iter()
-                .map(|&i| &train[i])
-                .collect();
-            let rot = rotated(self.cfg, seed, epoch, bi, &refs);
-            let refs = rot.as_ref().map_or(refs, |r| r.iter().collect());
-            let Some(st) = self.step(be, &refs, nb)? else {
-                continue;
+            let batch = batch.with_context(|| format!("preparing batch {bi} of epoch {}", epoch + 1))?;
+            let Some(st) = self.step(be, &batch, nb)? else {
+                return Ok(true);
             };
             seen += bs;
             let sps = seen as f64 / t_epoch.elapsed().as_secs_f64().max(1e-9);
@@ -405,6 +420,10 @@ impl<'a, B: Backend> Run<'a, B> {
             if every > 0 && self.prog.step.is_multiple_of(every) {
                 self.save(be, "last.safetensors")?;
             }
+            Ok(true)
+        })?;
+        if !finished {
+            return Ok(false);
         }
         if let Some(b) = bar {
             b.finish();
@@ -414,15 +433,14 @@ impl<'a, B: Backend> Run<'a, B> {
 
     /// Forward, backward and Adam on the batch `prog.batch` of the epoch; `None` when a
     /// non-finite loss or gradient skipped it.
-    fn step(&mut self, be: &mut B, refs: &[&Scenario], nb: usize) -> Result<Option<Step>> {
+    fn step(&mut self, be: &mut B, batch: &Batch, nb: usize) -> Result<Option<Step>> {
         let (cfg, epoch, bi) = (self.cfg, self.prog.epoch, self.prog.batch);
         let mc = &cfg.model;
         let model = &self.model;
         // A device fault inside the step becomes an error; the parameters are untouched
         // (Adam has not run) and the checkpoints on disk are complete files.
         let (terms, grads, loss, bad) = guarded(|| {
-            let batch = Batch::new(refs, mc);
-            let bt = DevBatch::upload(be, &batch, mc);
+            let bt = DevBatch::upload(be, batch, mc);
             let (terms, grads, fw) = model.loss_and_grads(be, &bt, &cfg.loss);
             drop(fw);
             let terms: Vec<f64> = be.download(&terms).iter().map(|&x| x as f64).collect();
@@ -514,14 +532,19 @@ impl<'a, B: Backend> Run<'a, B> {
     }
 
     /// Close a completed epoch: validate (keeping the best checkpoint) and checkpoint.
-    fn end_epoch(&mut self, be: &mut B, val: Option<&[Scenario]>, bs: usize) -> Result<()> {
+    fn end_epoch(
+        &mut self,
+        be: &mut B,
+        val: Option<&dyn ScenarioSet>,
+        bs: usize,
+        pipe: &PipelineOptions,
+    ) -> Result<()> {
         self.prog.epoch += 1;
         self.prog.batch = 0;
         let Some(val) = val else {
             return self.save(be, "last.safetensors");
         };
-        let (preds, vloss) = predict(be, &self.model, self.cfg, val, bs);
-        let met = evaluate_preds(&preds, val, self.cfg.model.obs_steps == 50);
+        let (met, vloss) = evaluate_set(be, &self.model, self.cfg, val, bs, pipe)?;
         let mut line = serde_json::to_value(&met)?;
         line["kind"] = "val".into();
         line["epoch"] = (self.prog.epoch).into();

@@ -2,6 +2,8 @@
 
 use anyhow::{bail, Context, Result};
 use lanegcn::config::Config;
+use lanegcn::data::cache::{CacheSet, Manifest};
+use lanegcn::data::pipeline::ScenarioSet;
 use lanegcn::data::source::{DataSource, LoadOptions};
 use lanegcn::data::Scenario;
 use std::path::PathBuf;
@@ -104,6 +106,59 @@ pub fn load(src: &DataSource, limit: Option<usize>, cfg: &Config) -> Result<Vec<
         );
     }
     Ok(sc)
+}
+
+/// The scenarios of `src` (at most `limit`) as a set: a cache with a manifest is streamed
+/// (its shards mapped, scenarios decoded as batches need them), after checking that it was
+/// preprocessed for this model; other sources (and caches of older builds) are loaded into
+/// memory with [`load`].
+pub fn open_set(
+    src: &DataSource,
+    limit: Option<usize>,
+    cfg: &Config,
+) -> Result<Box<dyn ScenarioSet + Send>> {
+    if let DataSource::Cache { dir } = src {
+        if Manifest::read(dir)?.is_some() {
+            let t = std::time::Instant::now();
+            let set = CacheSet::open(dir)?;
+            set.manifest
+                .config
+                .check_model(&cfg.model, &format!("data {src}"))?;
+            eprintln!(
+                "data {src}: {} scenarios, streamed; shards {} ({:.1} s)",
+                set.len(),
+                set.report,
+                t.elapsed().as_secs_f64()
+            );
+            if set.is_empty() {
+                bail!("data {src}: no scenario could be loaded");
+            }
+            return Ok(Box::new(Limited {
+                n: limit.map_or(set.len(), |l| l.min(set.len())),
+                set,
+            }));
+        }
+        eprintln!("data {src}: no manifest (a cache from an older build): loading it into memory; re-run preprocess to stream it");
+    }
+    Ok(Box::new(load(src, limit, cfg)?))
+}
+
+/// The first `n` scenarios of a set.
+struct Limited<S> {
+    set: S,
+    n: usize,
+}
+
+impl<S: ScenarioSet> ScenarioSet for Limited<S> {
+    fn len(&self) -> usize {
+        self.n
+    }
+    fn num_nodes(&self, i: usize) -> usize {
+        self.set.num_nodes(i)
+    }
+    fn get(&self, i: usize) -> Result<std::borrow::Cow<'_, Scenario>> {
+        self.set.get(i)
+    }
 }
 
 /// Load options for the model's number of scales and no limit.

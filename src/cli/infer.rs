@@ -1,7 +1,7 @@
 //! The commands that run a trained model: `eval`, `predict`, `plot`, and `plot-run` next to
 //! them.
 
-use super::data::{load, load_options, DataArgs};
+use super::data::{load, load_options, open_set, DataArgs};
 use super::device::{open_device, with_backend, DeviceArgs, OnSoftware};
 use anyhow::Result;
 use lanegcn::checkpoint::Checkpoint;
@@ -38,12 +38,13 @@ impl EvalArgs {
         let ck = Checkpoint::load(&self.checkpoint, &Config::default())?;
         let cfg = ck.config.clone();
         let src = self.data.source_with(self.data.scenarios.or(Some(512)))?;
-        let set = load(&src, self.limit, &cfg)?;
+        let set = open_set(&src, self.limit, &cfg)?;
         let mut dev = open_device(&self.device, OnSoftware::UseCpu)?;
         let bs = self.batch.batch_size;
+        let pipe = lanegcn::data::pipeline::PipelineOptions::default();
         let report = with_backend!(&mut dev, |be| {
-            lanegcn::eval::evaluate(be, &cfg, &ck.params, &set, bs)
-        });
+            lanegcn::eval::evaluate_set(be, &cfg, &ck.params, &*set, bs, &pipe)
+        })?;
         if self.json {
             println!("{}", serde_json::to_string(&report)?);
         } else {

@@ -3,7 +3,6 @@
 use super::data::{load_config, load_options, DataArgs};
 use super::device::{open_device, print_adapters, with_backend, DeviceArgs, OnSoftware};
 use anyhow::{bail, Result};
-use lanegcn::config::Config;
 use lanegcn::data::source::DataSource;
 use lanegcn::reference_check;
 use std::path::PathBuf;
@@ -111,10 +110,40 @@ pub struct BenchArgs {
     fixture: Option<PathBuf>,
     #[arg(long)]
     json: bool,
+    /// Measure the data pipeline instead of the model: the scenarios/s it prepares training
+    /// batches from this source (e.g. cache:DIR) and the peak resident set. No device is used.
+    #[arg(long, value_name = "SOURCE")]
+    data: Option<String>,
+    /// With --data: threads preparing batches (0: inline).
+    #[arg(long, default_value_t = lanegcn::data::pipeline::PipelineOptions::default().workers)]
+    data_workers: usize,
+    /// With --data: prepare at most this many batches (default: one epoch).
+    #[arg(long)]
+    batches: Option<usize>,
+    /// With --data: the model config the batches are built for (TOML or JSON).
+    #[arg(long)]
+    config: Option<PathBuf>,
 }
 
 impl BenchArgs {
     pub fn run(self) -> Result<()> {
+        if let Some(spec) = &self.data {
+            let cfg = load_config(self.config.as_ref())?;
+            let src = super::data::source(spec, &None, None, 0)?;
+            let set = super::data::open_set(&src, None, &cfg)?;
+            let pipe = lanegcn::data::pipeline::PipelineOptions {
+                workers: self.data_workers,
+                ..Default::default()
+            };
+            let r =
+                lanegcn::bench::bench_data(&*set, &cfg, self.batch_size, &pipe, self.batches)?;
+            if self.json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                print!("{}", r.table());
+            }
+            return Ok(());
+        }
         let opt = lanegcn::bench::BenchOptions {
             batch_size: self.batch_size,
             steps: self.steps,
@@ -141,6 +170,13 @@ pub struct PreprocessArgs {
     /// Scenarios per shard.
     #[arg(long, default_value_t = 1024)]
     shard_size: usize,
+    /// Model config (TOML or JSON) whose number of scales the lane graphs are built with
+    /// (default: the paper's 6).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Replace a cache already in --out (its shards and manifest are removed first).
+    #[arg(long)]
+    replace: bool,
 }
 
 impl PreprocessArgs {
@@ -152,7 +188,8 @@ impl PreprocessArgs {
             &src,
             &self.out,
             self.shard_size,
-            &load_options(&Config::default()),
+            &load_options(&load_config(self.config.as_ref())?),
+            self.replace,
         )?;
         let secs = t.elapsed().as_secs_f64();
         eprintln!("{}", sum.skipped);

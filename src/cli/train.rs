@@ -1,11 +1,11 @@
 //! `lanegcn train`.
 
-use super::data::{load, load_config, DataArgs};
+use super::data::{load_config, open_set, DataArgs};
 use super::device::{open_device, Dev, DeviceArgs, OnSoftware};
 use anyhow::{bail, Result};
 use lanegcn::backend::Backend;
 use lanegcn::config::{Config, InitRng, LrSchedule, OptimConfig};
-use lanegcn::data::Scenario;
+use lanegcn::data::pipeline::{PipelineOptions, ScenarioSet};
 use lanegcn::train::{NanPolicy, TrainOptions, TrainSummary};
 use std::path::PathBuf;
 
@@ -73,6 +73,12 @@ pub struct TrainArgs {
     /// Limit the number of training scenarios loaded.
     #[arg(long)]
     limit: Option<usize>,
+    /// Stop after N optimiser steps (a checkpoint is written; --resume continues the run).
+    #[arg(long, value_name = "N")]
+    max_steps: Option<u64>,
+    /// Threads preparing batches ahead of the step (0: prepare each batch when it is needed).
+    #[arg(long, default_value_t = PipelineOptions::default().workers)]
+    data_workers: usize,
 }
 
 impl TrainArgs {
@@ -99,7 +105,7 @@ impl TrainArgs {
             cfg.model.obs_steps = o;
             cfg.model.pred_steps = p;
         }
-        let train_set = load(&train_src, self.limit, &cfg)?;
+        let train_set = open_set(&train_src, self.limit, &cfg)?;
         let val_set = self.validation_set(&cfg, on_cpu)?;
         let opts = TrainOptions {
             epochs: self.epochs(),
@@ -113,12 +119,16 @@ impl TrainArgs {
             nan_policy: self.on_nan,
             max_skipped: self.max_skipped,
             progress: true,
-            max_steps: None,
+            max_steps: self.max_steps,
         };
-        let val = val_set.as_deref();
+        let pipe = PipelineOptions {
+            workers: self.data_workers,
+            ..Default::default()
+        };
+        let (train, val) = (&*train_set, val_set.as_deref());
         let summary = match dev {
-            Dev::Gpu(mut g) => train_on(&mut *g, &cfg, &opts, &train_set, val)?,
-            Dev::Cpu(mut c) => train_on(&mut c, &cfg, &opts, &train_set, val)?,
+            Dev::Gpu(mut g) => train_on(&mut *g, &cfg, &opts, &pipe, train, val)?,
+            Dev::Cpu(mut c) => train_on(&mut c, &cfg, &opts, &pipe, train, val)?,
         };
         eprintln!(
             "done: {} steps, loss {:.4} -> {:.4}, {} batches skipped; run directory {}",
@@ -166,7 +176,11 @@ impl TrainArgs {
     }
 
     /// `--val`, or for synthetic training a held-out synthetic world (another seed).
-    fn validation_set(&self, cfg: &Config, on_cpu: bool) -> Result<Option<Vec<Scenario>>> {
+    fn validation_set(
+        &self,
+        cfg: &Config,
+        on_cpu: bool,
+    ) -> Result<Option<Box<dyn ScenarioSet + Send>>> {
         let spec = self
             .val
             .clone()
@@ -178,7 +192,7 @@ impl TrainArgs {
             Some(if on_cpu { 64 } else { 128 }),
             self.data.seed.wrapping_add(1_000_003),
         )?;
-        Ok(Some(load(&vs, None, cfg)?))
+        Ok(Some(open_set(&vs, None, cfg)?))
     }
 }
 
@@ -186,9 +200,11 @@ fn train_on<B: Backend>(
     be: &mut B,
     cfg: &Config,
     opts: &TrainOptions,
-    train: &[Scenario],
-    val: Option<&[Scenario]>,
+    pipe: &PipelineOptions,
+    train: &dyn ScenarioSet,
+    val: Option<&(dyn ScenarioSet + Send)>,
 ) -> Result<TrainSummary> {
     eprintln!("backend: {}", be.name());
-    lanegcn::train::train(be, cfg, opts, train, val)
+    let val = val.map(|v| v as &dyn ScenarioSet);
+    lanegcn::train::train_sets(be, cfg, opts, pipe, train, val)
 }

@@ -10,10 +10,19 @@
 //! renamed, so a crashed run never leaves a half-written shard under the final name; checksums
 //! catch later corruption. Building a cache from a data source is `source::build_cache`: this
 //! module knows the shard format only, so the source can read shards without a cycle.
+//!
+//! A cache folder also holds `manifest.json`, written last and atomically: the preprocessing
+//! configuration the shards were built with and the list of shards (with each scenario's lane
+//! node count, so the largest batch is known without decoding). Only the shards it lists are
+//! read; a folder without a manifest (written by older builds) is read in full, in memory.
+//! [`CacheSet`] reads a cache without holding it: it maps the shards and decodes a scenario
+//! only when it is asked for.
 
 use super::{EdgeList, LaneGraph, Scenario, SkipReport};
+use crate::config::ModelConfig;
 use anyhow::{anyhow, bail, Context, Result};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 const MAGIC: &[u8; 8] = b"LGCNSHRD";
@@ -362,10 +371,13 @@ pub fn shard_paths(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(v)
 }
 
-/// Reads every shard of a folder in parallel; unreadable shards are skipped and reported
-/// (`total` and `skipped` count shards).
+/// Reads every shard of a folder in parallel (only those of its manifest when it has one);
+/// unreadable shards are skipped and reported (`total` and `skipped` count shards).
 pub fn read_cache_dir(dir: &Path) -> Result<(Vec<Scenario>, SkipReport)> {
-    let paths = shard_paths(dir)?;
+    let paths = match Manifest::read(dir)? {
+        Some(m) => m.shards.iter().map(|s| dir.join(&s.file)).collect(),
+        None => shard_paths(dir)?,
+    };
     let res: Vec<Result<Vec<Scenario>>> = paths.par_iter().map(|p| read_shard(p)).collect();
     let mut rep = SkipReport {
         total: paths.len(),
@@ -381,4 +393,280 @@ pub fn read_cache_dir(dir: &Path) -> Result<(Vec<Scenario>, SkipReport)> {
         }
     }
     Ok((out, rep))
+}
+
+/// File name of a cache's manifest.
+pub const MANIFEST: &str = "manifest.json";
+const MANIFEST_FORMAT: u32 = 1;
+
+/// The preprocessing configuration a cache was built with.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CacheConfig {
+    /// Kind of the source: `synthetic`, `av1` or `av2`.
+    pub source: String,
+    pub num_scales: usize,
+    pub obs_steps: usize,
+    pub pred_steps: usize,
+    /// Crop in the agent frame: [x_min, x_max, y_min, y_max] (m).
+    pub crop: [f64; 4],
+    pub cross_dist: f32,
+    pub cross_angle: f32,
+}
+
+impl CacheConfig {
+    /// The configuration of a build with `cfg` from a source of kind `source`.
+    pub fn new(source: &str, cfg: &super::preprocess::PreprocessConfig) -> Self {
+        CacheConfig {
+            source: source.to_string(),
+            num_scales: cfg.graph.num_scales,
+            obs_steps: cfg.obs_steps,
+            pred_steps: cfg.pred_steps,
+            crop: cfg.pred_range,
+            cross_dist: cfg.graph.cross_dist,
+            cross_angle: cfg.graph.cross_angle,
+        }
+    }
+
+    /// An error naming every setting in which this cache differs from what `model` needs.
+    pub fn check_model(&self, model: &ModelConfig, what: &str) -> Result<()> {
+        let mut diff = Vec::new();
+        for (name, have, need) in [
+            ("number of scales", self.num_scales, model.num_scales),
+            ("observed steps", self.obs_steps, model.obs_steps),
+            ("predicted steps", self.pred_steps, model.pred_steps),
+        ] {
+            if have != need {
+                diff.push(format!("{name}: cache {have}, model {need}"));
+            }
+        }
+        if !diff.is_empty() {
+            bail!(
+                "{what} was preprocessed for another model ({}); re-run preprocess with \
+                 this model's config, or train with one that matches the cache",
+                diff.join("; ")
+            );
+        }
+        Ok(())
+    }
+}
+
+/// One shard of a manifest.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ShardEntry {
+    /// File name inside the cache folder.
+    pub file: String,
+    /// Lane node count of each of its scenarios, in order.
+    pub nodes: Vec<u32>,
+}
+
+/// What a cache folder holds: its build configuration and its shards, in order.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: u32,
+    pub config: CacheConfig,
+    pub shards: Vec<ShardEntry>,
+}
+
+impl Manifest {
+    pub fn new(config: CacheConfig) -> Self {
+        Manifest {
+            format: MANIFEST_FORMAT,
+            config,
+            shards: Vec::new(),
+        }
+    }
+
+    /// Number of scenarios over all shards.
+    pub fn scenarios(&self) -> usize {
+        self.shards.iter().map(|s| s.nodes.len()).sum()
+    }
+
+    /// Writes `dir/manifest.json` atomically.
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        crate::files::write_atomic(&dir.join(MANIFEST), &serde_json::to_vec(self)?)
+    }
+
+    /// The manifest of `dir`, `None` when it has none.
+    pub fn read(dir: &Path) -> Result<Option<Manifest>> {
+        let p = dir.join(MANIFEST);
+        let text = match std::fs::read(&p) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(e).with_context(|| format!("reading {}", p.display())),
+        };
+        let m: Manifest = serde_json::from_slice(&text)
+            .with_context(|| format!("{}: not a cache manifest", p.display()))?;
+        if m.format != MANIFEST_FORMAT {
+            bail!(
+                "{}: manifest format {}, this build reads {MANIFEST_FORMAT}: re-run preprocess",
+                p.display(),
+                m.format
+            );
+        }
+        for s in &m.shards {
+            // Shards are plain names inside the folder: a manifest cannot point elsewhere.
+            if s.file.contains(['/', '\\']) || s.file.starts_with('.') {
+                bail!("{}: bad shard name {:?}", p.display(), s.file);
+            }
+        }
+        Ok(Some(m))
+    }
+}
+
+/// One mapped shard: its record table, verified when opened.
+struct MappedShard {
+    path: PathBuf,
+    mm: memmap2::Mmap,
+    /// (offset, len, fnv64) of each record.
+    records: Vec<(usize, usize, u64)>,
+}
+
+fn map_shard(path: &Path) -> Result<MappedShard> {
+    let f = super::fsutil::open_regular(path).context("cache shard")?;
+    // SAFETY: as in `read_shard`: shards are written once and renamed into place.
+    let mm = unsafe { memmap2::Mmap::map(&f) }
+        .with_context(|| format!("mapping shard {}", path.display()))?;
+    let what = path.display().to_string();
+    let b: &[u8] = &mm;
+    if b.len() < 24 || &b[..8] != MAGIC {
+        bail!("{what}: not a lanegcn cache shard (bad magic)");
+    }
+    let version = u32::from_le_bytes(b[8..12].try_into()?);
+    if version != VERSION {
+        bail!("{what}: cache version {version}, this build reads version {VERSION}: re-run preprocess");
+    }
+    let count = u32::from_le_bytes(b[12..16].try_into()?) as usize;
+    let header_len = 16 + count * 24 + 8;
+    if b.len() < header_len {
+        bail!("{what}: truncated header");
+    }
+    let stored = u64::from_le_bytes(b[header_len - 8..header_len].try_into()?);
+    if fnv64(&b[..header_len - 8]) != stored {
+        bail!("{what}: header checksum mismatch (corrupt shard)");
+    }
+    let mut records = Vec::with_capacity(count);
+    for i in 0..count {
+        let e = &b[16 + i * 24..16 + (i + 1) * 24];
+        let off = u64::from_le_bytes(e[..8].try_into()?) as usize;
+        let len = u64::from_le_bytes(e[8..16].try_into()?) as usize;
+        let sum = u64::from_le_bytes(e[16..24].try_into()?);
+        if off.checked_add(len).is_none_or(|end| end > b.len()) {
+            bail!("{what}: record {i} out of bounds (truncated shard)");
+        }
+        records.push((off, len, sum));
+    }
+    // Records are read in shuffled order: read-ahead would only fill memory.
+    let _ = mm.advise(memmap2::Advice::Random);
+    Ok(MappedShard {
+        path: path.to_path_buf(),
+        mm,
+        records,
+    })
+}
+
+/// A cache read in place: the shards of its manifest mapped, a scenario decoded only when asked
+/// for, so memory does not grow with the size of the cache.
+pub struct CacheSet {
+    dir: PathBuf,
+    pub manifest: Manifest,
+    shards: Vec<MappedShard>,
+    /// Global index of each mapped shard's first scenario (plus the total at the end).
+    starts: Vec<usize>,
+    nodes: Vec<u32>,
+    /// Shards that could not be opened, with why (they are left out).
+    pub report: SkipReport,
+}
+
+impl CacheSet {
+    /// Opens the cache in `dir` (which must have a manifest); shards that fail their checks
+    /// are skipped and reported, as with [`read_cache_dir`].
+    pub fn open(dir: &Path) -> Result<CacheSet> {
+        let manifest = Manifest::read(dir)?.ok_or_else(|| {
+            anyhow!(
+                "{}: no {MANIFEST} (a cache from an older build): re-run preprocess",
+                dir.display()
+            )
+        })?;
+        let mut report = SkipReport {
+            total: manifest.shards.len(),
+            skipped: Vec::new(),
+        };
+        let mut shards = Vec::new();
+        let mut starts = vec![0];
+        let mut nodes = Vec::new();
+        for e in &manifest.shards {
+            let p = dir.join(&e.file);
+            match map_shard(&p).and_then(|s| {
+                if s.records.len() == e.nodes.len() {
+                    Ok(s)
+                } else {
+                    bail!(
+                        "{}: {} records, the manifest lists {}",
+                        p.display(),
+                        s.records.len(),
+                        e.nodes.len()
+                    )
+                }
+            }) {
+                Ok(s) => {
+                    starts.push(starts.last().copied().unwrap_or(0) + s.records.len());
+                    nodes.extend_from_slice(&e.nodes);
+                    shards.push(s);
+                }
+                Err(err) => report
+                    .skipped
+                    .push((p.display().to_string(), format!("{err:#}"))),
+            }
+        }
+        Ok(CacheSet {
+            dir: dir.to_path_buf(),
+            manifest,
+            shards,
+            starts,
+            nodes,
+            report,
+        })
+    }
+
+    /// The cache folder.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Number of scenarios in the readable shards.
+    pub fn len(&self) -> usize {
+        self.nodes.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.nodes.is_empty()
+    }
+
+    /// Lane node count of scenario `i` (from the manifest, nothing decoded).
+    pub fn num_nodes(&self, i: usize) -> usize {
+        self.nodes[i] as usize
+    }
+
+    /// Decodes scenario `i`, verifying its checksum.
+    pub fn get(&self, i: usize) -> Result<Scenario> {
+        let k = self.starts.partition_point(|&s| s <= i) - 1;
+        let sh = &self.shards[k];
+        let r = i - self.starts[k];
+        let (off, len, sum) = sh.records[r];
+        let p = &sh.mm[off..off + len];
+        let what = sh.path.display();
+        if fnv64(p) != sum {
+            bail!("{what}: record {r} checksum mismatch (corrupt shard)");
+        }
+        let s = decode(p).with_context(|| format!("{what}: record {r}"));
+        // Drop the pages just read from this process's resident set: over an epoch every
+        // page of the cache is touched once, and they would otherwise all stay mapped. The
+        // page cache keeps them for the next reader.
+        // SAFETY: a read-only shared file mapping; its pages are reloaded from the file.
+        let _ = unsafe {
+            sh.mm
+                .unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, off, len)
+        };
+        s
+    }
 }

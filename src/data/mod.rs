@@ -16,6 +16,7 @@ pub mod fixture;
 pub mod fsutil;
 pub mod lane_graph;
 pub mod map_av1;
+pub mod pipeline;
 pub mod preprocess;
 pub mod source;
 pub mod synthetic;

@@ -3,7 +3,7 @@
 //! does not stop a training run (and is still visible in the report).
 
 use super::av1::av1_csvs;
-use super::cache::{write_shard, SHARD_EXT};
+use super::cache::{write_shard, CacheConfig, Manifest, ShardEntry, MANIFEST, SHARD_EXT};
 use super::map_av1::MapStore;
 use super::preprocess::PreprocessConfig;
 use super::{Scenario, SkipReport};
@@ -276,24 +276,82 @@ pub struct CacheSummary {
 }
 
 /// Preprocesses a source into shards of `shard_size` scenarios in `out_dir`, streaming: only
-/// one shard's worth of inputs is held at a time.
+/// one shard's worth of inputs is held at a time. The manifest is written last, so a folder
+/// whose build was interrupted holds no cache. A folder that already holds a cache is refused
+/// unless `replace`, which removes its shards and manifest first; a build in which every input
+/// failed is an error (and leaves no cache).
 pub fn build_cache(
     source: &DataSource,
     out_dir: &Path,
     shard_size: usize,
     opts: &LoadOptions,
+    replace: bool,
 ) -> Result<CacheSummary> {
+    let old = existing_cache_files(out_dir)?;
+    if !old.is_empty() {
+        if !replace {
+            bail!(
+                "{} already holds a cache ({} files): pass --replace to remove it and build a new one",
+                out_dir.display(),
+                old.len()
+            );
+        }
+        for p in &old {
+            std::fs::remove_file(p).with_context(|| format!("removing {}", p.display()))?;
+        }
+    }
     let loader = source.loader(opts)?;
     std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    let kind = match source {
+        DataSource::Synthetic { .. } => "synthetic",
+        DataSource::Av1 { .. } => "av1",
+        DataSource::Av2 { .. } => "av2",
+        DataSource::Cache { .. } => "cache",
+    };
+    let mut manifest = Manifest::new(CacheConfig::new(kind, &loader.cfg));
     let mut sum = CacheSummary::default();
     for (k, chunk) in loader.items().chunks(shard_size.max(1)).enumerate() {
         let (sc, rep) = loader.run(chunk);
         sum.skipped.total += rep.total;
         sum.skipped.skipped.extend(rep.skipped);
-        let path = out_dir.join(format!("shard_{k:05}.{SHARD_EXT}"));
+        let name = format!("shard_{k:05}.{SHARD_EXT}");
+        let path = out_dir.join(&name);
         write_shard(&path, &sc)?;
         sum.scenarios += sc.len();
         sum.shards.push(path);
+        manifest.shards.push(ShardEntry {
+            file: name,
+            nodes: sc.iter().map(|s| s.graph.num_nodes as u32).collect(),
+        });
     }
+    if sum.scenarios == 0 {
+        for p in &sum.shards {
+            let _ = std::fs::remove_file(p);
+        }
+        bail!(
+            "no input of {source} could be preprocessed ({}); no cache was written",
+            sum.skipped
+        );
+    }
+    manifest.write(out_dir)?;
     Ok(sum)
+}
+
+/// The shards (and manifest) of a cache already in `dir`.
+fn existing_cache_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let rd = match std::fs::read_dir(dir) {
+        Ok(rd) => rd,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", dir.display())),
+    };
+    let mut v = Vec::new();
+    for e in rd {
+        let p = e?.path();
+        let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        if name == MANIFEST || p.extension().is_some_and(|x| x == SHARD_EXT) {
+            v.push(p);
+        }
+    }
+    v.sort();
+    Ok(v)
 }

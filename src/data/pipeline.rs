@@ -1,0 +1,201 @@
+//! Batch preparation off the critical path: scenarios are decoded (from a cache, only those of
+//! the batches being prepared), rotated by the augmentation and concatenated into [`Batch`]es
+//! (CSRs, transposes, index offsets, Att pairs) by worker threads a few batches ahead of the
+//! step that consumes them.
+//!
+//! Determinism: batch `bi` is a pure function of (set, order, bi) and of the augmentation's
+//! (seed, epoch, bi, slot) — never of the thread that built it — and batches are handed over in
+//! index order, so any number of workers (0 = build inline) gives the same batches in the same
+//! order, and a resumed run the same batches as an uninterrupted one.
+
+use super::augment::{rotate_scenario, rotation_angle};
+use super::batch::Batch;
+use super::cache::CacheSet;
+use super::Scenario;
+use crate::config::ModelConfig;
+use anyhow::Result;
+use std::borrow::Cow;
+use std::ops::Range;
+use std::sync::mpsc;
+
+/// Scenarios addressed by index: in memory, or decoded on demand from a cache.
+pub trait ScenarioSet: Sync {
+    fn len(&self) -> usize;
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Lane node count of scenario `i` (without decoding it, where the set can).
+    fn num_nodes(&self, i: usize) -> usize;
+    /// Scenario `i`: borrowed when held, decoded when streamed.
+    fn get(&self, i: usize) -> Result<Cow<'_, Scenario>>;
+}
+
+// On the slice reference, so that `&&[Scenario]` coerces to `&dyn ScenarioSet`.
+impl ScenarioSet for &[Scenario] {
+    fn len(&self) -> usize {
+        <[Scenario]>::len(self)
+    }
+    fn num_nodes(&self, i: usize) -> usize {
+        self[i].graph.num_nodes
+    }
+    fn get(&self, i: usize) -> Result<Cow<'_, Scenario>> {
+        Ok(Cow::Borrowed(&self[i]))
+    }
+}
+
+impl ScenarioSet for Vec<Scenario> {
+    fn len(&self) -> usize {
+        self.as_slice().len()
+    }
+    fn num_nodes(&self, i: usize) -> usize {
+        self[i].graph.num_nodes
+    }
+    fn get(&self, i: usize) -> Result<Cow<'_, Scenario>> {
+        Ok(Cow::Borrowed(&self[i]))
+    }
+}
+
+impl ScenarioSet for CacheSet {
+    fn len(&self) -> usize {
+        CacheSet::len(self)
+    }
+    fn num_nodes(&self, i: usize) -> usize {
+        CacheSet::num_nodes(self, i)
+    }
+    fn get(&self, i: usize) -> Result<Cow<'_, Scenario>> {
+        CacheSet::get(self, i).map(Cow::Owned)
+    }
+}
+
+/// How many batches are prepared ahead, by how many threads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PipelineOptions {
+    /// Worker threads (0: prepare each batch inline, when it is needed).
+    pub workers: usize,
+    /// Batches each worker may hold ready.
+    pub depth: usize,
+}
+
+impl Default for PipelineOptions {
+    /// Two workers, two batches ahead each: enough to hide preparation behind a step, few
+    /// enough that the prepared batches stay a small part of memory.
+    fn default() -> Self {
+        PipelineOptions {
+            workers: 2,
+            depth: 2,
+        }
+    }
+}
+
+/// The rotation augmentation of one batch: the angles are a function of these only.
+#[derive(Clone, Copy, Debug)]
+pub struct Rotation {
+    pub seed: u64,
+    pub epoch: usize,
+    pub batch: usize,
+    pub max_deg: f32,
+}
+
+/// A batch ready for the step, with the scenarios it was built from (inference needs them to
+/// map predictions to the world frame and for the ground truth).
+pub struct Prepared<'a> {
+    pub scenarios: Vec<Cow<'a, Scenario>>,
+    pub batch: Batch,
+}
+
+/// The batch of scenarios `idx` of `set`, rotated by `rot` when given.
+pub fn prepare<'a, S: ScenarioSet + ?Sized>(
+    set: &'a S,
+    idx: &[usize],
+    mc: &ModelConfig,
+    rot: Option<Rotation>,
+) -> Result<Prepared<'a>> {
+    let mut scenarios = idx
+        .iter()
+        .map(|&i| set.get(i))
+        .collect::<Result<Vec<_>>>()?;
+    if let Some(r) = rot.filter(|r| r.max_deg > 0.0) {
+        for (slot, s) in scenarios.iter_mut().enumerate() {
+            let phi = rotation_angle(r.seed, r.epoch, r.batch, slot, r.max_deg);
+            *s = Cow::Owned(rotate_scenario(s, phi));
+        }
+    }
+    let refs: Vec<&Scenario> = scenarios.iter().map(|s| s.as_ref()).collect();
+    let batch = Batch::new(&refs, mc);
+    Ok(Prepared { scenarios, batch })
+}
+
+/// Runs `produce(bi)` for every `bi` in `range` on `opts.workers` threads (worker k takes
+/// k, k + workers, …, each at most `depth` ahead) and hands the results to `consume` in index
+/// order on the calling thread. `consume` returns false to stop early; the workers then stop
+/// too. With 0 workers everything runs inline, in the same order.
+pub fn run_ordered<T, P, C>(
+    range: Range<usize>,
+    opts: &PipelineOptions,
+    produce: P,
+    mut consume: C,
+) -> Result<()>
+where
+    T: Send,
+    P: Fn(usize) -> T + Sync,
+    C: FnMut(usize, T) -> Result<bool>,
+{
+    let w = opts.workers.min(range.len());
+    if w == 0 {
+        for bi in range {
+            if !consume(bi, produce(bi))? {
+                break;
+            }
+        }
+        return Ok(());
+    }
+    let start = range.start;
+    std::thread::scope(|scope| {
+        let produce = &produce;
+        let rxs: Vec<mpsc::Receiver<T>> = (0..w)
+            .map(|k| {
+                let (tx, rx) = mpsc::sync_channel(opts.depth.max(1));
+                let r = range.clone();
+                std::thread::Builder::new()
+                    .name(format!("batch-prep-{k}"))
+                    .spawn_scoped(scope, move || {
+                        for bi in (r.start + k..r.end).step_by(w) {
+                            // The consumer stopped: nothing more is wanted.
+                            if tx.send(produce(bi)).is_err() {
+                                break;
+                            }
+                        }
+                    })
+                    .expect("spawning a batch preparation thread");
+                rx
+            })
+            .collect();
+        let mut res = Ok(());
+        for bi in range {
+            // A closed channel means its worker panicked; the scope re-raises the panic.
+            let Ok(t) = rxs[(bi - start) % w].recv() else {
+                break;
+            };
+            match consume(bi, t) {
+                Ok(true) => {}
+                Ok(false) => break,
+                Err(e) => {
+                    res = Err(e);
+                    break;
+                }
+            }
+        }
+        // Unblock workers waiting to hand over batches nobody will take.
+        drop(rxs);
+        res
+    })
+}
+
+/// Peak resident set of this process (VmHWM of /proc/self/status) in bytes, where the system
+/// reports it.
+pub fn peak_rss_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
