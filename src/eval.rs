@@ -3,8 +3,8 @@
 use crate::backend::Backend;
 use crate::baselines::{constant_velocity, lane_following};
 use crate::config::Config;
-use crate::data::Scenario;
 use crate::data::pipeline::{PipelineOptions, ScenarioSet};
+use crate::data::Scenario;
 use crate::infer::{agent_predictions, agent_truth, forward_set};
 use crate::metrics::{AgentPred, MetricSums, Metrics};
 use crate::model::{LaneGcn, ParamSet};
@@ -25,8 +25,15 @@ pub fn evaluate<B: Backend>(
     set: &[Scenario],
     batch_size: usize,
 ) -> EvalReport {
-    evaluate_set(be, cfg, params, &set, batch_size, &PipelineOptions::default())
-        .expect("scenarios in memory cannot fail to load")
+    evaluate_set(
+        be,
+        cfg,
+        params,
+        &set,
+        batch_size,
+        &PipelineOptions::default(),
+    )
+    .expect("scenarios in memory cannot fail to load")
 }
 
 /// [`evaluate`] over a scenario set, streaming: only the batches being prepared are held.

@@ -395,7 +395,8 @@ impl<'a, B: Backend> Run<'a, B> {
                 finished = false;
                 return Ok(false);
             }
-            let batch = batch.with_context(|| format!("preparing batch {bi} of epoch {}", epoch + 1))?;
+            let batch =
+                batch.with_context(|| format!("preparing batch {bi} of epoch {}", epoch + 1))?;
             let Some(st) = self.step(be, &batch, nb)? else {
                 return Ok(true);
             };

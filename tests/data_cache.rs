@@ -1,6 +1,7 @@
-//! The shard cache: exact round trip, streaming build from a source, and corruption detection.
+//! The shard cache: exact round trip, streaming build from a source, corruption detection, and
+//! its integrity: manifest, refusal of a mismatched model, --replace, stale shards, failed builds.
 
-use lanegcn::data::cache::{encode, read_cache_dir, read_shard, write_shard};
+use lanegcn::data::cache::{encode, read_cache_dir, read_shard, write_shard, CacheSet, Manifest};
 use lanegcn::data::source::{build_cache, DataSource, LoadOptions};
 use std::path::PathBuf;
 
@@ -44,7 +45,7 @@ fn shard_round_trip_is_exact() {
 fn build_cache_streams_into_shards() {
     let d = tmp("build");
     let src = DataSource::Synthetic { n: 30, seed: 5 };
-    let sum = build_cache(&src, &d, 8, &LoadOptions::default()).unwrap();
+    let sum = build_cache(&src, &d, 8, &LoadOptions::default(), false).unwrap();
     assert_eq!(sum.shards.len(), 4);
     assert_eq!(sum.scenarios, 30);
     let (sc, rep) = DataSource::Cache { dir: d.clone() }
@@ -61,7 +62,12 @@ fn build_cache_streams_into_shards() {
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
-    assert!(names.iter().all(|n| n.ends_with(".lgshard")), "{names:?}");
+    assert!(
+        names
+            .iter()
+            .all(|n| n.ends_with(".lgshard") || n == "manifest.json"),
+        "{names:?}"
+    );
     let _ = std::fs::remove_dir_all(&d);
 }
 
@@ -102,5 +108,129 @@ fn corrupt_shards_are_detected_and_skipped() {
     assert!(e.contains("version 9"), "{e}");
     let e = format!("{:#}", read_cache_dir(&tmp("none")).unwrap_err());
     assert!(e.contains("no *.lgshard"), "{e}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn manifest_records_the_build_and_a_mismatched_model_is_refused() {
+    let d = tmp("manifest");
+    let src = DataSource::Synthetic { n: 10, seed: 5 };
+    let opts = LoadOptions {
+        limit: None,
+        num_scales: Some(3),
+    };
+    build_cache(&src, &d, 4, &opts, false).unwrap();
+    let m = Manifest::read(&d).unwrap().unwrap();
+    assert_eq!(m.scenarios(), 10);
+    assert_eq!(m.shards.len(), 3);
+    let c = &m.config;
+    assert_eq!(
+        (c.source.as_str(), c.num_scales, c.obs_steps, c.pred_steps),
+        ("synthetic", 3, 20, 30)
+    );
+    assert_eq!(c.crop, [-100.0, 100.0, -100.0, 100.0]);
+    let mut model = lanegcn::config::ModelConfig {
+        num_scales: 3,
+        ..Default::default()
+    };
+    c.check_model(&model, "cache").unwrap();
+    model.num_scales = 6;
+    model.pred_steps = 60;
+    let e = format!("{:#}", c.check_model(&model, "cache").unwrap_err());
+    assert!(
+        e.contains("number of scales: cache 3, model 6")
+            && e.contains("predicted steps: cache 30, model 60")
+            && !e.contains("observed"),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn existing_cache_is_kept_unless_replaced() {
+    let d = tmp("replace");
+    build_cache(
+        &DataSource::Synthetic { n: 12, seed: 5 },
+        &d,
+        4,
+        &LoadOptions::default(),
+        false,
+    )
+    .unwrap();
+    let before = std::fs::read(d.join("shard_00000.lgshard")).unwrap();
+    let small = DataSource::Synthetic { n: 5, seed: 6 };
+    let e = format!(
+        "{:#}",
+        build_cache(&small, &d, 4, &LoadOptions::default(), false).unwrap_err()
+    );
+    assert!(
+        e.contains("already holds a cache") && e.contains("--replace"),
+        "{e}"
+    );
+    assert_eq!(
+        std::fs::read(d.join("shard_00000.lgshard")).unwrap(),
+        before
+    );
+    // --replace removes the old shards first: none of the 3 old ones survives.
+    build_cache(&small, &d, 4, &LoadOptions::default(), true).unwrap();
+    assert!(!d.join("shard_00002.lgshard").exists());
+    let (sc, _) = read_cache_dir(&d).unwrap();
+    assert_eq!(sc.len(), 5);
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn stale_shards_are_never_read() {
+    let d = tmp("stale");
+    build_cache(
+        &DataSource::Synthetic { n: 9, seed: 5 },
+        &d,
+        4,
+        &LoadOptions::default(),
+        false,
+    )
+    .unwrap();
+    // A shard the manifest does not list (left by an older build, copied in by hand).
+    write_shard(&d.join("shard_00007.lgshard"), &synthetic(6)).unwrap();
+    std::fs::write(d.join("shard_00008.lgshard"), b"garbage").unwrap();
+    let (sc, rep) = read_cache_dir(&d).unwrap();
+    assert_eq!((sc.len(), rep.total, rep.skipped.len()), (9, 3, 0), "{rep}");
+    let set = CacheSet::open(&d).unwrap();
+    assert_eq!(set.len(), 9);
+    for (i, s) in sc.iter().enumerate() {
+        assert_eq!(encode(&set.get(i).unwrap()), encode(s));
+        assert_eq!(set.num_nodes(i), s.graph.num_nodes);
+    }
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn a_build_in_which_every_input_fails_is_an_error() {
+    let d = tmp("allfail");
+    let raw = d.join("raw");
+    std::fs::create_dir_all(raw.join("map_files")).unwrap();
+    for k in 0..3 {
+        std::fs::write(raw.join(format!("{k}.csv")), "not,a\nforecasting,csv\n").unwrap();
+    }
+    let out = d.join("cache");
+    let src = DataSource::Av1 {
+        dir: raw.clone(),
+        maps: Some(raw.join("map_files")),
+    };
+    let e = format!(
+        "{:#}",
+        build_cache(&src, &out, 4, &LoadOptions::default(), false).unwrap_err()
+    );
+    assert!(e.contains("no input") && e.contains("0 of 3 loaded"), "{e}");
+    assert!(Manifest::read(&out).unwrap().is_none());
+    // The command exits non-zero.
+    let st = std::process::Command::new(env!("CARGO_BIN_EXE_lanegcn"))
+        .args(["preprocess", "--data"])
+        .arg(format!("av1:{}", raw.display()))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!st.status.success());
     let _ = std::fs::remove_dir_all(&d);
 }

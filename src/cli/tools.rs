@@ -135,8 +135,7 @@ impl BenchArgs {
                 workers: self.data_workers,
                 ..Default::default()
             };
-            let r =
-                lanegcn::bench::bench_data(&*set, &cfg, self.batch_size, &pipe, self.batches)?;
+            let r = lanegcn::bench::bench_data(&*set, &cfg, self.batch_size, &pipe, self.batches)?;
             if self.json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
