@@ -52,7 +52,7 @@ pub fn evaluate_set<B: Backend>(
         let (gt, has) = agent_truth(s);
         m.add(p, &gt, &has);
     };
-    forward_set(be, &model, cfg, set, batch_size, false, pipe, |sc, o| {
+    forward_set(be, &model, cfg, set, batch_size, pipe, |sc, o| {
         let preds = agent_predictions(&o.off, &o.cls, sc, mc.num_modes, mc.pred_steps);
         for (p, s) in preds.iter().zip(sc) {
             add(&mut lg, p, s);

@@ -70,14 +70,14 @@ fn forward_one<B: Backend>(
 }
 
 /// [`forward_batches`] over a scenario set (in memory or streamed from a cache), its batches
-/// prepared by the pipeline `pipe`; `each` gets the batch's scenarios and outputs.
+/// prepared by the pipeline `pipe`, with the loss; `each` gets the batch's scenarios and
+/// outputs.
 pub fn forward_set<B: Backend>(
     be: &mut B,
     model: &LaneGcn<B>,
     cfg: &Config,
     set: &dyn ScenarioSet,
     batch_size: usize,
-    with_loss: bool,
     pipe: &PipelineOptions,
     mut each: impl FnMut(&[&Scenario], BatchOutput<'_>) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
@@ -89,7 +89,7 @@ pub fn forward_set<B: Backend>(
     };
     run_ordered(0..n.div_ceil(bs), pipe, produce, |_, p| {
         let p = p?;
-        let (off, cls, loss) = forward_one(be, model, cfg, &p.batch, with_loss);
+        let (off, cls, loss) = forward_one(be, model, cfg, &p.batch, true);
         let refs: Vec<&Scenario> = p.scenarios.iter().map(|s| s.as_ref()).collect();
         each(
             &refs,
@@ -117,7 +117,7 @@ pub fn evaluate_set<B: Backend>(
     let mc = &cfg.model;
     let mut m = MetricSums::default();
     let (mut loss_sum, mut nb) = (0.0, 0usize);
-    forward_set(be, model, cfg, set, batch_size, true, pipe, |sc, o| {
+    forward_set(be, model, cfg, set, batch_size, pipe, |sc, o| {
         loss_sum += o.loss.unwrap_or(f64::NAN);
         nb += 1;
         let preds = agent_predictions(&o.off, &o.cls, sc, mc.num_modes, mc.pred_steps);

@@ -22,6 +22,8 @@ pub struct Cli {
 }
 
 #[derive(Subcommand)]
+// Parsed once per process: the size of the largest variant does not matter.
+#[allow(clippy::large_enum_variant)]
 enum Cmd {
     /// Train LaneGCN (default: the paper's model on the embedded synthetic world).
     Train(train::TrainArgs),
