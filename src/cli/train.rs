@@ -1,11 +1,11 @@
 //! `lanegcn train`.
 
-use super::data::{load, load_config, DataArgs};
+use super::data::{load_config, open_set, DataArgs};
 use super::device::{open_rank_device, Dev, DeviceArgs};
 use anyhow::{bail, Result};
 use lanegcn::backend::Backend;
 use lanegcn::config::{Config, InitRng, LrSchedule, OptimConfig};
-use lanegcn::data::Scenario;
+use lanegcn::data::pipeline::{PipelineOptions, ScenarioSet};
 use lanegcn::dist::{self, Collective};
 use lanegcn::train::{NanPolicy, TrainOptions, TrainSummary};
 use std::path::PathBuf;
@@ -74,6 +74,12 @@ pub struct TrainArgs {
     /// Limit the number of training scenarios loaded.
     #[arg(long)]
     limit: Option<usize>,
+    /// Stop after N optimiser steps (a checkpoint is written; --resume continues the run).
+    #[arg(long, value_name = "N")]
+    max_steps: Option<u64>,
+    /// Threads preparing batches ahead of the step (0: prepare each batch when it is needed).
+    #[arg(long, default_value_t = PipelineOptions::default().workers)]
+    data_workers: usize,
 }
 
 impl TrainArgs {
@@ -114,7 +120,7 @@ impl TrainArgs {
             cfg.model.obs_steps = o;
             cfg.model.pred_steps = p;
         }
-        let train_set = load(&train_src, self.limit, &cfg)?;
+        let train_set = open_set(&train_src, self.limit, &cfg)?;
         let val_set = self.validation_set(&cfg, on_cpu)?;
         let opts = TrainOptions {
             epochs: self.epochs(),
@@ -128,12 +134,16 @@ impl TrainArgs {
             nan_policy: self.on_nan,
             max_skipped: self.max_skipped,
             progress: lead,
-            max_steps: None,
+            max_steps: self.max_steps,
         };
-        let val = val_set.as_deref();
+        let pipe = PipelineOptions {
+            workers: self.data_workers,
+            ..Default::default()
+        };
+        let (train, val) = (&*train_set, val_set.as_deref());
         let summary = match dev {
-            Dev::Gpu(mut g) => train_on(&mut *g, &cfg, &opts, &train_set, val, coll)?,
-            Dev::Cpu(mut c) => train_on(&mut c, &cfg, &opts, &train_set, val, coll)?,
+            Dev::Gpu(mut g) => train_on(&mut *g, &cfg, &opts, &pipe, train, val, coll)?,
+            Dev::Cpu(mut c) => train_on(&mut c, &cfg, &opts, &pipe, train, val, coll)?,
         };
         if !lead {
             return Ok(());
@@ -184,7 +194,11 @@ impl TrainArgs {
     }
 
     /// `--val`, or for synthetic training a held-out synthetic world (another seed).
-    fn validation_set(&self, cfg: &Config, on_cpu: bool) -> Result<Option<Vec<Scenario>>> {
+    fn validation_set(
+        &self,
+        cfg: &Config,
+        on_cpu: bool,
+    ) -> Result<Option<Box<dyn ScenarioSet + Send>>> {
         let spec = self
             .val
             .clone()
@@ -196,7 +210,7 @@ impl TrainArgs {
             Some(if on_cpu { 64 } else { 128 }),
             self.data.seed.wrapping_add(1_000_003),
         )?;
-        Ok(Some(load(&vs, None, cfg)?))
+        Ok(Some(open_set(&vs, None, cfg)?))
     }
 }
 
@@ -204,13 +218,15 @@ fn train_on<B: Backend>(
     be: &mut B,
     cfg: &Config,
     opts: &TrainOptions,
-    train: &[Scenario],
-    val: Option<&[Scenario]>,
+    pipe: &PipelineOptions,
+    train: &dyn ScenarioSet,
+    val: Option<&(dyn ScenarioSet + Send)>,
     coll: &dyn Collective,
 ) -> Result<TrainSummary> {
     match coll.size() {
         1 => eprintln!("backend: {}", be.name()),
         _ => eprintln!("{}: backend {}", coll.describe(), be.name()),
     }
-    lanegcn::train::train_with(be, cfg, opts, train, val, coll)
+    let val = val.map(|v| v as &dyn ScenarioSet);
+    lanegcn::train::train_dist(be, cfg, opts, pipe, train, val, coll)
 }

@@ -3,12 +3,13 @@
 //! ranks.
 
 use super::{global_terms, loss_grad_factors, piece, scale_in_place, sum_buffers, Collective};
-use crate::backend::cpu::loss_from_terms;
+use crate::loss::loss_from_terms;
 use crate::backend::Backend;
 use crate::config::{Config, LossConfig};
 use crate::data::batch::Batch;
 use crate::data::Scenario;
-use crate::metrics::AgentPred;
+use crate::data::pipeline::ScenarioSet;
+use crate::metrics::{AgentPred, Metrics, MetricSums};
 use crate::model::{DevBatch, LaneGcn};
 
 /// Forward, loss and backward of this rank's share of a global batch, with the loss
@@ -80,16 +81,37 @@ pub fn predict<B: Backend>(
     batch_size: usize,
     coll: &dyn Collective,
 ) -> (Vec<AgentPred>, f64) {
+    predict_set(be, model, cfg, &scenarios, batch_size, coll)
+        .expect("scenarios held in memory cannot fail to load")
+}
+
+/// [`predict`] on a scenario set (in memory or streamed from a cache).
+pub fn predict_set<B: Backend>(
+    be: &mut B,
+    model: &LaneGcn<B>,
+    cfg: &Config,
+    set: &dyn ScenarioSet,
+    batch_size: usize,
+    coll: &dyn Collective,
+) -> anyhow::Result<(Vec<AgentPred>, f64)> {
     let mc = &cfg.model;
     let lp = crate::model::lanegcn::loss_params(mc, &cfg.loss);
     let (n, me) = (coll.size(), coll.rank());
+    let bs = batch_size.max(1);
+    let chunks: Vec<std::ops::Range<usize>> = (0..set.len())
+        .step_by(bs)
+        .map(|a| a..(a + bs).min(set.len()))
+        .collect();
     let mut mine: Vec<AgentPred> = Vec::new();
     let (mut loss_sum, mut nb) = (0.0, 0usize);
-    for chunk in scenarios.chunks(batch_size.max(1)) {
-        let part = &chunk[piece(chunk.len(), n, me)];
+    for chunk in &chunks {
+        let p = piece(chunk.len(), n, me);
+        let held = (chunk.start + p.start..chunk.start + p.end)
+            .map(|i| set.get(i))
+            .collect::<anyhow::Result<Vec<_>>>()?;
         let mut local = vec![0.0f64; 4];
-        if !part.is_empty() {
-            let refs: Vec<&Scenario> = part.iter().collect();
+        if !held.is_empty() {
+            let refs: Vec<&Scenario> = held.iter().map(|s| s.as_ref()).collect();
             let batch = Batch::new(&refs, mc);
             let bt = DevBatch::upload(be, &batch, mc);
             let fw = model.forward(be, &bt);
@@ -120,8 +142,8 @@ pub fn predict<B: Backend>(
             .collect();
         let mut next: Vec<std::vec::IntoIter<AgentPred>> =
             all.into_iter().map(Vec::into_iter).collect();
-        let mut out = Vec::with_capacity(scenarios.len());
-        for chunk in scenarios.chunks(batch_size.max(1)) {
+        let mut out = Vec::with_capacity(set.len());
+        for chunk in &chunks {
             for (r, it) in next.iter_mut().enumerate() {
                 for _ in piece(chunk.len(), n, r) {
                     out.push(it.next().expect("a rank sent fewer predictions"));
@@ -130,7 +152,27 @@ pub fn predict<B: Backend>(
         }
         out
     };
-    (preds, loss_sum / nb.max(1) as f64)
+    Ok((preds, loss_sum / nb.max(1) as f64))
+}
+
+/// Validation metrics and mean loss over `set`, split over the ranks as [`predict_set`]; every
+/// rank gets the same figures.
+pub fn evaluate_set<B: Backend>(
+    be: &mut B,
+    model: &LaneGcn<B>,
+    cfg: &Config,
+    set: &dyn ScenarioSet,
+    batch_size: usize,
+    coll: &dyn Collective,
+) -> anyhow::Result<(Metrics, f64)> {
+    let (preds, loss) = predict_set(be, model, cfg, set, batch_size, coll)?;
+    let mut m = MetricSums::default();
+    for (i, p) in preds.iter().enumerate() {
+        let s = set.get(i)?;
+        let (gt, has) = crate::infer::agent_truth(&s);
+        m.add(p, &gt, &has);
+    }
+    Ok((m.finish(cfg.model.obs_steps == 50), loss))
 }
 
 /// Predictions as little-endian f64s: count, then per prediction `modes, steps, has_probs`,
