@@ -169,3 +169,31 @@ fn a_shader_the_driver_rejects_gives_a_clear_error() {
     be.compile_wgsl("ok.wgsl", "@compute @workgroup_size(1) fn main() {}")
         .expect("valid WGSL");
 }
+
+#[test]
+fn a_pipeline_the_driver_rejects_gives_a_clear_error() {
+    // The module is valid WGSL; the pipeline names an entry point it lacks, which fails in
+    // `create_compute_pipeline` (where the translation and driver compile happen too).
+    let be = gpu();
+    let m = be
+        .compile_wgsl("one.wgsl", "@compute @workgroup_size(1) fn main() {}")
+        .expect("valid WGSL");
+    let err = be
+        .compile_pipeline("one.wgsl", &m, "no_such_entry", None)
+        .expect_err("a pipeline of a missing entry point must be refused")
+        .to_string();
+    eprintln!("pipeline error:\n{err}");
+    let adapter = be.context().info.name.clone();
+    for part in [
+        "one.wgsl",
+        "no_such_entry",
+        adapter.as_str(),
+        "--adapter",
+        "--device cpu",
+    ] {
+        assert!(err.contains(part), "error lacks `{part}`: {err}");
+    }
+    // The device stays usable: the same module builds its real entry point.
+    be.compile_pipeline("one.wgsl", &m, "main", None)
+        .expect("valid pipeline");
+}

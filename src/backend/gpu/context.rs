@@ -27,6 +27,11 @@ fn instance() -> wgpu::Instance {
     // WGPU_BACKEND (e.g. `vulkan` on a mixed machine, `gl` to get the GL adapter).
     let mut d = wgpu::InstanceDescriptor::new_without_display_handle();
     d.backends = wgpu::Backends::PRIMARY;
+    // Where the native API reports a memory budget (DX12, Vulkan with VK_EXT_memory_budget),
+    // wgpu-hal refuses buffer creation past 95% of it with an out-of-memory error, which the
+    // pool's error scope turns into a clear message (wgpu-types 30 `MemoryBudgetThresholds`);
+    // unset, the driver may overcommit and lose the device instead.
+    d.memory_budget_thresholds.for_resource_creation = Some(95);
     wgpu::Instance::new(d.with_env())
 }
 

@@ -26,8 +26,10 @@ pub use context::{list_adapters, AdapterSummary, GpuContext};
 pub use laneconv::GpuRels;
 pub use matmul::GemmChoice;
 pub use norm::NormChoice;
-pub use pool::PoolStats;
-pub use runtime::{GpuBackend, GpuIdx, GpuTensor, KernelTiming};
+pub use pool::{size_class, PoolStats};
+pub use runtime::{
+    memory_budget_from_env, parse_bytes, GpuBackend, GpuIdx, GpuTensor, KernelTiming,
+};
 pub use shader::{prelude, Kernel, Params, ParamsLayout, Shader, Slot, SHARED_CONSTS, WG};
 
 use crate::backend::Csr;
@@ -80,7 +82,7 @@ impl Backend for GpuBackend {
     }
 
     fn device_bytes(&self) -> Option<u64> {
-        Some(self.pool_stats().bytes_created)
+        Some(self.pool_stats().peak_held_bytes)
     }
 
     fn dispatch_stats(&self) -> Option<(u64, f64)> {

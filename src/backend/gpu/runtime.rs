@@ -138,6 +138,32 @@ const FLUSH_EVERY: usize = 256;
 /// With timing, one timestamp pair per dispatch: 4096 queries per set.
 const MAX_TIMED: usize = 2048;
 
+/// `LANEGCN_GPU_MEMORY`: the pool's memory budget in bytes, with an optional K/M/G suffix
+/// (powers of 1024), e.g. `6G`; unset, empty or unreadable: none (a warning for the latter).
+pub fn memory_budget_from_env() -> Option<u64> {
+    let v = std::env::var("LANEGCN_GPU_MEMORY").ok()?;
+    let parsed = parse_bytes(&v);
+    if parsed.is_none() && !v.trim().is_empty() {
+        eprintln!("warning: LANEGCN_GPU_MEMORY={v} is not a size like 6G or 6000M; ignored");
+    }
+    parsed
+}
+
+/// `123`, `512K`, `6000M`, `6G`, `1.5G` (case-insensitive, an optional trailing `B`/`iB`).
+pub fn parse_bytes(s: &str) -> Option<u64> {
+    let t = s.trim().to_ascii_uppercase();
+    let t = t.trim_end_matches("IB").trim_end_matches('B');
+    let (num, mul) = match t.chars().last()? {
+        'K' => (&t[..t.len() - 1], 1u64 << 10),
+        'M' => (&t[..t.len() - 1], 1 << 20),
+        'G' => (&t[..t.len() - 1], 1 << 30),
+        'T' => (&t[..t.len() - 1], 1 << 40),
+        _ => (t, 1),
+    };
+    let x: f64 = num.trim().parse().ok()?;
+    (x.is_finite() && x > 0.0).then(|| (x * mul as f64) as u64)
+}
+
 pub struct GpuBackend {
     pub(super) ctx: Arc<GpuContext>,
     /// The device's limits (what the grids and bindings may use).
@@ -200,10 +226,12 @@ impl GpuBackend {
             usage: wgpu::BufferUsages::STORAGE,
             mapped_at_creation: false,
         });
+        let pool = Pool::default();
+        pool.set_budget(memory_budget_from_env());
         GpuBackend {
             ctx,
             limits,
-            pool: Pool::default(),
+            pool,
             modules: HashMap::new(),
             pipes: HashMap::new(),
             cmds: Vec::new(),
@@ -338,7 +366,31 @@ impl GpuBackend {
 
     fn pool_get(&mut self, bytes: u64, readback: bool) -> Arc<PoolBuf> {
         let max = self.limits.max_buffer_size;
-        self.pool.get(&self.ctx.device, bytes, readback, max)
+        match self.pool.get(&self.ctx.device, bytes, readback, max) {
+            Ok(b) => b,
+            Err(msg) => panic!("{msg} (adapter {})", self.ctx.info.name),
+        }
+    }
+
+    /// Keep the buffer pool within `bytes` of GPU memory: free buffers are released before
+    /// it grows past that, and a step whose live tensors alone need more fails with the
+    /// out-of-memory message. `None`: no limit but the device's. The default is the
+    /// `LANEGCN_GPU_MEMORY` setting if given (`memory_budget_from_env`), else none: wgpu 30
+    /// reports no adapter memory size to take a fraction of (only Vulkan and DX12 know a
+    /// budget, which `context::instance` has wgpu enforce as an out-of-memory error).
+    pub fn set_memory_budget(&mut self, bytes: Option<u64>) {
+        self.pool.set_budget(bytes);
+    }
+
+    /// Release the pool's free buffers (the live ones stay).
+    pub fn trim_pool(&mut self) {
+        self.sync();
+        self.pool.trim();
+    }
+
+    /// Restart the pool's peak counters (`PoolStats::peak_*`) from what it holds now.
+    pub fn reset_pool_peaks(&mut self) {
+        self.pool.reset_peaks();
     }
 
     pub(super) fn upload_u32(&mut self, data: &[u32]) -> GpuIdx {
@@ -411,6 +463,65 @@ impl GpuBackend {
         Ok(m)
     }
 
+    /// Build the compute pipeline of `entry` in `module` (the shader file `label`), with the
+    /// driver's complaint turned into an error naming the shader, the entry point and the
+    /// adapter. The translation of WGSL to the backend's language (SPIR-V, MSL, HLSL, GLSL)
+    /// and the driver's own compile happen here, not in `create_shader_module`: wgpu-core's
+    /// `Device::create_compute_pipeline` calls wgpu-hal's `create_compute_pipeline`, which runs
+    /// naga's writer and then the driver (`newComputePipelineStateWithFunction` on Metal, FXC
+    /// or DXC on DX12, `glLinkProgram` on GL). A failing translation or driver compile is
+    /// reported as `CreateComputePipelineError::Internal`, which wgpu-core 30 files under
+    /// `ErrorType::Internal` (wgpu-core/src/pipeline.rs), a missing entry point or a layout
+    /// mismatch as validation, an exhausted driver as out-of-memory: all three filters are
+    /// scoped, else wgpu's default handler panics with no hint of what to do.
+    /// `layout: None` derives the layout from the shader.
+    pub fn compile_pipeline(
+        &self,
+        label: &str,
+        module: &wgpu::ShaderModule,
+        entry: &str,
+        layout: Option<&wgpu::PipelineLayout>,
+    ) -> anyhow::Result<wgpu::ComputePipeline> {
+        let dev = &self.ctx.device;
+        // Scopes nest: popped in the reverse order of pushing.
+        let validation = dev.push_error_scope(wgpu::ErrorFilter::Validation);
+        let oom = dev.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let internal = dev.push_error_scope(wgpu::ErrorFilter::Internal);
+        let pipeline = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(entry),
+            layout,
+            module,
+            entry_point: Some(entry),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        let errors = [
+            pollster::block_on(internal.pop()),
+            pollster::block_on(oom.pop()),
+            pollster::block_on(validation.pop()),
+        ];
+        if let Some(e) = errors.into_iter().flatten().next() {
+            let e = match &e {
+                wgpu::Error::Validation { description, .. } => description.clone(),
+                other => other.to_string(),
+            };
+            let info = &self.ctx.info;
+            anyhow::bail!(
+                "GPU backend: the compute pipeline of entry point `{entry}` in shader {label} \
+                 failed to build on {} ({:?}, driver {} {}): {e}\n\
+                 The shader passes naga's validation, so the translation to this backend's \
+                 shading language or the driver's compiler rejects it: try another adapter or \
+                 backend (--adapter, WGPU_BACKEND=vulkan|metal|dx12|gl, see `lanegcn info`), an \
+                 updated driver, or --device cpu; please report the adapter and driver version.",
+                info.name,
+                info.backend,
+                info.driver,
+                info.driver_info
+            );
+        }
+        Ok(pipeline)
+    }
+
     /// The pipeline of `k`, with a bind group layout of the uniform at 0 and `k`'s slots.
     fn pipe(&mut self, k: &Kernel) -> Arc<Pipe> {
         if let Some(p) = self.pipes.get(&(k.shader, k.entry)) {
@@ -447,14 +558,9 @@ impl GpuBackend {
             bind_group_layouts: &[Some(&layout)],
             immediate_size: 0,
         });
-        let pipeline = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some(k.entry),
-            layout: Some(&pl),
-            module: &module,
-            entry_point: Some(k.entry),
-            compilation_options: Default::default(),
-            cache: None,
-        });
+        let pipeline = self
+            .compile_pipeline(k.shader.file(), &module, k.entry, Some(&pl))
+            .unwrap_or_else(|e| panic!("{e:#}"));
         let p = Arc::new(Pipe { pipeline, layout });
         self.pipes.insert((k.shader, k.entry), p.clone());
         p
