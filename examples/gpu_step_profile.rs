@@ -91,6 +91,17 @@ fn main() {
         be.sync();
         println!("step {i}: {:.2} s", t.elapsed().as_secs_f64());
     }
+    // The memory figure: what the pool held at its peak against the peak of what live
+    // tensors asked for (the floor of any allocator), over the three steps.
+    let st = be.pool_stats();
+    let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
+    println!(
+        "GPU memory: pool peak {:.1} MiB, live tensors peak {:.1} MiB ({:.2}x), {} buffers",
+        mib(st.peak_held_bytes),
+        mib(st.peak_live_bytes),
+        st.peak_held_bytes as f64 / st.peak_live_bytes.max(1) as f64,
+        st.buffers_created
+    );
     let k = be.kernel_timings();
     let total: f64 = k.iter().map(|k| k.total_ms).sum();
     println!(

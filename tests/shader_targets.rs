@@ -87,7 +87,11 @@ fn every_entry_point_translates_to_hlsl() {
             hlsl::Writer::new(&mut text, &opts, &pipe)
                 .write(&m, &info, None)
                 .unwrap_or_else(|e| panic!("{} {ep} -> HLSL: {e:?}", sh.file()));
-            assert!(text.contains("[numthreads("), "{} {ep}: no HLSL kernel", sh.file());
+            assert!(
+                text.contains("[numthreads("),
+                "{} {ep}: no HLSL kernel",
+                sh.file()
+            );
         }
     }
 }
@@ -120,7 +124,11 @@ fn every_entry_point_translates_to_glsl() {
                 )
                 .and_then(|mut w| w.write().map(|_| ()))
                 .unwrap_or_else(|e| panic!("{} {ep} -> GLSL {version:?}: {e:?}", sh.file()));
-                assert!(text.contains("void main()"), "{} {ep}: no GLSL main", sh.file());
+                assert!(
+                    text.contains("void main()"),
+                    "{} {ep}: no GLSL main",
+                    sh.file()
+                );
             }
         }
     }

@@ -116,8 +116,14 @@ impl GpuBackend {
             .chain((1..=rels.len()).filter(|&r| !rels[r - 1].idx.is_empty()))
             .collect();
         let per_rel = (n.max(1) * c * 4) as u64;
+        // Z, dZ and the transposed products live at once: under a memory budget each takes
+        // at most an eighth of it, so LaneConv's transients never crowd out the activations.
+        let z_cap = match self.pool_stats().budget {
+            Some(b) => self.max_binding().min(b / 8),
+            None => self.max_binding(),
+        };
         let max_parts = (self.max_binding() / (c * c * 4) as u64) as usize;
-        let g = ((self.max_binding() / per_rel) as usize)
+        let g = ((z_cap / per_rel) as usize)
             .min(max_parts)
             .clamp(1, kept.len());
         let mut chunks = Vec::new();

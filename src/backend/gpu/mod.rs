@@ -28,7 +28,8 @@ pub use matmul::GemmChoice;
 pub use norm::NormChoice;
 pub use pool::{size_class, PoolStats};
 pub use runtime::{
-    memory_budget_from_env, parse_bytes, GpuBackend, GpuIdx, GpuTensor, KernelTiming,
+    memory_budget_from_env, parse_bytes, timestamps_plausible, GpuBackend, GpuIdx, GpuTensor,
+    KernelTiming,
 };
 pub use shader::{prelude, Kernel, Params, ParamsLayout, Shader, Slot, SHARED_CONSTS, WG};
 

@@ -70,7 +70,9 @@ impl Drop for PoolBuf {
             p.live -= self.class;
             p.live_asked -= self.asked;
             // Over the budget (lowered meanwhile), a free buffer goes at once.
-            if p.budget.is_some_and(|b| p.live + p.free_bytes + self.class > b) {
+            if p.budget
+                .is_some_and(|b| p.live + p.free_bytes + self.class > b)
+            {
                 p.evicted_bytes += self.class;
                 // Dropped, not destroyed: wgpu frees it once submitted work is done with it.
                 drop(b);
@@ -231,7 +233,10 @@ impl Pool {
 
     /// Release every free buffer.
     pub fn trim(&self) {
-        self.inner.lock().expect("pool lock").evict_for(u64::MAX / 2, 0);
+        self.inner
+            .lock()
+            .expect("pool lock")
+            .evict_for(u64::MAX / 2, 0);
     }
 
     /// Restart the peak counters from what is held now.

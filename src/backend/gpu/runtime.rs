@@ -178,6 +178,8 @@ pub struct GpuBackend {
     param_stride: u64,
     dummy: wgpu::Buffer,
     timing: bool,
+    /// The adapter's timestamps proved unusable (see `add_timings`).
+    timestamps_broken: bool,
     timings: HashMap<&'static str, (u64, f64)>,
     /// A lower binding limit than the adapter's, if set (`set_binding_limit`).
     binding_limit: Option<u64>,
@@ -240,6 +242,7 @@ impl GpuBackend {
             param_stride,
             dummy,
             timing: false,
+            timestamps_broken: false,
             timings: HashMap::new(),
             binding_limit: None,
             n_dispatches: 0,
@@ -277,7 +280,7 @@ impl GpuBackend {
     /// Returns false, and stays off, when the adapter has no timestamp queries.
     pub fn set_timing(&mut self, on: bool) -> bool {
         self.flush();
-        self.timing = on && self.ctx.timestamps;
+        self.timing = on && self.ctx.timestamps && !self.timestamps_broken;
         self.timing
     }
 
@@ -813,6 +816,20 @@ impl GpuBackend {
         let ticks: Vec<u64> =
             bytemuck::cast_slice(&self.map_read(read, 16 * labels.len() as u64)).to_vec();
         let period = self.ctx.queue.get_timestamp_period() as f64;
+        // Some drivers (macOS's Metal on some GPUs) accept timestamp queries and resolve them
+        // to 0, or to values that do not increase: per-kernel times would read as 0 ms.
+        // Then timing turns off for good with a warning, and `set_timing` returns false, so
+        // callers fall back to wall-clock timing of whole steps.
+        if !labels.is_empty() && !timestamps_plausible(&ticks) {
+            eprintln!(
+                "warning: the timestamp queries of {} resolve to zero or do not increase; \
+                 per-kernel GPU timing is off, times are wall-clock",
+                self.ctx.info.name
+            );
+            self.timestamps_broken = true;
+            self.timing = false;
+            return;
+        }
         for (j, l) in labels.iter().enumerate() {
             let ns = ticks[2 * j + 1].saturating_sub(ticks[2 * j]) as f64 * period;
             let e = self.timings.entry(l).or_insert((0, 0.0));
@@ -942,6 +959,12 @@ impl GpuBackend {
             })
             .collect()
     }
+}
+
+/// Whether resolved (begin, end) timestamp pairs look like a clock: not all zero, and no
+/// pair ending before it begins.
+pub fn timestamps_plausible(ticks: &[u64]) -> bool {
+    ticks.iter().any(|&t| t != 0) && ticks.chunks(2).all(|p| p.len() < 2 || p[1] >= p[0])
 }
 
 impl Drop for GpuBackend {
