@@ -17,10 +17,29 @@ mkdir -p "$OUT"
 B=${LANEGCN_DIST:-dist}
 ADAPTER=${ADAPTER:-}
 aa=()
-[ -n "$ADAPTER" ] && aa=(--adapter "$ADAPTER")
+# The examples read WGPU_ADAPTER_NAME, the CLI --adapter: both get the same choice.
+if [ -n "$ADAPTER" ]; then
+  aa=(--adapter "$ADAPTER")
+  export WGPU_ADAPTER_NAME="$ADAPTER"
+fi
 # The whole script stays within BUDGET seconds (default 500):
 # a step gets its own limit or what is left, whichever is less, and is skipped below 15 s.
 BUDGET=${BUDGET:-500}
+# A time limit without GNU timeout (macOS has none): the command in the background, a
+# watchdog that kills it after $1 seconds. Plain bash 3.2 (no declare -A, no mapfile).
+run_limited() { # seconds, command...
+  local secs=$1
+  shift
+  "$@" &
+  local pid=$!
+  ( sleep "$secs" && kill -TERM "$pid" 2>/dev/null && sleep 5 && kill -KILL "$pid" 2>/dev/null ) &
+  local dog=$!
+  wait "$pid"
+  local rc=$?
+  kill "$dog" 2>/dev/null
+  wait "$dog" 2>/dev/null
+  return $rc
+}
 step() { # name, seconds, command...
   local name=$1 secs=$2
   shift 2
@@ -31,7 +50,7 @@ step() { # name, seconds, command...
   fi
   [ "$secs" -gt "$left" ] && secs=$left
   local t0=$SECONDS
-  timeout "$secs" "$@" >"$OUT/$name.txt" 2>&1
+  run_limited "$secs" "$@" >"$OUT/$name.txt" 2>&1
   echo "$name: rc $? in $((SECONDS - t0)) s" | tee -a "$OUT/summary.txt"
 }
 cat "$B/COMMIT" >"$OUT/summary.txt" 2>/dev/null
@@ -39,6 +58,13 @@ step nvidia-smi 20 nvidia-smi
 # Which Vulkan drivers the machine has (wgpu needs one for the GPU).
 step vulkan-icds 10 ls -la /usr/share/vulkan/icd.d /etc/vulkan/icd.d
 step info 60 "$B/lanegcn" info
+# No hardware adapter (only software ones, or none): the figures would be meaningless, so
+# stop here with the adapter list, unless ADAPTER names one on purpose.
+if [ -z "$ADAPTER" ] && ! grep -q '^--device gpu: adapter 0' "$OUT/info.txt"; then
+  echo "no hardware GPU adapter found; the adapters:" | tee -a "$OUT/summary.txt"
+  grep -A20 '^adapters' "$OUT/info.txt" | tee -a "$OUT/summary.txt"
+  exit 1
+fi
 # Training and forward throughput at batch 32 (the reference recipe's) of AV1-sized scenarios.
 step bench-bs32 150 "$B/lanegcn" bench --device gpu "${aa[@]}" --batch-size 32 --steps 10 --json
 step bench-bs32-table 120 "$B/lanegcn" bench --device gpu "${aa[@]}" --batch-size 32 --steps 5
