@@ -26,13 +26,10 @@ fn size_classes_waste_at_most_an_eighth_above_a_mebibyte() {
         );
         prev = c;
     }
-    // A 300 MB LaneConv product: 320 MiB, not 512 MiB.
-    assert_eq!(size_class(300_000_000, max), 320 * MIB);
+    // A 300 MB LaneConv product: 288 MiB, not 512 MiB.
+    assert_eq!(size_class(300_000_000, max), 288 * MIB);
     // Past the adapter's largest buffer: the exact size rounded to 256 B.
-    assert_eq!(
-        size_class(300_000_000, 300 * MIB),
-        300_000_000u64.div_ceil(256) * 256
-    );
+    assert_eq!(size_class(290_000_000, 295_000_000), 290_000_128);
 }
 
 #[test]
@@ -95,6 +92,8 @@ fn running_out_of_memory_says_what_was_asked_and_what_fits() {
     // The 8 MiB budget holds two thirds of the 12 MiB this step needs.
     assert!(msg.contains("about 66%"), "{msg}");
     drop(keep);
+    // The pending clear of `keep` holds its buffer until submitted.
+    be.sync();
     // Under the budget it works again.
     let t = be.zeros(&[1024 * 1024]);
     assert_eq!(be.download(&t).len(), 1024 * 1024);

@@ -95,7 +95,7 @@ pub(crate) struct Pool {
 const MIB: u64 = 1 << 20;
 
 /// Size classes: powers of two from 256 B to 1 MiB (few classes for the many small
-/// tensors), then eight steps per power of two (a 300 MB LaneConv product takes 320 MiB,
+/// tensors), then eight steps per power of two (a 300 MB LaneConv product takes 288 MiB,
 /// not 512 MiB); the exact size (rounded to 256 B) where a class would pass the adapter's
 /// largest buffer.
 pub fn size_class(bytes: u64, max: u64) -> u64 {
