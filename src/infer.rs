@@ -17,7 +17,7 @@ pub struct BatchOutput<'a> {
     pub off: Vec<f32>,
     /// Mode scores (logits) `[actors, K]`.
     pub cls: Vec<f32>,
-    /// The batch's loss, when asked for.
+    /// The batch's loss, when asked for; NaN when no actor of the batch has a future.
     pub loss: Option<f64>,
 }
 
@@ -44,7 +44,12 @@ pub fn forward_batches<'a, B: Backend>(
             let (terms, _, _) =
                 be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
             let terms: Vec<f64> = be.download(&terms).iter().map(|&v| v as f64).collect();
-            loss_from_terms(&terms)
+            // A batch without any actor's future has no loss (not a perfect 0).
+            if terms[1] == 0.0 && terms[3] == 0.0 {
+                f64::NAN
+            } else {
+                loss_from_terms(&terms)
+            }
         });
         let off = be.download(fw.tape.val(fw.off));
         let cls = be.download(fw.tape.val(fw.cls));
@@ -57,7 +62,8 @@ pub fn forward_batches<'a, B: Backend>(
     }
 }
 
-/// Agent predictions of `scenarios` and the mean batch loss.
+/// Agent predictions of `scenarios` and the mean loss of the batches that have a future (NaN
+/// when none has).
 pub fn predict<B: Backend>(
     be: &mut B,
     model: &LaneGcn<B>,
@@ -69,8 +75,10 @@ pub fn predict<B: Backend>(
     let mut preds = Vec::with_capacity(scenarios.len());
     let (mut loss_sum, mut nb) = (0.0, 0usize);
     forward_batches(be, model, cfg, scenarios, batch_size, true, |o| {
-        loss_sum += o.loss.unwrap_or(f64::NAN);
-        nb += 1;
+        if let Some(l) = o.loss.filter(|l| !l.is_nan()) {
+            loss_sum += l;
+            nb += 1;
+        }
         preds.extend(agent_predictions(
             &o.off,
             &o.cls,
@@ -79,7 +87,12 @@ pub fn predict<B: Backend>(
             mc.pred_steps,
         ));
     });
-    (preds, loss_sum / nb.max(1) as f64)
+    let loss = if nb == 0 {
+        f64::NAN
+    } else {
+        loss_sum / nb as f64
+    };
+    (preds, loss)
 }
 
 /// Agent predictions (modes sorted by score, world frame) of a forward pass.

@@ -19,4 +19,5 @@ pub mod plot;
 pub mod precision;
 pub mod predict;
 pub mod reference_check;
+pub mod submission_av1;
 pub mod train;

@@ -14,7 +14,11 @@ pub struct AgentPred {
 /// Running sums of the metrics over scenarios.
 #[derive(Clone, Debug, Default)]
 pub struct MetricSums {
+    /// Agents scored (their full future is present).
     pub n: usize,
+    /// Agents not scored: no future step at all (a test split), or only part of it.
+    pub no_future: usize,
+    pub partial_future: usize,
     ade1: f64,
     fde1: f64,
     mr1: f64,
@@ -42,24 +46,27 @@ pub struct Metrics {
 pub const MISS_M: f64 = 2.0;
 
 impl MetricSums {
-    /// Add one agent: `gt[t]` with validity `has[t]`. ADE averages the valid steps; FDE is the
-    /// error at the last valid step. Agents without a valid future are not counted.
-    pub fn add(&mut self, p: &AgentPred, gt: &[[f64; 2]], has: &[bool]) {
-        let Some(last) = has.iter().rposition(|&h| h) else {
-            return;
-        };
+    /// Add one agent: `gt[t]` with validity `has[t]`. Only an agent whose whole future is
+    /// present is scored (as the official tools do: they take the full ground-truth horizon);
+    /// the others are counted as not scored, so data without a future never scores as perfect.
+    /// Returns whether the agent was scored.
+    pub fn add(&mut self, p: &AgentPred, gt: &[[f64; 2]], has: &[bool]) -> bool {
+        if !has.iter().any(|&h| h) {
+            self.no_future += 1;
+            return false;
+        }
+        if !has.iter().all(|&h| h) {
+            self.partial_future += 1;
+            return false;
+        }
+        let last = gt.len() - 1;
         let err = |m: &Vec<[f64; 2]>| {
-            let mut s = 0.0;
-            let mut c = 0usize;
-            for t in 0..gt.len() {
-                if has[t] {
-                    s += ((m[t][0] - gt[t][0]).powi(2) + (m[t][1] - gt[t][1]).powi(2)).sqrt();
-                    c += 1;
-                }
-            }
+            let s: f64 = (0..gt.len())
+                .map(|t| ((m[t][0] - gt[t][0]).powi(2) + (m[t][1] - gt[t][1]).powi(2)).sqrt())
+                .sum();
             let f =
                 ((m[last][0] - gt[last][0]).powi(2) + (m[last][1] - gt[last][1]).powi(2)).sqrt();
-            (s / c as f64, f)
+            (s / gt.len() as f64, f)
         };
         let errs: Vec<(f64, f64)> = p.modes.iter().map(err).collect();
         let (a1, f1) = errs[0];
@@ -76,12 +83,13 @@ impl MetricSums {
         self.ade6 += a6;
         self.fde6 += f6;
         self.mr6 += (f6 > MISS_M) as u8 as f64;
-        let pb = p.probs.as_ref().map(|pr| pr[best]).unwrap_or(1.0);
-        self.brier6 += f6 + (1.0 - pb).powi(2);
+        self.brier6 += f6 + (1.0 - brier_probability(p, k, best)).powi(2);
+        true
     }
 
+    /// The metric means; NaN when no agent was scored (never a perfect 0).
     pub fn finish(&self, with_brier: bool) -> Metrics {
-        let n = self.n.max(1) as f64;
+        let n = if self.n == 0 { f64::NAN } else { self.n as f64 };
         Metrics {
             minADE1: self.ade1 / n,
             minFDE1: self.fde1 / n,
@@ -92,6 +100,20 @@ impl MetricSums {
             brierFDE6: with_brier.then_some(self.brier6 / n),
         }
     }
+}
+
+/// The probability brier-minFDE charges to mode `best` of the first `k`. As argoverse-api's
+/// `get_displacement_errors_and_miss_rate` (argoverse/evaluation/eval_forecasting.py) does with
+/// `forecasted_probabilities`: keep the `k` most probable modes (ours are sorted best first),
+/// divide each by their sum (normalised per sequence), and add `(1 - p)^2` of the min-FDE mode
+/// to its FDE. av2's `compute_brier_fde` is the same on its (already normalised) K = 6.
+/// A predictor without scores (the baselines) is charged nothing (p = 1).
+fn brier_probability(p: &AgentPred, k: usize, best: usize) -> f64 {
+    let Some(pr) = p.probs.as_ref() else {
+        return 1.0;
+    };
+    let sum: f64 = pr[..k.min(pr.len())].iter().sum();
+    pr[best] / sum
 }
 
 /// Softmax of raw scores (for brier-minFDE).

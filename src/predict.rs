@@ -1,6 +1,8 @@
 //! `lanegcn predict`: the K trajectories of each scenario's agent (world frame, modes sorted by
-//! score) with their raw scores and softmax probabilities, written as JSON or, for Argoverse 2,
-//! as the official submission parquet table.
+//! score) with their raw scores and softmax probabilities, written as JSON or as a leaderboard
+//! submission: the Argoverse 2 parquet table, or the Argoverse 1 h5 file (cargo feature `hdf5`).
+//! A submission covers every scenario of the source or is not written (`--allow-partial` to
+//! write one anyway); every file is written atomically.
 //!
 //! JSON schema (see README, "Predictions"):
 //! `{"format": "lanegcn-predictions-v1", "frame": "world", "num_modes": K, "pred_steps": T,
@@ -37,6 +39,9 @@ pub struct ScenarioPred {
     pub city: String,
     /// The agent's track id (`Scenario::track_ids[0]`), null when the source has none.
     pub track_id: Option<String>,
+    /// The Argoverse 1 integer sequence id (the CSV's name), absent for other sources.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sequence_id: Option<i64>,
     pub modes: Vec<ModePred>,
 }
 
@@ -130,8 +135,17 @@ fn scenario_pred(s: &Scenario, p: AgentPred, cls: &[f32]) -> ScenarioPred {
         id: s.id.clone(),
         city: s.city.clone(),
         track_id: s.track_ids.first().cloned(),
+        sequence_id: (s.obs_steps == 20)
+            .then(|| av1_sequence_id(&s.id))
+            .flatten(),
         modes,
     }
+}
+
+/// The integer sequence id of an Argoverse 1 scenario id (`1234.csv`, `1234` or a path to it).
+pub fn av1_sequence_id(id: &str) -> Option<i64> {
+    let name = Path::new(id).file_name()?.to_str()?;
+    name.strip_suffix(".csv").unwrap_or(name).parse().ok()
 }
 
 /// Build the model from `params` and predict.
@@ -151,20 +165,82 @@ pub fn predict_with_params<B: Backend>(
 pub enum OutputKind {
     Json,
     Av2Parquet,
+    Av1H5,
+}
+
+impl OutputKind {
+    /// The kind a file name asks for: `.parquet`, `.h5`, anything else JSON.
+    pub fn of(path: &Path) -> Self {
+        match path.extension().and_then(|e| e.to_str()) {
+            Some(e) if e.eq_ignore_ascii_case("parquet") => OutputKind::Av2Parquet,
+            Some(e) if e.eq_ignore_ascii_case("h5") => OutputKind::Av1H5,
+            _ => OutputKind::Json,
+        }
+    }
+
+    /// A leaderboard submission: it must cover the whole test set.
+    pub fn is_submission(self) -> bool {
+        self != OutputKind::Json
+    }
+
+    pub fn describe(self) -> &'static str {
+        match self {
+            OutputKind::Json => "JSON",
+            OutputKind::Av2Parquet => "AV2 submission parquet",
+            OutputKind::Av1H5 => "AV1 submission h5",
+        }
+    }
+}
+
+/// An error when a submission would miss scenarios the source has (they failed to load),
+/// unless `allow_partial`: the leaderboard takes a complete file, and a partial one silently
+/// scores the missing sequences as failures.
+pub fn require_complete(
+    path: &Path,
+    skipped: &crate::data::SkipReport,
+    allow_partial: bool,
+) -> Result<()> {
+    if skipped.skipped.is_empty() || allow_partial || !OutputKind::of(path).is_submission() {
+        return Ok(());
+    }
+    let mut names = String::new();
+    for (item, why) in skipped.skipped.iter().take(20) {
+        names += &format!("\n  {item}: {why}");
+    }
+    if skipped.skipped.len() > 20 {
+        names += &format!("\n  … and {} more", skipped.skipped.len() - 20);
+    }
+    bail!(
+        "{}: not written: {} of {} scenarios could not be loaded, so the submission would be incomplete (pass --allow-partial to write it anyway):{names}",
+        path.display(),
+        skipped.skipped.len(),
+        skipped.total
+    )
 }
 
 /// Write predictions: the AV2 submission parquet when `av2` (scenario.obs_steps == 50) and the
-/// file ends in `.parquet`, JSON otherwise. A `.parquet` name for non-AV2 data is an error.
+/// file ends in `.parquet`, the AV1 submission h5 for `.h5` on AV1 data, JSON otherwise. A
+/// submission name for the other dataset is an error.
 pub fn write_predictions(
     path: &Path,
     cfg: &Config,
     preds: &[ScenarioPred],
     av2: bool,
 ) -> Result<OutputKind> {
-    let parquet = path
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("parquet"));
-    if parquet {
+    let kind = OutputKind::of(path);
+    if kind == OutputKind::Av1H5 {
+        if av2 || cfg.model.obs_steps != 20 || cfg.model.pred_steps != 30 {
+            bail!(
+                "{}: the h5 output is the Argoverse 1 submission (20 observed, 30 predicted steps); this model has {}/{}: use .parquet for Argoverse 2 or a .json file",
+                path.display(),
+                cfg.model.obs_steps,
+                cfg.model.pred_steps
+            );
+        }
+        crate::submission_av1::write_av1_h5(path, preds)?;
+        return Ok(kind);
+    }
+    if kind == OutputKind::Av2Parquet {
         if !av2 {
             bail!(
                 "{}: the parquet output is the Argoverse 2 submission table (50 observed steps); this model observes {} steps: use a .json file",

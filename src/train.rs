@@ -123,6 +123,11 @@ pub fn train<B: Backend>(
             train.len()
         );
     }
+    // Data without a future would train and validate to a "perfect" loss of 0.
+    crate::eval::require_targets(train, "training data")?;
+    if let Some(v) = val {
+        crate::eval::require_future(v, "validation data")?;
+    }
     if opts.init.is_some() && opts.resume.is_some() {
         bail!("--init and --resume exclude each other: --resume continues a run, --init starts one from given weights");
     }
@@ -527,6 +532,7 @@ impl<'a, B: Backend> Run<'a, B> {
         line["epoch"] = (self.prog.epoch).into();
         line["loss"] = vloss.into();
         line["scenarios"] = val.len().into();
+        line["scored"] = crate::eval::Coverage::of(val).scored.into();
         self.log.write(line)?;
         if self.opts.progress {
             eprintln!(

@@ -212,7 +212,7 @@ fn split_validation_matches_one_process() {
     let bs = 4;
     let mut be = CpuBackend::<f32>::new();
     let model = LaneGcn::new(&mut be, &cfg.model, &init);
-    let (p1, l1) = lanegcn::train::predict(&mut be, &model, &cfg, &val, bs);
+    let (p1, l1) = lanegcn::infer::predict(&mut be, &model, &cfg, &val, bs);
     let outs: Vec<_> = std::thread::scope(|s| {
         let hs: Vec<_> = dist::threads::group(3)
             .into_iter()

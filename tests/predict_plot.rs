@@ -163,6 +163,7 @@ fn av2_predictions_write_the_submission_parquet() {
                 id: s.id.clone(),
                 city: s.city.clone(),
                 track_id: s.track_ids.first().cloned(),
+                sequence_id: None,
                 modes: (0..k)
                     .map(|m| predict::ModePred {
                         score: scores[m],
@@ -469,4 +470,106 @@ fn cli_predict_and_plot_on_synthetic_scenarios() {
         stdout.contains(&format!("plotted scenario {id} ")),
         "{stdout}"
     );
+}
+
+/// Copies of the shared AV2 val scenarios, the second one without its map JSON.
+fn av2_val_missing_a_map(dir: &Path) -> (String, String) {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/argoverse2/val");
+    let mut ids: Vec<String> = std::fs::read_dir(&src)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    ids.sort();
+    for id in &ids {
+        std::fs::create_dir_all(dir.join(id)).unwrap();
+        for f in std::fs::read_dir(src.join(id)).unwrap() {
+            let f = f.unwrap();
+            let name = f.file_name().into_string().unwrap();
+            if id == &ids[1] && name.ends_with(".json") {
+                continue;
+            }
+            std::fs::copy(f.path(), dir.join(id).join(name)).unwrap();
+        }
+    }
+    (ids[0].clone(), ids[1].clone())
+}
+
+#[test]
+fn a_submission_missing_scenarios_is_not_written_without_allow_partial() {
+    let dir = tmp("partial");
+    let data_dir = dir.join("val");
+    let (_, missing) = av2_val_missing_a_map(&data_dir);
+    let ck = dir.join("m.safetensors");
+    save_checkpoint(&tiny(50, 60), &ck);
+    let out = dir.join("sub.parquet");
+    let data = format!("av2:{}", data_dir.display());
+    let args = [
+        "predict",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--data",
+        &data,
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let (ok, _, err) = cli(&args);
+    assert!(!ok, "a partial submission must fail by default");
+    assert!(
+        err.contains("not written") && err.contains(&missing) && err.contains("--allow-partial"),
+        "{err}"
+    );
+    // Nothing under the final name, and no temp file left behind.
+    let left: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.contains("sub"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+
+    // Asked for explicitly, the partial file is written (one scenario), with a warning.
+    let mut partial = args.to_vec();
+    partial.push("--allow-partial");
+    let (ok, _, err) = cli(&partial);
+    assert!(ok, "{err}");
+    assert!(err.contains("partial output"), "{err}");
+    let rows = predict::read_av2_parquet(&out).unwrap();
+    assert_eq!(rows.len(), tiny(50, 60).model.num_modes);
+
+    // A JSON file is not a submission: written without the flag.
+    let json = dir.join("p.json");
+    let mut j = args.to_vec();
+    j[6] = json.to_str().unwrap();
+    let (ok, _, err) = cli(&j);
+    assert!(ok, "{err}");
+}
+
+#[test]
+fn h5_output_without_the_feature_says_how_to_build_it() {
+    if cfg!(feature = "hdf5") {
+        return;
+    }
+    let dir = tmp("h5nofeat");
+    let ck = dir.join("m.safetensors");
+    save_checkpoint(&tiny(20, 30), &ck);
+    let out = dir.join("sub.h5");
+    let data = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../shared/data/argoverse1/forecasting_sample"
+    );
+    let data = format!("av1:{data}");
+    let (ok, _, err) = cli(&[
+        "predict",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--data",
+        &data,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    assert!(
+        err.contains("--features hdf5") && err.contains("libhdf5-dev"),
+        "{err}"
+    );
+    assert!(!out.exists());
 }

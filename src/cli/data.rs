@@ -3,7 +3,7 @@
 use anyhow::{bail, Context, Result};
 use lanegcn::config::Config;
 use lanegcn::data::source::{DataSource, LoadOptions};
-use lanegcn::data::Scenario;
+use lanegcn::data::{Scenario, SkipReport};
 use std::path::PathBuf;
 
 #[derive(clap::Args, Clone, Debug)]
@@ -85,6 +85,15 @@ pub fn source(
 /// The scenarios of `src` (at most `limit`), reporting what was skipped; an error when none
 /// loads or their horizons differ from the model's.
 pub fn load(src: &DataSource, limit: Option<usize>, cfg: &Config) -> Result<Vec<Scenario>> {
+    Ok(load_report(src, limit, cfg)?.0)
+}
+
+/// [`load`], with the report of what was skipped.
+pub fn load_report(
+    src: &DataSource,
+    limit: Option<usize>,
+    cfg: &Config,
+) -> Result<(Vec<Scenario>, SkipReport)> {
     let t = std::time::Instant::now();
     let (sc, rep) = src.load_scenarios(&LoadOptions {
         limit,
@@ -103,7 +112,7 @@ pub fn load(src: &DataSource, limit: Option<usize>, cfg: &Config) -> Result<Vec<
             s.id, s.obs_steps, s.pred_steps, cfg.model.obs_steps, cfg.model.pred_steps
         );
     }
-    Ok(sc)
+    Ok((sc, rep))
 }
 
 /// Load options for the model's number of scales and no limit.

@@ -1,12 +1,12 @@
 //! The commands that run a trained model: `eval`, `predict`, `plot`, and `plot-run` next to
 //! them.
 
-use super::data::{load, load_options, DataArgs};
+use super::data::{load, load_options, load_report, DataArgs};
 use super::device::{open_device, with_backend, DeviceArgs, OnSoftware};
 use anyhow::Result;
 use lanegcn::checkpoint::Checkpoint;
 use lanegcn::config::Config;
-use lanegcn::predict::{predict_with_params, write_predictions, OutputKind};
+use lanegcn::predict::{predict_with_params, require_complete, write_predictions};
 use std::path::PathBuf;
 
 /// Batch size of the inference commands.
@@ -39,6 +39,7 @@ impl EvalArgs {
         let cfg = ck.config.clone();
         let src = self.data.source_with(self.data.scenarios.or(Some(512)))?;
         let set = load(&src, self.limit, &cfg)?;
+        lanegcn::eval::require_future(&set, &format!("data {src}"))?;
         let mut dev = open_device(&self.device, OnSoftware::UseCpu)?;
         let bs = self.batch.batch_size;
         let report = with_backend!(&mut dev, |be| {
@@ -65,9 +66,13 @@ pub struct PredictArgs {
     batch: BatchArgs,
     #[arg(long)]
     limit: Option<usize>,
-    /// Output file: .json, or .parquet (AV2 submission table; AV2 data only).
+    /// Output file: .json, .parquet (AV2 submission table; AV2 data only) or .h5 (AV1
+    /// submission; AV1 data only, needs the `hdf5` build feature).
     #[arg(long)]
     out: PathBuf,
+    /// Write a submission (.parquet, .h5) even when some scenarios of the source failed to load.
+    #[arg(long)]
+    allow_partial: bool,
 }
 
 impl PredictArgs {
@@ -77,7 +82,9 @@ impl PredictArgs {
         // A bare `synthetic` predicts 100 scenarios; `synthetic:N` keeps its N.
         let d = &self.data;
         let src = d.source_with(d.scenarios.or((d.data == "synthetic").then_some(100)))?;
-        let set = load(&src, self.limit, &cfg)?;
+        let (set, skipped) = load_report(&src, self.limit, &cfg)?;
+        // Refuse before the forward pass: a submission is complete or it is not written.
+        require_complete(&self.out, &skipped, self.allow_partial)?;
         let mut dev = open_device(&self.device, OnSoftware::UseCpu)?;
         let bs = self.batch.batch_size;
         let preds = with_backend!(&mut dev, |be| {
@@ -92,12 +99,15 @@ impl PredictArgs {
             cfg.model.pred_steps,
             set.len(),
             self.out.display(),
-            if kind == OutputKind::Av2Parquet {
-                "AV2 submission parquet"
-            } else {
-                "JSON"
-            }
+            kind.describe()
         );
+        if !skipped.skipped.is_empty() {
+            eprintln!(
+                "warning: partial output: {} of {} scenarios were skipped",
+                skipped.skipped.len(),
+                skipped.total
+            );
+        }
         Ok(())
     }
 }

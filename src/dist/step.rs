@@ -98,7 +98,7 @@ pub fn predict<B: Backend>(
             local = be.download(&terms).iter().map(|&v| v as f64).collect();
             let off = be.download(fw.tape.val(fw.off));
             let cls = be.download(fw.tape.val(fw.cls));
-            mine.extend(crate::train::agent_predictions(
+            mine.extend(crate::infer::agent_predictions(
                 &off,
                 &cls,
                 &refs,
