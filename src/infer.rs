@@ -62,7 +62,12 @@ fn forward_one<B: Backend>(
     let loss = with_loss.then(|| {
         let (terms, _, _) = be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
         let terms: Vec<f64> = be.download(&terms).iter().map(|&v| v as f64).collect();
-        loss_from_terms(&terms)
+        // A batch without any actor's future has no loss (NaN, not a perfect 0).
+        if terms[1] == 0.0 && terms[3] == 0.0 {
+            f64::NAN
+        } else {
+            loss_from_terms(&terms)
+        }
     });
     let off = be.download(fw.tape.val(fw.off));
     let cls = be.download(fw.tape.val(fw.cls));
@@ -118,8 +123,10 @@ pub fn evaluate_set<B: Backend>(
     let mut m = MetricSums::default();
     let (mut loss_sum, mut nb) = (0.0, 0usize);
     forward_set(be, model, cfg, set, batch_size, pipe, |sc, o| {
-        loss_sum += o.loss.unwrap_or(f64::NAN);
-        nb += 1;
+        if let Some(l) = o.loss.filter(|l| !l.is_nan()) {
+            loss_sum += l;
+            nb += 1;
+        }
         let preds = agent_predictions(&o.off, &o.cls, sc, mc.num_modes, mc.pred_steps);
         for (p, s) in preds.iter().zip(sc) {
             let (gt, has) = agent_truth(s);
@@ -127,7 +134,7 @@ pub fn evaluate_set<B: Backend>(
         }
         Ok(())
     })?;
-    Ok((m.finish(mc.obs_steps == 50), loss_sum / nb.max(1) as f64))
+    Ok((m.finish(mc.obs_steps == 50), mean_loss(loss_sum, nb)))
 }
 
 /// Agent predictions of `scenarios` and the mean batch loss.
@@ -142,8 +149,10 @@ pub fn predict<B: Backend>(
     let mut preds = Vec::with_capacity(scenarios.len());
     let (mut loss_sum, mut nb) = (0.0, 0usize);
     forward_batches(be, model, cfg, scenarios, batch_size, true, |o| {
-        loss_sum += o.loss.unwrap_or(f64::NAN);
-        nb += 1;
+        if let Some(l) = o.loss.filter(|l| !l.is_nan()) {
+            loss_sum += l;
+            nb += 1;
+        }
         preds.extend(agent_predictions(
             &o.off,
             &o.cls,
@@ -152,7 +161,16 @@ pub fn predict<B: Backend>(
             mc.pred_steps,
         ));
     });
-    (preds, loss_sum / nb.max(1) as f64)
+    (preds, mean_loss(loss_sum, nb))
+}
+
+/// The mean loss of the batches that had a future; NaN when none had (never a perfect 0).
+fn mean_loss(sum: f64, batches: usize) -> f64 {
+    if batches == 0 {
+        f64::NAN
+    } else {
+        sum / batches as f64
+    }
 }
 
 /// Agent predictions (modes sorted by score, world frame) of a forward pass.
