@@ -26,6 +26,13 @@ pub struct Progress {
     pub skipped_batches: usize,
     /// Scenarios per batch of the run (part of its data order; absent in older checkpoints).
     pub batch_size: Option<usize>,
+    /// The number of data-parallel ranks that wrote it (1 for files without the field).
+    #[serde(default = "one_rank")]
+    pub ranks: usize,
+}
+
+fn one_rank() -> usize {
+    1
 }
 
 /// Everything a checkpoint holds.

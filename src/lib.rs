@@ -20,4 +20,5 @@ pub mod precision;
 pub mod predict;
 pub mod reference_check;
 pub mod run_dir;
+pub mod submission_av1;
 pub mod train;

@@ -4,11 +4,12 @@
 use crate::backend::{AdamParams, Backend};
 use crate::checkpoint::{Checkpoint, Progress};
 use crate::config::Config;
-use crate::data::augment::{rotate_scenario, rotation_angle};
 use crate::data::batch::Batch;
+use crate::data::pipeline::{prepare, run_ordered, PipelineOptions, Rotation, ScenarioSet};
 use crate::data::Scenario;
+use crate::dist::{self, Collective, Single};
 use crate::guard::guarded;
-use crate::infer::{evaluate_preds, predict};
+use crate::infer::evaluate_set;
 use crate::loss::loss_from_terms;
 use crate::metrics::Metrics;
 use crate::model::{DevBatch, LaneGcn, ParamSet};
@@ -100,13 +101,16 @@ pub fn epoch_order(n: usize, seed: u64, epoch: usize) -> Vec<usize> {
     idx
 }
 
+/// The metrics log; `None` on ranks other than 0, which write nothing.
 struct Log {
-    f: std::fs::File,
+    f: Option<std::fs::File>,
 }
 impl Log {
     fn write(&mut self, v: serde_json::Value) -> Result<()> {
-        writeln!(self.f, "{v}").context("writing metrics.jsonl")?;
-        self.f.flush()?;
+        if let Some(f) = &mut self.f {
+            writeln!(f, "{v}").context("writing metrics.jsonl")?;
+            f.flush()?;
+        }
         Ok(())
     }
 }
@@ -119,29 +123,94 @@ pub fn train<B: Backend>(
     train: &[Scenario],
     val: Option<&[Scenario]>,
 ) -> Result<TrainSummary> {
+    train_with(be, cfg, opts, train, val, &Single)
+}
+
+/// `train` as one rank of a data-parallel job (`coll`; see `dist`) on in-memory scenarios.
+pub fn train_with<B: Backend>(
+    be: &mut B,
+    cfg: &Config,
+    opts: &TrainOptions,
+    train: &[Scenario],
+    val: Option<&[Scenario]>,
+    coll: &dyn Collective,
+) -> Result<TrainSummary> {
+    // Scenes held in memory are checked here; the CLI checks what it loads, and a streamed
+    // cache holds what `preprocess` accepted.
+    for s in train.iter().chain(val.unwrap_or_default()) {
+        crate::model::lanegcn::check_scene_size(s, &cfg.model)?;
+    }
+    let val = val.as_ref().map(|v| v as &dyn ScenarioSet);
+    train_dist(
+        be,
+        cfg,
+        opts,
+        &PipelineOptions::default(),
+        &train,
+        val,
+        coll,
+    )
+}
+
+/// [`train`] on scenario sets (in memory or streamed from a cache), with batches prepared by
+/// the pipeline `pipe`.
+pub fn train_sets<B: Backend>(
+    be: &mut B,
+    cfg: &Config,
+    opts: &TrainOptions,
+    pipe: &PipelineOptions,
+    train: &dyn ScenarioSet,
+    val: Option<&dyn ScenarioSet>,
+) -> Result<TrainSummary> {
+    train_dist(be, cfg, opts, pipe, train, val, &Single)
+}
+
+/// The training loop: scenario sets, the batch pipeline and one rank of a data-parallel job
+/// (`opts.batch_size` is the global batch; each rank steps on its share, the gradients are
+/// summed over the ranks, and only rank 0 writes the run directory and the progress bar).
+pub fn train_dist<B: Backend>(
+    be: &mut B,
+    cfg: &Config,
+    opts: &TrainOptions,
+    pipe: &PipelineOptions,
+    train: &dyn ScenarioSet,
+    val: Option<&dyn ScenarioSet>,
+    coll: &dyn Collective,
+) -> Result<TrainSummary> {
     let bs = opts.batch_size.max(1);
+    let share = dist::batch_share(bs, coll.rank(), coll.size())?;
     if train.len() < bs {
         bail!(
             "{} training scenarios are fewer than one batch of {bs}",
             train.len()
         );
     }
+    // Data without a future would train and validate to a "perfect" loss of 0.
+    crate::eval::require_targets(train, "training data")?;
+    if let Some(v) = val {
+        crate::eval::require_future(v, "validation data")?;
+    }
     if opts.init.is_some() && opts.resume.is_some() {
         bail!("--init and --resume exclude each other: --resume continues a run, --init starts one from given weights");
     }
-    for s in train.iter().chain(val.unwrap_or_default()) {
-        crate::model::lanegcn::check_scene_size(s, &cfg.model)?;
-    }
     // The resume is checked before anything in the run directory is touched.
-    let state = initial_state(cfg, opts, bs)?;
-    let log = open_run_dir(cfg, opts, &state.progress)?;
-    let mut run = Run::new(be, cfg, opts, state, log);
-    preflight(be, &run.model, cfg, opts, train, bs)?;
+    let mut state = initial_state(cfg, opts, bs)?;
+    if opts.resume.is_some() {
+        dist::check_resume_ranks(&mut state.progress.ranks, coll);
+    }
+    state.progress.ranks = coll.size();
+    let log = if coll.rank() == 0 {
+        open_run_dir(cfg, opts, &state.progress)?
+    } else {
+        Log { f: None }
+    };
+    let mut run = Run::new(be, cfg, opts, state, log, coll, share.clone());
+    preflight(be, &run.model, cfg, opts, train, bs, share)?;
     while run.prog.epoch < opts.epochs {
-        if !run.epoch(be, train, bs)? {
+        if !run.epoch(be, train, bs, pipe)? {
             break;
         }
-        run.end_epoch(be, val, bs)?;
+        run.end_epoch(be, val, bs, pipe)?;
     }
     if opts.max_steps.is_some() && run.prog.epoch < opts.epochs {
         run.save(be, "last.safetensors")?;
@@ -178,11 +247,13 @@ fn open_run_dir(cfg: &Config, opts: &TrainOptions, prog: &Progress) -> Result<Lo
         serde_json::to_string_pretty(cfg)?.as_bytes(),
     )?;
     Ok(Log {
-        f: std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(opts.out.join("metrics.jsonl"))
-            .context("opening metrics.jsonl")?,
+        f: Some(
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(opts.out.join("metrics.jsonl"))
+                .context("opening metrics.jsonl")?,
+        ),
     })
 }
 
@@ -239,30 +310,35 @@ fn initial_state(cfg: &Config, opts: &TrainOptions, bs: usize) -> Result<Initial
         progress: Progress {
             seed: opts.seed,
             batch_size: Some(bs),
+            ranks: 1,
             ..Default::default()
         },
     })
 }
 
 /// One forward + backward on the batch of the `bs` largest scenarios (by lane nodes and
-/// actor pairs, which the largest tensors scale with), so a device too small for this batch size fails
-/// now, with advice, and not hours into the run.
+/// actor pairs, which the largest tensors scale with), so a device too small for this batch
+/// size fails now, with advice, and not hours into the run. A rank tries its `share` of that
+/// batch.
 fn preflight<B: Backend>(
     be: &mut B,
     model: &LaneGcn<B>,
     cfg: &Config,
     opts: &TrainOptions,
-    train: &[Scenario],
+    train: &dyn ScenarioSet,
     bs: usize,
+    share: std::ops::Range<usize>,
 ) -> Result<()> {
     let mc = &cfg.model;
     let mut by_size: Vec<usize> = (0..train.len()).collect();
-    // The largest tensors scale with the lane nodes and the A2A pairs (up to actors²).
-    by_size.sort_by_key(|&i| {
-        let s = &train[i];
-        std::cmp::Reverse(s.graph.num_nodes + s.num_actors * s.num_actors)
-    });
-    let refs: Vec<&Scenario> = by_size[..bs].iter().map(|&i| &train[i]).collect();
+    // The largest tensors scale with the lane nodes and the A2A pairs (up to actors²); a
+    // streamed set knows its node counts without decoding, so only those rank it there.
+    by_size.sort_by_key(|&i| std::cmp::Reverse(train.num_nodes(i) + train.pair_weight(i)));
+    let held = by_size[share]
+        .iter()
+        .map(|&i| train.get(i))
+        .collect::<Result<Vec<_>>>()?;
+    let refs: Vec<&Scenario> = held.iter().map(|s| s.as_ref()).collect();
     guarded(|| {
         let batch = Batch::new(&refs, mc);
         let bt = DevBatch::upload(be, &batch, mc);
@@ -279,24 +355,6 @@ fn preflight<B: Backend>(
                 None => String::new(),
             }
         )
-    })
-}
-
-/// The batch's scenarios rotated by the augmentation, when it is on. The angles depend on
-/// (seed, epoch, batch, slot) only, so resuming draws the same ones.
-fn rotated(
-    cfg: &Config,
-    seed: u64,
-    epoch: usize,
-    bi: usize,
-    refs: &[&Scenario],
-) -> Option<Vec<Scenario>> {
-    let deg = cfg.augment.rot_deg;
-    (deg > 0.0).then(|| {
-        refs.iter()
-            .enumerate()
-            .map(|(slot, s)| rotate_scenario(s, rotation_angle(seed, epoch, bi, slot, deg)))
-            .collect()
     })
 }
 
@@ -325,10 +383,21 @@ struct Run<'a, B: Backend> {
     /// Batches skipped by this invocation, and the last one (position and scenarios).
     skipped_here: usize,
     last_skipped: String,
+    coll: &'a dyn Collective,
+    /// This rank's slots of every global batch.
+    share: std::ops::Range<usize>,
 }
 
 impl<'a, B: Backend> Run<'a, B> {
-    fn new(be: &mut B, cfg: &'a Config, opts: &'a TrainOptions, s: InitialState, log: Log) -> Self {
+    fn new(
+        be: &mut B,
+        cfg: &'a Config,
+        opts: &'a TrainOptions,
+        s: InitialState,
+        log: Log,
+        coll: &'a dyn Collective,
+        share: std::ops::Range<usize>,
+    ) -> Self {
         let model = LaneGcn::new(be, &cfg.model, &s.params);
         let (m_host, v_host) = if s.m.is_empty() {
             let z: Vec<Vec<f32>> = s.params.values.iter().map(|v| vec![0.0; v.len()]).collect();
@@ -364,11 +433,17 @@ impl<'a, B: Backend> Run<'a, B> {
             steps_here: 0,
             skipped_here: 0,
             last_skipped: String::new(),
+            coll,
+            share,
         }
     }
 
     /// Write the current state as `name` in the run directory (atomically).
     fn save(&self, be: &mut B, name: &str) -> Result<()> {
+        // Every rank holds the same state; rank 0 writes it.
+        if self.coll.rank() != 0 {
+            return Ok(());
+        }
         let ck = Checkpoint {
             params: self.model.to_param_set(be, &self.params),
             m: self.m.iter().map(|t| be.download(t)).collect(),
@@ -434,25 +509,45 @@ impl<'a, B: Backend> Run<'a, B> {
 
     /// The rest of the current epoch, from `prog.batch` on; false when `max_steps` stopped
     /// the run inside it.
-    fn epoch(&mut self, be: &mut B, train: &[Scenario], bs: usize) -> Result<bool> {
+    fn epoch(
+        &mut self,
+        be: &mut B,
+        train: &dyn ScenarioSet,
+        bs: usize,
+        pipe: &PipelineOptions,
+    ) -> Result<bool> {
         let (epoch, seed, nb) = (self.prog.epoch, self.prog.seed, train.len() / bs);
         let order = epoch_order(train.len(), seed, epoch);
         let bar = self.progress_bar(nb);
         let t_epoch = Instant::now();
         let mut seen = 0usize;
-        while self.prog.batch < nb {
+        let (mc, max_deg) = (&self.cfg.model, self.cfg.augment.rot_deg);
+        let sh = self.share.clone();
+        // This rank's share of batch bi of the epoch, built by the pipeline's workers ahead of
+        // its step; the rotation angles depend on (seed, epoch, bi, global slot) only, so
+        // resuming draws the same ones, whatever the number of ranks.
+        let produce = |bi: usize| {
+            let rot = Rotation {
+                seed,
+                epoch,
+                batch: bi,
+                slot0: sh.start,
+                max_deg,
+            };
+            let idx = &order[bi * bs + sh.start..bi * bs + sh.end];
+            prepare(train, idx, mc, Some(rot)).map(|p| p.batch)
+        };
+        let mut finished = true;
+        run_ordered(self.prog.batch..nb, pipe, produce, |bi, batch| {
+            debug_assert_eq!(bi, self.prog.batch);
             if self.opts.max_steps.is_some_and(|ms| self.steps_here >= ms) {
+                finished = false;
                 return Ok(false);
             }
-            let bi = self.prog.batch;
-            let refs: Vec<&Scenario> = order[bi * bs..(bi + 1) * bs]
-                .iter()
-                .map(|&i| &train[i])
-                .collect();
-            let rot = rotated(self.cfg, seed, epoch, bi, &refs);
-            let refs = rot.as_ref().map_or(refs, |r| r.iter().collect());
-            let Some(st) = self.step(be, &refs, nb)? else {
-                continue;
+            let batch =
+                batch.with_context(|| format!("preparing batch {bi} of epoch {}", epoch + 1))?;
+            let Some(st) = self.step(be, &batch, nb)? else {
+                return Ok(true);
             };
             seen += bs;
             let sps = seen as f64 / t_epoch.elapsed().as_secs_f64().max(1e-9);
@@ -475,6 +570,10 @@ impl<'a, B: Backend> Run<'a, B> {
             if every > 0 && self.prog.step.is_multiple_of(every) {
                 self.save(be, "last.safetensors")?;
             }
+            Ok(true)
+        })?;
+        if !finished {
+            return Ok(false);
         }
         if let Some(b) = bar {
             b.finish();
@@ -484,18 +583,26 @@ impl<'a, B: Backend> Run<'a, B> {
 
     /// Forward, backward and Adam on the batch `prog.batch` of the epoch; `None` when a
     /// non-finite loss or gradient skipped it.
-    fn step(&mut self, be: &mut B, refs: &[&Scenario], nb: usize) -> Result<Option<Step>> {
+    fn step(&mut self, be: &mut B, batch: &Batch, nb: usize) -> Result<Option<Step>> {
         let (cfg, epoch, bi) = (self.cfg, self.prog.epoch, self.prog.batch);
         let mc = &cfg.model;
-        let model = &self.model;
+        let (model, coll) = (&self.model, self.coll);
         // A device fault inside the step becomes an error; the parameters are untouched
         // (Adam has not run) and the checkpoints on disk are complete files.
         let (terms, grads, loss, bad) = guarded(|| {
-            let batch = Batch::new(refs, mc);
-            let bt = DevBatch::upload(be, &batch, mc);
-            let (terms, grads, fw) = model.loss_and_grads(be, &bt, &cfg.loss);
-            drop(fw);
-            let terms: Vec<f64> = be.download(&terms).iter().map(|&x| x as f64).collect();
+            let bt = DevBatch::upload(be, batch, mc);
+            // With several ranks: the global batch's loss terms and summed gradients, the
+            // same on every rank, so the guard below decides alike everywhere.
+            let (terms, grads) = if coll.size() > 1 {
+                dist::step::loss_and_grads(model, be, &bt, &cfg.loss, coll)
+            } else {
+                let (terms, grads, fw) = model.loss_and_grads(be, &bt, &cfg.loss);
+                drop(fw);
+                (
+                    be.download(&terms).iter().map(|&x| x as f64).collect(),
+                    grads,
+                )
+            };
             let loss = loss_from_terms(&terms);
             // Guard: nothing non-finite reaches the parameters.
             let bad = if !loss.is_finite() {
@@ -622,14 +729,23 @@ impl<'a, B: Backend> Run<'a, B> {
     }
 
     /// Close a completed epoch: validate (keeping the best checkpoint) and checkpoint.
-    fn end_epoch(&mut self, be: &mut B, val: Option<&[Scenario]>, bs: usize) -> Result<()> {
+    fn end_epoch(
+        &mut self,
+        be: &mut B,
+        val: Option<&dyn ScenarioSet>,
+        bs: usize,
+        pipe: &PipelineOptions,
+    ) -> Result<()> {
         self.prog.epoch += 1;
         self.prog.batch = 0;
         let Some(val) = val else {
             return self.save(be, "last.safetensors");
         };
-        let (preds, vloss) = predict(be, &self.model, self.cfg, val, bs);
-        let met = evaluate_preds(&preds, val, self.cfg.model.obs_steps == 50);
+        let (met, vloss) = if self.coll.size() > 1 {
+            dist::step::evaluate_set(be, &self.model, self.cfg, val, bs, self.coll)?
+        } else {
+            evaluate_set(be, &self.model, self.cfg, val, bs, pipe)?
+        };
         let mut line = serde_json::to_value(&met)?;
         line["kind"] = "val".into();
         line["step"] = self.prog.step.into();

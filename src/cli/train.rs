@@ -1,11 +1,12 @@
 //! `lanegcn train`.
 
-use super::data::{load, load_config, DataArgs};
-use super::device::{open_device, Dev, DeviceArgs, OnSoftware};
+use super::data::{load_config, open_set, DataArgs};
+use super::device::{open_rank_device, Dev, DeviceArgs};
 use anyhow::{bail, Result};
 use lanegcn::backend::Backend;
 use lanegcn::config::{Config, InitRng, LrSchedule, OptimConfig};
-use lanegcn::data::Scenario;
+use lanegcn::data::pipeline::{PipelineOptions, ScenarioSet};
+use lanegcn::dist::{self, Collective};
 use lanegcn::train::{NanPolicy, TrainOptions, TrainSummary};
 use std::path::PathBuf;
 
@@ -78,16 +79,36 @@ pub struct TrainArgs {
     /// Limit the number of training scenarios loaded.
     #[arg(long)]
     limit: Option<usize>,
+    /// Stop after N optimiser steps (a checkpoint is written; --resume continues the run).
+    #[arg(long, value_name = "N")]
+    max_steps: Option<u64>,
+    /// Threads preparing batches ahead of the step (0: prepare each batch when it is needed).
+    #[arg(long, default_value_t = PipelineOptions::default().workers)]
+    data_workers: usize,
 }
 
 impl TrainArgs {
+    /// Under an MPI launcher (feature `mpi`) this process is one rank of a data-parallel run;
+    /// a failure on any rank ends every rank with a message naming it.
     pub fn run(self) -> Result<()> {
+        let coll = dist::init()?;
+        let coll = &*coll;
+        dist::or_abort(coll, || self.run_rank(coll))
+    }
+
+    fn run_rank(self, coll: &dyn Collective) -> Result<()> {
+        let lead = coll.rank() == 0;
         let mut cfg = self.config()?;
-        let dev = open_device(&self.device, OnSoftware::UseCpu)?;
+        let dev = open_rank_device(&self.device, coll)?;
         let synthetic = self.data.synthetic();
         // The synthetic demo is sized to finish in minutes: 512 scenarios on a GPU, fewer on the CPU.
         let on_cpu = dev.is_cpu();
-        if synthetic && on_cpu && self.data.scenarios.is_none() && !self.data.data.contains(':') {
+        if lead
+            && synthetic
+            && on_cpu
+            && self.data.scenarios.is_none()
+            && !self.data.data.contains(':')
+        {
             eprintln!("synthetic demo on the CPU backend: 192 scenarios, batch 16 (use --scenarios / --batch-size for more)");
         }
         let bs = self
@@ -104,7 +125,7 @@ impl TrainArgs {
             cfg.model.obs_steps = o;
             cfg.model.pred_steps = p;
         }
-        let train_set = load(&train_src, self.limit, &cfg)?;
+        let train_set = open_set(&train_src, self.limit, &cfg)?;
         let val_set = self.validation_set(&cfg, on_cpu)?;
         let opts = TrainOptions {
             epochs: self.epochs(),
@@ -117,15 +138,22 @@ impl TrainArgs {
             checkpoint_every: self.checkpoint_every,
             nan_policy: self.on_nan,
             max_skipped: self.max_skipped,
-            progress: true,
-            max_steps: None,
+            progress: lead,
+            max_steps: self.max_steps,
             overwrite: self.overwrite,
         };
-        let val = val_set.as_deref();
-        let summary = match dev {
-            Dev::Gpu(mut g) => train_on(&mut *g, &cfg, &opts, &train_set, val)?,
-            Dev::Cpu(mut c) => train_on(&mut c, &cfg, &opts, &train_set, val)?,
+        let pipe = PipelineOptions {
+            workers: self.data_workers,
+            ..Default::default()
         };
+        let (train, val) = (&*train_set, val_set.as_deref());
+        let summary = match dev {
+            Dev::Gpu(mut g) => train_on(&mut *g, &cfg, &opts, &pipe, train, val, coll)?,
+            Dev::Cpu(mut c) => train_on(&mut c, &cfg, &opts, &pipe, train, val, coll)?,
+        };
+        if !lead {
+            return Ok(());
+        }
         eprintln!(
             "done: {} steps, loss {:.4} -> {:.4}, {} batches skipped; run directory {}",
             summary.steps,
@@ -172,7 +200,11 @@ impl TrainArgs {
     }
 
     /// `--val`, or for synthetic training a held-out synthetic world (another seed).
-    fn validation_set(&self, cfg: &Config, on_cpu: bool) -> Result<Option<Vec<Scenario>>> {
+    fn validation_set(
+        &self,
+        cfg: &Config,
+        on_cpu: bool,
+    ) -> Result<Option<Box<dyn ScenarioSet + Send>>> {
         let spec = self
             .val
             .clone()
@@ -184,7 +216,7 @@ impl TrainArgs {
             Some(if on_cpu { 64 } else { 128 }),
             self.data.seed.wrapping_add(1_000_003),
         )?;
-        Ok(Some(load(&vs, None, cfg)?))
+        Ok(Some(open_set(&vs, None, cfg)?))
     }
 }
 
@@ -192,9 +224,15 @@ fn train_on<B: Backend>(
     be: &mut B,
     cfg: &Config,
     opts: &TrainOptions,
-    train: &[Scenario],
-    val: Option<&[Scenario]>,
+    pipe: &PipelineOptions,
+    train: &dyn ScenarioSet,
+    val: Option<&(dyn ScenarioSet + Send)>,
+    coll: &dyn Collective,
 ) -> Result<TrainSummary> {
-    eprintln!("backend: {}", be.name());
-    lanegcn::train::train(be, cfg, opts, train, val)
+    match coll.size() {
+        1 => eprintln!("backend: {}", be.name()),
+        _ => eprintln!("{}: backend {}", coll.describe(), be.name()),
+    }
+    let val = val.map(|v| v as &dyn ScenarioSet);
+    lanegcn::train::train_dist(be, cfg, opts, pipe, train, val, coll)
 }
