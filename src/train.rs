@@ -617,7 +617,7 @@ impl<'a, B: Backend> Run<'a, B> {
         .map_err(|e| self.step_error("training step", bi, be.name(), e, true))?;
         self.prog.batch += 1;
         if let Some(what) = bad {
-            self.non_finite(&what, epoch, bi, refs)?;
+            self.non_finite(&what, epoch, bi, &batch.ids)?;
             return Ok(None);
         }
         // The reference advances the epoch counter before the step and sets lr from it.
@@ -691,9 +691,8 @@ impl<'a, B: Backend> Run<'a, B> {
         what: &str,
         epoch: usize,
         bi: usize,
-        refs: &[&Scenario],
+        ids: &[String],
     ) -> Result<()> {
-        let ids: Vec<&str> = refs.iter().map(|s| s.id.as_str()).collect();
         let (p, step) = (&self.prog, self.prog.step);
         self.log.write(serde_json::json!({
             "kind": "non_finite", "step": step, "pos": [p.epoch, p.batch], "epoch": epoch,

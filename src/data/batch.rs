@@ -88,6 +88,8 @@ pub fn find_pairs(tgt_ctrs: &[&[f32]], ctx_ctrs: &[&[f32]], radius: f32, quirk: 
 #[derive(Clone, Debug, Default)]
 pub struct Batch {
     pub num_scenarios: usize,
+    /// The scenarios' ids, in batch order (for messages about the batch).
+    pub ids: Vec<String>,
     pub actor_counts: Vec<usize>,
     pub node_counts: Vec<usize>,
     /// [N, T_obs, 3]
@@ -127,6 +129,7 @@ impl Batch {
     pub fn new(scenarios: &[&Scenario], cfg: &ModelConfig) -> Batch {
         let mut b = Batch {
             num_scenarios: scenarios.len(),
+            ids: scenarios.iter().map(|s| s.id.clone()).collect(),
             ..Default::default()
         };
         let s_count = cfg.num_scales;
