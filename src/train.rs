@@ -686,13 +686,7 @@ impl<'a, B: Backend> Run<'a, B> {
     }
 
     /// Log a non-finite batch and apply the NaN policy: an error to stop, or count it skipped.
-    fn non_finite(
-        &mut self,
-        what: &str,
-        epoch: usize,
-        bi: usize,
-        ids: &[String],
-    ) -> Result<()> {
+    fn non_finite(&mut self, what: &str, epoch: usize, bi: usize, ids: &[String]) -> Result<()> {
         let (p, step) = (&self.prog, self.prog.step);
         self.log.write(serde_json::json!({
             "kind": "non_finite", "step": step, "pos": [p.epoch, p.batch], "epoch": epoch,
