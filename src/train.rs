@@ -188,7 +188,7 @@ pub fn train_dist<B: Backend>(
     // Data without a future would train and validate to a "perfect" loss of 0.
     crate::eval::require_targets(train, "training data")?;
     if let Some(v) = val {
-        crate::eval::require_future(v, "validation data")?;
+        crate::eval::require_targets(v, "validation data")?;
     }
     if opts.init.is_some() && opts.resume.is_some() {
         bail!("--init and --resume exclude each other: --resume continues a run, --init starts one from given weights");
