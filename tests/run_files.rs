@@ -22,7 +22,16 @@ fn tiny_config() -> Config {
 
 fn toy_set(n: usize, cfg: &ModelConfig) -> Vec<Scenario> {
     (0..n)
-        .map(|i| toy_scenario(100 + i as u64, 3 + i % 4, 3, 4, cfg))
+        .map(|i| {
+            let mut s = toy_scenario(100 + i as u64, 3 + i % 4, 3, 4, cfg);
+            // The agent's whole future, so that validation scores it (partial futures are not
+            // scored) and a best epoch exists.
+            let t = s.has_preds.len() / s.num_actors.max(1);
+            for h in &mut s.has_preds[..t] {
+                *h = 1;
+            }
+            s
+        })
         .collect()
 }
 
