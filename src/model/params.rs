@@ -306,6 +306,29 @@ impl ParamSet {
     }
 }
 
+/// Little-endian tensor bytes as f32. Half-precision weights (F16, BF16: PyTorch checkpoints
+/// saved with `.half()` or in bfloat16) widen exactly through `half`; F64 rounds to nearest,
+/// as PyTorch's `.float()` does. Training and every kernel stay in f32 (see docs/design.md).
+fn to_f32(dtype: safetensors::Dtype, data: &[u8]) -> Option<Vec<f32>> {
+    use safetensors::Dtype;
+    Some(match dtype {
+        Dtype::F32 => bytemuck::pod_collect_to_vec::<u8, f32>(data),
+        Dtype::F16 => bytemuck::pod_collect_to_vec::<u8, half::f16>(data)
+            .into_iter()
+            .map(f32::from)
+            .collect(),
+        Dtype::BF16 => bytemuck::pod_collect_to_vec::<u8, half::bf16>(data)
+            .into_iter()
+            .map(f32::from)
+            .collect(),
+        Dtype::F64 => bytemuck::pod_collect_to_vec::<u8, f64>(data)
+            .into_iter()
+            .map(|v| v as f32)
+            .collect(),
+        _ => return None,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -329,27 +352,4 @@ mod tests {
             assert_eq!((n.as_str(), *c), (en, ec));
         }
     }
-}
-
-/// Little-endian tensor bytes as f32. Half-precision weights (F16, BF16: PyTorch checkpoints
-/// saved with `.half()` or in bfloat16) widen exactly through `half`; F64 rounds to nearest,
-/// as PyTorch's `.float()` does. Training and every kernel stay in f32 (see docs/design.md).
-fn to_f32(dtype: safetensors::Dtype, data: &[u8]) -> Option<Vec<f32>> {
-    use safetensors::Dtype;
-    Some(match dtype {
-        Dtype::F32 => bytemuck::pod_collect_to_vec::<u8, f32>(data),
-        Dtype::F16 => bytemuck::pod_collect_to_vec::<u8, half::f16>(data)
-            .into_iter()
-            .map(f32::from)
-            .collect(),
-        Dtype::BF16 => bytemuck::pod_collect_to_vec::<u8, half::bf16>(data)
-            .into_iter()
-            .map(f32::from)
-            .collect(),
-        Dtype::F64 => bytemuck::pod_collect_to_vec::<u8, f64>(data)
-            .into_iter()
-            .map(|v| v as f32)
-            .collect(),
-        _ => return None,
-    })
 }
