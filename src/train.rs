@@ -631,21 +631,42 @@ impl<'a, B: Backend> Run<'a, B> {
             eps: cfg.optim.eps,
             step: self.prog.step,
         };
+        // With the skip policy the step is a transaction: both backends copy a tensor on
+        // write, so holding these clones makes Adam write fresh tensors and keeps the state
+        // before the update to return to. (With the stop policy nothing is written after a
+        // failed update, so no copy is needed.)
+        let before = (self.opts.nan_policy == NanPolicy::Skip)
+            .then(|| (self.model.params.clone(), self.m.clone(), self.v.clone()));
         let (params, m, v) = (&mut self.model.params, &mut self.m, &mut self.v);
-        let bad_param = guarded(|| {
+        let bad_state = guarded(|| {
             be.adam_step_all(params, &grads, m, v, &ap);
-            // The gradients were finite, yet the update can overflow (a huge learning rate):
-            // a non-finite parameter must never reach a checkpoint.
-            let refs: Vec<&B::T> = params.iter().collect();
+            // The gradients were finite, yet the update can overflow (a huge learning rate or
+            // gradient): a non-finite parameter or moment must never reach a checkpoint. A
+            // non-finite m makes its parameter non-finite too, but v can overflow to +inf
+            // (g² beyond f32) while the parameter stays finite, so v is checked as well.
+            let refs: Vec<&B::T> = params.iter().chain(v.iter()).collect();
             be.first_non_finite(&refs)
         })
         .map_err(|e| self.step_error("Adam step", bi, be.name(), e, false))?;
-        if let Some(i) = bad_param {
+        if let Some(i) = bad_state {
+            let n = self.model.names.len();
+            let tensor = if i < n {
+                format!("parameter `{}`", self.model.names[i])
+            } else {
+                format!("second moment of `{}`", self.model.names[i - n])
+            };
+            if let Some((p, m, v)) = before {
+                // Back to the state before the update; the batch counts as skipped.
+                (self.model.params, self.m, self.v) = (p, m, v);
+                self.prog.step -= 1;
+                let what = format!("{tensor} after the Adam step (lr {lr:e})");
+                self.non_finite(&what, epoch, bi, &batch.ids)?;
+                return Ok(None);
+            }
             bail!(
-                "the Adam step {} (lr {lr:e}) made parameter `{}` non-finite at epoch {} batch {bi}: \
+                "the Adam step {} (lr {lr:e}) made the {tensor} non-finite at epoch {} batch {bi}: \
                  stopped before writing anything{}. Lower --lr.",
                 self.prog.step,
-                self.model.names[i],
                 epoch + 1,
                 self.checkpoint_note()
             );

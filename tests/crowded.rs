@@ -45,3 +45,180 @@ fn a_crowded_scene_is_refused_naming_it_and_its_actors() {
     assert!(e.contains("1000 actors"), "{e}");
     assert!(!dir.exists(), "nothing written for a refused run");
 }
+
+/// A real Argoverse 1 sequence with `extra` OTHERS tracks added, each seen at every timestamp
+/// and within 60 m of the agent's last observed position (a spiral around it), written as
+/// `name` into `dir`.
+fn crowded_real_csv(dir: &std::path::Path, name: &str, extra: usize) -> std::path::PathBuf {
+    let src = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data/argoverse1/val/data/1017.csv");
+    let text = std::fs::read_to_string(&src)
+        .unwrap_or_else(|e| panic!("{}: {e} (the real data in ../shared)", src.display()));
+    let mut stamps: Vec<String> = Vec::new();
+    let mut agent = Vec::new();
+    let mut city = String::new();
+    for line in text.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        if !stamps.iter().any(|s| s == f[0]) {
+            stamps.push(f[0].to_string());
+        }
+        if f[2] == "AGENT" {
+            agent.push((f[3].parse::<f64>().unwrap(), f[4].parse::<f64>().unwrap()));
+            city = f[5].to_string();
+        }
+    }
+    assert_eq!((stamps.len(), agent.len()), (50, 50), "{}", src.display());
+    let (ax, ay) = agent[19];
+    let mut out = text.clone();
+    for i in 0..extra {
+        let (r, a) = (60.0 * (i as f64 / extra as f64).sqrt(), i as f64 * 2.4);
+        let (x, y) = (ax + r * a.cos(), ay + r * a.sin());
+        for (t, ts) in stamps.iter().enumerate() {
+            // Slow movement, so every track is a valid (non-static) actor.
+            let d = 0.05 * t as f64;
+            out.push_str(&format!(
+                "{ts},00000000-0000-0000-0000-9{i:011},OTHERS,{},{},{city}\n",
+                x + d,
+                y
+            ));
+        }
+    }
+    let p = dir.join(name);
+    std::fs::write(&p, out).unwrap();
+    p
+}
+
+/// The largest resident set (KiB) of this process's waited-for children (getrusage).
+#[cfg(all(target_os = "linux", target_pointer_width = "64"))]
+fn children_max_rss_kib() -> i64 {
+    extern "C" {
+        fn getrusage(who: i32, usage: *mut i64) -> i32;
+    }
+    // struct rusage on 64-bit Linux: two timevals (4 longs), then ru_maxrss, 13 more longs.
+    let mut ru = [0i64; 18];
+    // RUSAGE_CHILDREN = -1.
+    assert_eq!(unsafe { getrusage(-1, ru.as_mut_ptr()) }, 0);
+    ru[4]
+}
+
+fn tmp(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("lanegcn-crowded-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn maps() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/argoverse1/map_files")
+}
+
+const TINY: &str = "[model]\nchannels = 8\nactor_widths = [4, 6, 8]\nnum_scales = 2\n\
+                    num_lane_blocks = 1\nnum_att_blocks = 1\n";
+
+/// The command's exit status and stderr; the peak memory of every child so far is checked.
+fn run_bounded(cmd: &mut std::process::Command) -> (std::process::ExitStatus, String) {
+    let out = cmd.output().unwrap();
+    #[cfg(all(target_os = "linux", target_pointer_width = "64"))]
+    {
+        // A crowded scene sized into the actor-pair block needs gigabytes; refusing it
+        // costs the data and the map only.
+        let kib = children_max_rss_kib();
+        assert!(kib < 1 << 20, "a child's peak resident set was {kib} KiB");
+    }
+    (
+        out.status,
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn eval_on_a_real_scene_with_1000_more_actors_exits_naming_it() {
+    let d = tmp("eval");
+    let data = d.join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    let csv = crowded_real_csv(&data, "1017.csv", 1000);
+    let cfg: Config = toml::from_str(TINY).unwrap();
+    let ck = lanegcn::checkpoint::Checkpoint {
+        params: lanegcn::model::torch_init::init_params(&cfg.model, cfg.init.rng, 1),
+        m: Vec::new(),
+        v: Vec::new(),
+        progress: Default::default(),
+        config: cfg,
+    };
+    let ckp = d.join("w.safetensors");
+    ck.save(&ckp).unwrap();
+    let (st, err) = run_bounded(
+        std::process::Command::new(env!("CARGO_BIN_EXE_lanegcn"))
+            .args(["eval", "--device", "cpu", "--checkpoint"])
+            .arg(&ckp)
+            .arg("--data")
+            .arg(format!("av1:{}", data.display()))
+            .arg("--maps")
+            .arg(maps()),
+    );
+    // A clean error exit (not a signal: no abort), naming the file, its actors and the way out.
+    assert_eq!(st.code(), Some(1), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(err.contains(&csv.display().to_string()), "{err}");
+    // The real file's own actors plus the 1,000 added ones.
+    assert!(
+        err.lines()
+            .any(|l| l.contains("actors with") && l.contains("remove this scenario")),
+        "{err}"
+    );
+    let n: usize = err
+        .split(" actors with")
+        .next()
+        .and_then(|s| s.rsplit(' ').next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no actor count in: {err}"));
+    assert!((1001..1200).contains(&n), "{n} actors: {err}");
+    let _ = std::fs::remove_dir_all(d);
+}
+
+#[test]
+fn train_with_a_3000_actor_scene_exits_naming_it() {
+    let d = tmp("train");
+    let data = d.join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    // A real scene beside the crowded one: the refusal names the crowded file only.
+    let real = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data/argoverse1/val/data/1044.csv");
+    std::fs::write(data.join("1044.csv"), std::fs::read(real).unwrap()).unwrap();
+    let csv = crowded_real_csv(&data, "crowded.csv", 3000);
+    std::fs::write(d.join("tiny.toml"), TINY).unwrap();
+    let run = d.join("run");
+    let (st, err) = run_bounded(
+        std::process::Command::new(env!("CARGO_BIN_EXE_lanegcn"))
+            .args([
+                "train",
+                "--device",
+                "cpu",
+                "--epochs",
+                "1",
+                "--batch-size",
+                "1",
+            ])
+            .arg("--config")
+            .arg(d.join("tiny.toml"))
+            .arg("--data")
+            .arg(format!("av1:{}", data.display()))
+            .arg("--maps")
+            .arg(maps())
+            .arg("--out")
+            .arg(&run),
+    );
+    assert_eq!(st.code(), Some(1), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(err.contains(&csv.display().to_string()), "{err}");
+    assert!(!err.contains("1044.csv has"), "{err}");
+    assert!(
+        err.contains("actors with") && err.contains("remove this scenario"),
+        "{err}"
+    );
+    assert!(
+        !run.join("last.safetensors").exists(),
+        "nothing trained on a refused set"
+    );
+    let _ = std::fs::remove_dir_all(d);
+}

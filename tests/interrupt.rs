@@ -83,8 +83,9 @@ fn killed_and_resumed_run_equals_an_uninterrupted_one() {
 
     let dir = tmp("killed");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-    let mut kills = 0;
+    let (mut kills, mut starts, mut checked) = (0, 0, 0);
     for attempt in 0..40 {
+        starts += 1;
         let resume = dir.join("last.safetensors").exists();
         let mut child = train_cmd(&dir, &cfg_path, resume).spawn().unwrap();
         let wait = Duration::from_secs_f64(t_full.as_secs_f64() * rng.gen_range(0.05..0.6));
@@ -114,6 +115,7 @@ fn killed_and_resumed_run_equals_an_uninterrupted_one() {
             Checkpoint::load(&dir.join("last.safetensors"), &Config::default()).unwrap_or_else(
                 |e| panic!("attempt {attempt}: unreadable checkpoint after a kill: {e:#}"),
             );
+            checked += 1;
         }
     }
     assert!(
@@ -130,6 +132,15 @@ fn killed_and_resumed_run_equals_an_uninterrupted_one() {
             a.params.names[i]
         );
     }
+    // The figures of the loop (docs/results.md, Reliability).
+    eprintln!(
+        "interrupt: {kills} SIGKILLs survived in {starts} starts (uninterrupted run {:.1} s); \
+         {checked} checkpoints read back after a kill, all readable; the resumed run's {} \
+         parameter tensors at step {} equal the uninterrupted run's bit for bit",
+        t_full.as_secs_f64(),
+        b.params.values.len(),
+        b.progress.step
+    );
     for d in [base, full, dir] {
         let _ = std::fs::remove_dir_all(d);
     }

@@ -338,7 +338,12 @@ fn an_update_that_makes_a_parameter_non_finite_stops_before_writing() {
     cfg.optim.lr = vec![1e38, 1e38];
     let (data, val) = (toy_set(4, &cfg.model), toy_set(2, &cfg.model));
     let dir = tmp("param-nan");
-    let e = format!("{:#}", run(&cfg, &opts(&dir, 1), &data, &val).unwrap_err());
+    // With the skip policy the batch is skipped instead (tests/failed_update.rs).
+    let o = TrainOptions {
+        nan_policy: NanPolicy::Stop,
+        ..opts(&dir, 1)
+    };
+    let e = format!("{:#}", run(&cfg, &o, &data, &val).unwrap_err());
     assert!(e.contains("non-finite") && e.contains("Lower --lr"), "{e}");
     assert!(e.contains("no checkpoint was written"), "{e}");
     assert!(

@@ -60,7 +60,8 @@ pub fn load_config(path: Option<&PathBuf>) -> Result<Config> {
         .with_context(|| format!("{}: invalid config", p.display()))
 }
 
-/// Parse a data spec; `maps` applies to av1, `scenarios` and `seed` to a bare `synthetic`.
+/// Parse a data spec; `maps` applies to av1, `scenarios` to a bare `synthetic`, `seed` to a
+/// `synthetic` spec without its own SEED.
 pub fn source(
     spec: &str,
     maps: &Option<PathBuf>,
@@ -75,7 +76,10 @@ pub fn source(
             if let (Some(c), false) = (scenarios, spec.contains(':')) {
                 *n = c;
             }
-            if !spec.contains(':') {
+            // Only an explicit `synthetic:N:SEED` wins over the seed given (`--seed`, or the
+            // training seed + 1,000,003 for validation): `synthetic:N` for both --data and
+            // --val must not validate on the training scenarios.
+            if spec.matches(':').count() < 2 {
                 *sd = seed;
             }
         }
