@@ -312,14 +312,30 @@ pub struct DataBench {
     pub scenarios_per_s: f64,
     /// Scenarios/s per preparing thread (the calling thread when `workers` is 0).
     pub scenarios_per_s_per_core: f64,
+    /// CPU time of the process (user + system) while the batches were prepared, where the
+    /// system reports it: on a shared machine this, not the wall time, is the cost.
+    pub cpu_seconds: Option<f64>,
+    /// Scenarios per CPU second: what one core supplies when it is not shared.
+    pub scenarios_per_cpu_s: Option<f64>,
     /// VmHWM at the end, bytes.
     pub peak_rss_bytes: Option<u64>,
+}
+
+/// User + system CPU seconds of this process so far (`/proc/self/stat`, in clock ticks of
+/// 1/100 s, Linux's USER_HZ).
+pub fn process_cpu_seconds() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = &s[s.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: u64 = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
+    Some(ticks as f64 / 100.0)
 }
 
 impl DataBench {
     pub fn table(&self) -> String {
         format!(
-            "data pipeline: {} scenarios in {} batches of {} with {} workers: {:.2} s, {:.0} scenarios/s ({:.0} per core), peak resident set {}\n",
+            "data pipeline: {} scenarios in {} batches of {} with {} workers: {:.2} s, {:.0} scenarios/s ({:.0} per core), {}, peak resident set {}\n",
             self.scenarios,
             self.batches,
             self.batch_size,
@@ -327,6 +343,10 @@ impl DataBench {
             self.seconds,
             self.scenarios_per_s,
             self.scenarios_per_s_per_core,
+            match (self.cpu_seconds, self.scenarios_per_cpu_s) {
+                (Some(c), Some(r)) => format!("{c:.2} s of CPU time ({r:.0} scenarios per CPU second)"),
+                _ => "CPU time unknown".to_string(),
+            },
             self.peak_rss_bytes
                 .map_or("unknown".to_string(), |b| format!("{:.0} MiB", b as f64 / 1048576.0)),
         )
@@ -346,6 +366,7 @@ pub fn bench_data(
     let bs = batch_size.max(1);
     let nb = max_batches.map_or(set.len() / bs, |m| m.min(set.len() / bs));
     let order = crate::train::epoch_order(set.len(), 0, 0);
+    let cpu0 = process_cpu_seconds();
     let t = std::time::Instant::now();
     run_ordered(
         0..nb,
@@ -364,6 +385,7 @@ pub fn bench_data(
     )?;
     let secs = t.elapsed().as_secs_f64().max(1e-9);
     let sps = (nb * bs) as f64 / secs;
+    let cpu = cpu0.zip(process_cpu_seconds()).map(|(a, b)| b - a);
     Ok(DataBench {
         scenarios: nb * bs,
         batches: nb,
@@ -372,6 +394,8 @@ pub fn bench_data(
         seconds: secs,
         scenarios_per_s: sps,
         scenarios_per_s_per_core: sps / pipe.workers.max(1) as f64,
+        cpu_seconds: cpu,
+        scenarios_per_cpu_s: cpu.filter(|&c| c > 0.0).map(|c| (nb * bs) as f64 / c),
         peak_rss_bytes: crate::data::pipeline::peak_rss_bytes(),
     })
 }

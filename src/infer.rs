@@ -84,6 +84,21 @@ pub fn forward_set<B: Backend>(
     set: &dyn ScenarioSet,
     batch_size: usize,
     pipe: &PipelineOptions,
+    each: impl FnMut(&[&Scenario], BatchOutput<'_>) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    forward_set_with(be, model, cfg, set, batch_size, pipe, true, each)
+}
+
+/// [`forward_set`], with the loss only when `with_loss`.
+#[allow(clippy::too_many_arguments)]
+pub fn forward_set_with<B: Backend>(
+    be: &mut B,
+    model: &LaneGcn<B>,
+    cfg: &Config,
+    set: &dyn ScenarioSet,
+    batch_size: usize,
+    pipe: &PipelineOptions,
+    with_loss: bool,
     mut each: impl FnMut(&[&Scenario], BatchOutput<'_>) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
     let bs = batch_size.max(1);
@@ -94,7 +109,7 @@ pub fn forward_set<B: Backend>(
     };
     run_ordered(0..n.div_ceil(bs), pipe, produce, |_, p| {
         let p = p?;
-        let (off, cls, loss) = forward_one(be, model, cfg, &p.batch, true);
+        let (off, cls, loss) = forward_one(be, model, cfg, &p.batch, with_loss);
         let refs: Vec<&Scenario> = p.scenarios.iter().map(|s| s.as_ref()).collect();
         each(
             &refs,

@@ -11,7 +11,8 @@
 use crate::backend::Backend;
 use crate::config::Config;
 use crate::data::Scenario;
-use crate::infer::{agent_predictions, forward_batches};
+use crate::data::pipeline::{PipelineOptions, ScenarioSet};
+use crate::infer::{agent_predictions, forward_batches, forward_set_with};
 use crate::metrics::AgentPred;
 use crate::model::{LaneGcn, ParamSet};
 use anyhow::{bail, Context, Result};
@@ -108,6 +109,35 @@ pub fn predict_scenarios<B: Backend>(
             row += s.num_actors;
         }
     });
+    Ok(out)
+}
+
+/// [`predict_with_params`] over a scenario set, streaming: batches are prepared by the pipeline
+/// `pipe` (decoded from a cache where the set is one) and only their scenarios are held; the
+/// predictions (a few kB per scenario) are what accumulates. The set's horizons must be the
+/// model's (as `open_set` checks); the batches, hence the predictions, are those of
+/// [`predict_scenarios`] over the same scenarios.
+pub fn predict_set<B: Backend>(
+    be: &mut B,
+    cfg: &Config,
+    params: &ParamSet,
+    set: &dyn ScenarioSet,
+    batch_size: usize,
+    pipe: &PipelineOptions,
+) -> Result<Vec<ScenarioPred>> {
+    let model = LaneGcn::new(be, &cfg.model, params);
+    let mc = &cfg.model;
+    let k = mc.num_modes;
+    let mut out = Vec::with_capacity(set.len());
+    forward_set_with(be, &model, cfg, set, batch_size, pipe, false, |sc, o| {
+        let preds = agent_predictions(&o.off, &o.cls, sc, k, mc.pred_steps);
+        let mut row = 0;
+        for (s, p) in sc.iter().zip(preds) {
+            out.push(scenario_pred(s, p, &o.cls[row * k..(row + 1) * k]));
+            row += s.num_actors;
+        }
+        Ok(())
+    })?;
     Ok(out)
 }
 

@@ -2,7 +2,7 @@
 //! Preprocessing cache. Checksums would make almost every mutation stop at the first check, so
 //! the target reads each input three ways: as given, as a shard with its checksums recomputed
 //! (so that mutated index entries and records reach the decoder), and as one record (`decode`).
-use lanegcn::data::cache::{decode, fnv64, parse_shard};
+use lanegcn::data::cache::{decode, parse_shard, sum64};
 use libfuzzer_sys::fuzz_target;
 
 fn fix_checksums(b: &mut [u8]) {
@@ -19,11 +19,11 @@ fn fix_checksums(b: &mut [u8]) {
         let off = u64::from_le_bytes(b[e..e + 8].try_into().unwrap()) as usize;
         let len = u64::from_le_bytes(b[e + 8..e + 16].try_into().unwrap()) as usize;
         if let Some(p) = off.checked_add(len).and_then(|end| b.get(off..end)) {
-            let h = fnv64(p);
+            let h = sum64(p);
             b[e + 16..e + 24].copy_from_slice(&h.to_le_bytes());
         }
     }
-    let h = fnv64(&b[..header_len - 8]);
+    let h = sum64(&b[..header_len - 8]);
     b[header_len - 8..header_len].copy_from_slice(&h.to_le_bytes());
 }
 

@@ -32,6 +32,15 @@ impl Csr {
         for i in 0..rows {
             counts[i + 1] += counts[i];
         }
+        // Receivers already in order (the dilated lane relations, the Att targets): the
+        // senders are the index list as they stand, no scatter needed.
+        if u.is_sorted() {
+            return Csr {
+                rows,
+                offsets: counts,
+                idx: v.to_vec(),
+            };
+        }
         let mut fill = counts.clone();
         let mut idx = vec![0u32; u.len()];
         for (&r, &s) in u.iter().zip(v) {
@@ -45,17 +54,30 @@ impl Csr {
         }
     }
 
-    /// The transpose: row `s` gathers every receiver `r` with an edge (r, s).
+    /// The transpose: row `s` gathers every receiver `r` with an edge (r, s), in ascending
+    /// `r` (a counting sort straight from the rows, without an edge list in between).
     pub fn transpose(&self, cols: usize) -> Csr {
-        let mut u = Vec::with_capacity(self.idx.len());
-        let mut v = Vec::with_capacity(self.idx.len());
+        let mut counts = vec![0u32; cols + 1];
+        for &s in &self.idx {
+            counts[s as usize + 1] += 1;
+        }
+        for i in 0..cols {
+            counts[i + 1] += counts[i];
+        }
+        let mut fill = counts.clone();
+        let mut idx = vec![0u32; self.idx.len()];
         for r in 0..self.rows {
-            for j in self.offsets[r]..self.offsets[r + 1] {
-                u.push(self.idx[j as usize]);
-                v.push(r as u32);
+            let row = &self.idx[self.offsets[r] as usize..self.offsets[r + 1] as usize];
+            for &s in row {
+                idx[fill[s as usize] as usize] = r as u32;
+                fill[s as usize] += 1;
             }
         }
-        Csr::from_edges(cols, &u, &v)
+        Csr {
+            rows: cols,
+            offsets: counts,
+            idx,
+        }
     }
 
     pub fn nnz(&self) -> usize {

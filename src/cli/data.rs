@@ -4,7 +4,7 @@ use anyhow::{bail, Context, Result};
 use lanegcn::config::Config;
 use lanegcn::data::cache::{CacheSet, Manifest};
 use lanegcn::data::pipeline::ScenarioSet;
-use lanegcn::data::source::{DataSource, LoadOptions};
+use lanegcn::data::source::{cached_raw_source, default_cache_root, DataSource, LoadOptions};
 use lanegcn::data::{Scenario, SkipReport};
 use std::path::PathBuf;
 
@@ -122,39 +122,91 @@ pub fn load_report(
     Ok((sc, rep))
 }
 
+/// Raw sources (`av1:`, `av2:`) with more inputs than this are streamed through a cache built
+/// on first use; smaller ones are loaded into memory (at most about 160 MB of AV1 scenarios),
+/// which skips writing a cache for a quick run.
+pub const STREAM_RAW_ABOVE: usize = 1024;
+
 /// The scenarios of `src` (at most `limit`) as a set: a cache with a manifest is streamed
 /// (its shards mapped, scenarios decoded as batches need them), after checking that it was
-/// preprocessed for this model; other sources (and caches of older builds) are loaded into
-/// memory with [`load`].
+/// preprocessed for this model; a raw source of more than [`STREAM_RAW_ABOVE`] inputs is
+/// preprocessed into a cache under [`default_cache_root`] (reused while its files stay the same)
+/// and streamed from it; other sources (and caches of older builds) are loaded into memory with
+/// [`load`].
 pub fn open_set(
     src: &DataSource,
     limit: Option<usize>,
     cfg: &Config,
 ) -> Result<Box<dyn ScenarioSet + Send>> {
+    Ok(open_set_report(src, limit, cfg)?.0)
+}
+
+/// [`open_set`], with the report of the inputs that were skipped.
+pub fn open_set_report(
+    src: &DataSource,
+    limit: Option<usize>,
+    cfg: &Config,
+) -> Result<(Box<dyn ScenarioSet + Send>, SkipReport)> {
+    let opts = LoadOptions {
+        limit,
+        num_scales: Some(cfg.model.num_scales),
+    };
+    let raw = matches!(src, DataSource::Av1 { .. } | DataSource::Av2 { .. });
+    if raw && src.loader(&opts)?.items().len() > STREAM_RAW_ABOVE {
+        let (obs, pred) = src.horizons();
+        if (obs, pred) != (cfg.model.obs_steps, cfg.model.pred_steps) {
+            bail!(
+                "data {src}: its scenarios have {obs}/{pred} observed/predicted steps but the model expects {}/{} (set model.obs_steps / model.pred_steps)",
+                cfg.model.obs_steps, cfg.model.pred_steps
+            );
+        }
+        let (dir, reused) = cached_raw_source(src, &opts, &default_cache_root())?;
+        let set = open_cache(src, &dir, None, cfg)?;
+        let rep = set.set.manifest.build_report();
+        eprintln!(
+            "data {src}: {rep}; streamed from the cache {} ({})",
+            dir.display(),
+            if reused { "reused" } else { "built now" }
+        );
+        return Ok((Box::new(set), rep));
+    }
     if let DataSource::Cache { dir } = src {
         if Manifest::read(dir)?.is_some() {
-            let t = std::time::Instant::now();
-            let set = CacheSet::open(dir)?;
-            set.manifest
-                .config
-                .check_model(&cfg.model, &format!("data {src}"))?;
-            eprintln!(
-                "data {src}: {} scenarios, streamed; shards {} ({:.1} s)",
-                set.len(),
-                set.report,
-                t.elapsed().as_secs_f64()
-            );
-            if set.is_empty() {
-                bail!("data {src}: no scenario could be loaded");
-            }
-            return Ok(Box::new(Limited {
-                n: limit.map_or(set.len(), |l| l.min(set.len())),
-                set,
-            }));
+            let set = open_cache(src, dir, limit, cfg)?;
+            let rep = set.set.manifest.build_report();
+            return Ok((Box::new(set), rep));
         }
         eprintln!("data {src}: no manifest (a cache from an older build): loading it into memory; re-run preprocess to stream it");
     }
-    Ok(Box::new(load(src, limit, cfg)?))
+    let (sc, rep) = load_report(src, limit, cfg)?;
+    Ok((Box::new(sc), rep))
+}
+
+/// The cache in `dir` (of source `src`), streamed, at most `limit` scenarios.
+fn open_cache(
+    src: &DataSource,
+    dir: &std::path::Path,
+    limit: Option<usize>,
+    cfg: &Config,
+) -> Result<Limited<CacheSet>> {
+    let t = std::time::Instant::now();
+    let set = CacheSet::open(dir)?;
+    set.manifest
+        .config
+        .check_model(&cfg.model, &format!("data {src}"))?;
+    eprintln!(
+        "data {src}: {} scenarios, streamed; shards {} ({:.1} s)",
+        set.len(),
+        set.report,
+        t.elapsed().as_secs_f64()
+    );
+    if set.is_empty() {
+        bail!("data {src}: no scenario could be loaded");
+    }
+    Ok(Limited {
+        n: limit.map_or(set.len(), |l| l.min(set.len())),
+        set,
+    })
 }
 
 /// The first `n` scenarios of a set.

@@ -1,12 +1,13 @@
 //! The commands that run a trained model: `eval`, `predict`, `plot`, and `plot-run` next to
 //! them.
 
-use super::data::{load_options, load_report, open_set, DataArgs};
+use super::data::{load_options, open_set, open_set_report, DataArgs};
 use super::device::{open_device, with_backend, DeviceArgs, OnSoftware};
 use anyhow::Result;
 use lanegcn::checkpoint::Checkpoint;
 use lanegcn::config::Config;
-use lanegcn::predict::{predict_with_params, require_complete, write_predictions};
+use lanegcn::data::pipeline::PipelineOptions;
+use lanegcn::predict::{predict_set, predict_with_params, require_complete, write_predictions};
 use std::path::PathBuf;
 
 /// Batch size of the inference commands.
@@ -16,8 +17,9 @@ pub struct BatchArgs {
     pub batch_size: usize,
 }
 
+/// What `eval` and `predict` both take: a checkpoint run over a data source.
 #[derive(clap::Args, Debug)]
-pub struct EvalArgs {
+pub struct ModelRunArgs {
     #[arg(long)]
     checkpoint: PathBuf,
     #[command(flatten)]
@@ -28,6 +30,21 @@ pub struct EvalArgs {
     batch: BatchArgs,
     #[arg(long)]
     limit: Option<usize>,
+}
+
+impl ModelRunArgs {
+    /// The checkpoint and its config.
+    fn checkpoint(&self) -> Result<(Checkpoint, Config)> {
+        let ck = Checkpoint::load(&self.checkpoint, &Config::default())?;
+        let cfg = ck.config.clone();
+        Ok((ck, cfg))
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    run: ModelRunArgs,
     /// Print one JSON object.
     #[arg(long)]
     json: bool,
@@ -35,14 +52,14 @@ pub struct EvalArgs {
 
 impl EvalArgs {
     pub fn run(self) -> Result<()> {
-        let ck = Checkpoint::load(&self.checkpoint, &Config::default())?;
-        let cfg = ck.config.clone();
-        let src = self.data.source_with(self.data.scenarios.or(Some(512)))?;
-        let set = open_set(&src, self.limit, &cfg)?;
+        let r = &self.run;
+        let (ck, cfg) = r.checkpoint()?;
+        let src = r.data.source_with(r.data.scenarios.or(Some(512)))?;
+        let set = open_set(&src, r.limit, &cfg)?;
         lanegcn::eval::require_future(&*set, &format!("data {src}"))?;
-        let mut dev = open_device(&self.device, OnSoftware::UseCpu)?;
-        let bs = self.batch.batch_size;
-        let pipe = lanegcn::data::pipeline::PipelineOptions::default();
+        let mut dev = open_device(&r.device, OnSoftware::UseCpu)?;
+        let bs = r.batch.batch_size;
+        let pipe = PipelineOptions::default();
         let report = with_backend!(&mut dev, |be| {
             lanegcn::eval::evaluate_set(be, &cfg, &ck.params, &*set, bs, &pipe)
         })?;
@@ -57,16 +74,8 @@ impl EvalArgs {
 
 #[derive(clap::Args, Debug)]
 pub struct PredictArgs {
-    #[arg(long)]
-    checkpoint: PathBuf,
     #[command(flatten)]
-    data: DataArgs,
-    #[command(flatten)]
-    device: DeviceArgs,
-    #[command(flatten)]
-    batch: BatchArgs,
-    #[arg(long)]
-    limit: Option<usize>,
+    run: ModelRunArgs,
     /// Output file: .json, .parquet (AV2 submission table; AV2 data only) or .h5 (AV1
     /// submission; AV1 data only, needs the `hdf5` build feature).
     #[arg(long)]
@@ -78,20 +87,23 @@ pub struct PredictArgs {
 
 impl PredictArgs {
     pub fn run(self) -> Result<()> {
-        let ck = Checkpoint::load(&self.checkpoint, &Config::default())?;
-        let cfg = ck.config.clone();
+        let r = &self.run;
+        let (ck, cfg) = r.checkpoint()?;
         // A bare `synthetic` predicts 100 scenarios; `synthetic:N` keeps its N.
-        let d = &self.data;
+        let d = &r.data;
         let src = d.source_with(d.scenarios.or((d.data == "synthetic").then_some(100)))?;
-        let (set, skipped) = load_report(&src, self.limit, &cfg)?;
+        // Streamed: only the batches being prepared hold scenarios.
+        let (set, skipped) = open_set_report(&src, r.limit, &cfg)?;
         // Refuse before the forward pass: a submission is complete or it is not written.
         require_complete(&self.out, &skipped, self.allow_partial)?;
-        let mut dev = open_device(&self.device, OnSoftware::UseCpu)?;
-        let bs = self.batch.batch_size;
+        let mut dev = open_device(&r.device, OnSoftware::UseCpu)?;
+        let bs = r.batch.batch_size;
+        let pipe = PipelineOptions::default();
         let preds = with_backend!(&mut dev, |be| {
-            predict_with_params(be, &cfg, &ck.params, &set, bs)
+            predict_set(be, &cfg, &ck.params, &*set, bs, &pipe)
         })?;
-        let av2 = set.iter().all(|s| s.obs_steps == 50);
+        // Every scenario has the model's horizons (open_set checks them): AV2's are 50/60.
+        let av2 = cfg.model.obs_steps == 50;
         let kind = write_predictions(&self.out, &cfg, &preds, av2)?;
         println!(
             "wrote {} predictions ({} modes x {} steps, world frame) for {} scenarios to {} ({})",

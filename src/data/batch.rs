@@ -37,6 +37,7 @@ pub fn find_pairs(tgt_ctrs: &[&[f32]], ctx_ctrs: &[&[f32]], radius: f32, quirk: 
     let mut dist = Vec::new();
     let (mut ht, mut hc) = (0u32, 0u32);
     let (mut total_t, mut total_c) = (0usize, 0usize);
+    let r2 = sqrt_le_bound(radius);
     for (tc, cc) in tgt_ctrs.iter().zip(ctx_ctrs) {
         let (nt, nc) = (tc.len() / 2, cc.len() / 2);
         let before = tgt.len();
@@ -44,8 +45,8 @@ pub fn find_pairs(tgt_ctrs: &[&[f32]], ctx_ctrs: &[&[f32]], radius: f32, quirk: 
             for c in 0..nc {
                 let dx = tc[2 * t] - cc[2 * c];
                 let dy = tc[2 * t + 1] - cc[2 * c + 1];
-                // The reference compares sqrt(dx² + dy²) <= r in f32.
-                if (dx * dx + dy * dy).sqrt() <= radius {
+                // The reference compares sqrt(dx² + dy²) <= r in f32; `r2` decides the same.
+                if dx * dx + dy * dy <= r2 {
                     tgt.push(ht + t as u32);
                     ctx.push(hc + c as u32);
                 }
@@ -64,10 +65,17 @@ pub fn find_pairs(tgt_ctrs: &[&[f32]], ctx_ctrs: &[&[f32]], radius: f32, quirk: 
     let all_t: Vec<f32> = tgt_ctrs.iter().flat_map(|s| s.iter().copied()).collect();
     let all_c: Vec<f32> = ctx_ctrs.iter().flat_map(|s| s.iter().copied()).collect();
     // Stable sort by target (only needed when the quirk reorders indices).
-    let mut order: Vec<usize> = (0..tgt.len()).collect();
-    order.sort_by_key(|&i| tgt[i]);
-    let tgt: Vec<u32> = order.iter().map(|&i| tgt[i]).collect();
-    let ctx: Vec<u32> = order.iter().map(|&i| ctx[i]).collect();
+    let (tgt, ctx) = if tgt.is_sorted() {
+        (tgt, ctx)
+    } else {
+        let mut order: Vec<usize> = (0..tgt.len()).collect();
+        order.sort_by_key(|&i| tgt[i]);
+        (
+            order.iter().map(|&i| tgt[i]).collect(),
+            order.iter().map(|&i| ctx[i]).collect(),
+        )
+    };
+    dist.reserve(2 * tgt.len());
     for (&t, &c) in tgt.iter().zip(&ctx) {
         dist.push(all_t[2 * t as usize] - all_c[2 * c as usize]);
         dist.push(all_t[2 * t as usize + 1] - all_c[2 * c as usize + 1]);
@@ -81,6 +89,37 @@ pub fn find_pairs(tgt_ctrs: &[&[f32]], ctx_ctrs: &[&[f32]], radius: f32, quirk: 
         dist,
         by_tgt,
         by_ctx,
+    }
+}
+
+/// The largest f32 `x` with `sqrt(x) <= r`: correctly rounded sqrt is monotone, so for every
+/// squared distance `d2` (non-negative or NaN), `d2 <= bound` exactly when `sqrt(d2) <= r`,
+/// without a square root per candidate pair.
+pub fn sqrt_le_bound(r: f32) -> f32 {
+    if r.is_nan() || r < 0.0 {
+        return f32::NAN; // nothing passes (sqrt(0) = 0 > r, or NaN compares false)
+    }
+    if r == f32::INFINITY {
+        return f32::INFINITY;
+    }
+    let mut x = (r as f64 * r as f64).min(f32::MAX as f64) as f32;
+    while x > 0.0 && x.sqrt() > r {
+        x = x.next_down();
+    }
+    while x < f32::MAX && x.next_up().sqrt() <= r {
+        x = x.next_up();
+    }
+    x
+}
+
+/// Edge list of LaneConv relation `r` (pre0..pre{S−1}, suc0..suc{S−1}, left, right) of one
+/// lane graph; None for a scale the graph lacks.
+fn relation(g: &super::LaneGraph, r: usize, scales: usize) -> Option<&super::EdgeList> {
+    match r {
+        _ if r < scales => g.pre.get(r),
+        _ if r < 2 * scales => g.suc.get(r - scales),
+        _ if r == 2 * scales => Some(&g.left),
+        _ => Some(&g.right),
     }
 }
 
@@ -135,6 +174,23 @@ impl Batch {
         let s_count = cfg.num_scales;
         let mut rel_u: Vec<Vec<u32>> = vec![Vec::new(); 2 * s_count + 2];
         let mut rel_v: Vec<Vec<u32>> = vec![Vec::new(); 2 * s_count + 2];
+        // Sized up front: growing these by doubling would copy each several times.
+        let (na, nm): (usize, usize) = scenarios.iter().fold((0, 0), |(a, m), s| {
+            (a + s.num_actors, m + s.graph.num_nodes)
+        });
+        b.actor_feats.reserve(na * cfg.obs_steps * 3);
+        b.actor_ctrs.reserve(2 * na);
+        b.node_ctrs.reserve(2 * nm);
+        b.node_feats.reserve(2 * nm);
+        b.node_meta.reserve(4 * nm);
+        b.gt.reserve(na * cfg.pred_steps * 2);
+        b.has.reserve(na * cfg.pred_steps);
+        b.frames.reserve(6 * na);
+        for (r, (u, v)) in rel_u.iter_mut().zip(&mut rel_v).enumerate() {
+            let ne: usize = scenarios.iter().map(|s| relation(&s.graph, r, s_count).map_or(0, |e| e.u.len())).sum();
+            u.reserve(ne);
+            v.reserve(ne);
+        }
         let mut node_off = 0u32;
         for s in scenarios {
             let n = s.num_actors;
@@ -153,12 +209,8 @@ impl Batch {
                     g.intersect[i],
                 ]);
             }
-            let lists = (0..s_count)
-                .map(|k| g.pre.get(k))
-                .chain((0..s_count).map(|k| g.suc.get(k)))
-                .chain([Some(&g.left), Some(&g.right)]);
-            for (r, e) in lists.enumerate() {
-                if let Some(e) = e {
+            for r in 0..rel_u.len() {
+                if let Some(e) = relation(g, r, s_count) {
                     rel_u[r].extend(e.u.iter().map(|&u| u + node_off));
                     rel_v[r].extend(e.v.iter().map(|&v| v + node_off));
                 }

@@ -310,10 +310,15 @@ pub fn build_cache(
     };
     let mut manifest = Manifest::new(CacheConfig::new(kind, &loader.cfg));
     let mut sum = CacheSummary::default();
+    let t0 = std::time::Instant::now();
+    let n_items = loader.items().len();
     for (k, chunk) in loader.items().chunks(shard_size.max(1)).enumerate() {
         let (sc, rep) = loader.run(chunk);
         sum.skipped.total += rep.total;
         sum.skipped.skipped.extend(rep.skipped);
+        if n_items > shard_size {
+            progress(sum.skipped.total, n_items, t0.elapsed().as_secs_f64());
+        }
         let name = format!("shard_{k:05}.{SHARD_EXT}");
         let path = out_dir.join(&name);
         write_shard(&path, &sc)?;
@@ -333,8 +338,125 @@ pub fn build_cache(
             sum.skipped
         );
     }
+    manifest.inputs = sum.skipped.total;
+    manifest.skipped = sum.skipped.skipped.clone();
     manifest.write(out_dir)?;
     Ok(sum)
+}
+
+/// One progress line of a cache build: items done, rate and the time left.
+fn progress(done: usize, total: usize, secs: f64) {
+    let rate = done as f64 / secs.max(1e-9);
+    let eta = (total - done) as f64 / rate.max(1e-9);
+    eprintln!(
+        "preprocessing: {done} of {total} ({:.0}%), {rate:.0} scenarios/s, {:.0} s left",
+        100.0 * done as f64 / total.max(1) as f64,
+        eta
+    );
+}
+
+/// Folder under which raw sources are cached when they are streamed
+/// ([`cached_raw_source`]): `$LANEGCN_CACHE_DIR`, else `$XDG_CACHE_HOME/lanegcn`, else
+/// `$HOME/.cache/lanegcn`, else `lanegcn-cache` in the system's temporary folder.
+pub fn default_cache_root() -> PathBuf {
+    let var = |k: &str| std::env::var_os(k).filter(|v| !v.is_empty()).map(PathBuf::from);
+    var("LANEGCN_CACHE_DIR")
+        .or_else(|| var("XDG_CACHE_HOME").map(|d| d.join("lanegcn")))
+        .or_else(|| var("HOME").map(|d| d.join(".cache").join("lanegcn")))
+        .unwrap_or_else(|| std::env::temp_dir().join("lanegcn-cache"))
+}
+
+/// A raw source (`av1:`, `av2:`) as a cache that can be streamed: built under `root` on first
+/// use (with the progress and skip report of `preprocess`), reused while the source is the
+/// same. The cache is keyed by the source's kind, folder and maps folder, the preprocessing
+/// configuration, and the name, size and modification time of every input file (and map file):
+/// an edited, added or removed file gives another key, hence a fresh build. A build goes to a
+/// temporary folder renamed into place when complete, so an interrupted or concurrent build
+/// never leaves a half cache under the key. Returns the cache folder and whether it was
+/// reused.
+pub fn cached_raw_source(
+    source: &DataSource,
+    opts: &LoadOptions,
+    root: &Path,
+) -> Result<(PathBuf, bool)> {
+    let loader = source.loader(opts)?;
+    let (kind, dir) = match source {
+        DataSource::Av1 { dir, .. } => ("av1", dir),
+        DataSource::Av2 { dir } => ("av2", dir),
+        _ => bail!("{source} is not a raw data folder (av1:DIR or av2:DIR)"),
+    };
+    let mut key = format!(
+        "lanegcn raw cache 1\n{kind}\n{}\n{:?}\n",
+        dir.canonicalize().unwrap_or_else(|_| dir.clone()).display(),
+        loader.cfg
+    );
+    if let LoaderKind::Av1(store) = &loader.kind {
+        let maps = store.dir();
+        key += &format!("maps {}\n", maps.display());
+        for p in super::av1::list_files(maps, "xml")?
+            .into_iter()
+            .chain(super::av1::list_files(maps, "json")?)
+            .chain(super::av1::list_files(maps, "npy")?)
+        {
+            key_line(&mut key, &p);
+        }
+    }
+    for it in loader.items() {
+        if let Item::File(p) = it {
+            key_line(&mut key, p);
+            if p.is_dir() {
+                // An AV2 scenario folder: its files carry the content.
+                for e in std::fs::read_dir(p).with_context(|| format!("listing {}", p.display()))? {
+                    key_line(&mut key, &e?.path());
+                }
+            }
+        }
+    }
+    let name = format!("{kind}-{:016x}", super::cache::sum64(key.as_bytes()));
+    let out = root.join(&name);
+    if super::cache::Manifest::read(&out).is_ok_and(|m| m.is_some()) {
+        return Ok((out, true));
+    }
+    std::fs::create_dir_all(root).with_context(|| {
+        format!(
+            "creating the cache folder {} (set LANEGCN_CACHE_DIR to put it elsewhere)",
+            root.display()
+        )
+    })?;
+    let tmp = root.join(format!(".{name}.tmp-{}", std::process::id()));
+    eprintln!(
+        "data {source}: preprocessing {} inputs into the cache {} (reused while the inputs stay the same)",
+        loader.items().len(),
+        out.display()
+    );
+    build_cache(source, &tmp, 1024, opts, true)
+        .with_context(|| format!("caching {source} in {}", tmp.display()))?;
+    if let Err(e) = std::fs::rename(&tmp, &out) {
+        // Another process finished the same cache first: keep its copy.
+        let _ = std::fs::remove_dir_all(&tmp);
+        if !super::cache::Manifest::read(&out).is_ok_and(|m| m.is_some()) {
+            return Err(e).with_context(|| format!("renaming {} to {}", tmp.display(), out.display()));
+        }
+    }
+    Ok((out, false))
+}
+
+/// Appends `path size mtime` to a cache key (`-` for what cannot be read).
+fn key_line(key: &mut String, p: &Path) {
+    use std::fmt::Write;
+    match std::fs::metadata(p) {
+        Ok(md) => {
+            let t = md
+                .modified()
+                .ok()
+                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+                .map_or(0, |d| d.as_nanos());
+            let _ = writeln!(key, "{}\t{}\t{t}", p.display(), md.len());
+        }
+        Err(_) => {
+            let _ = writeln!(key, "{}\t-", p.display());
+        }
+    }
 }
 
 /// The shards (and manifest) of a cache already in `dir`.
