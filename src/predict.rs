@@ -10,8 +10,8 @@
 
 use crate::backend::Backend;
 use crate::config::Config;
-use crate::data::Scenario;
 use crate::data::pipeline::{PipelineOptions, ScenarioSet};
+use crate::data::Scenario;
 use crate::infer::{agent_predictions, forward_batches, forward_set_with};
 use crate::metrics::AgentPred;
 use crate::model::{LaneGcn, ParamSet};

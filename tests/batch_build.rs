@@ -41,7 +41,11 @@ fn csr_and_transpose_equal_the_sorted_edge_lists() {
         for uu in [&u, &us] {
             let c = Csr::from_edges(rows, uu, &v);
             let (off, idx) = csr_by_sort(rows, uu, &v);
-            assert_eq!((&c.offsets, &c.idx), (&off, &idx), "{rows} rows, {edges} edges");
+            assert_eq!(
+                (&c.offsets, &c.idx),
+                (&off, &idx),
+                "{rows} rows, {edges} edges"
+            );
             // The transpose as the edge list (sender, receiver) in row order, sorted.
             let mut tu = Vec::new();
             let mut tv = Vec::new();
@@ -59,7 +63,9 @@ fn csr_and_transpose_equal_the_sorted_edge_lists() {
 
 #[test]
 fn the_squared_bound_decides_as_the_square_root() {
-    for r in [0.0f32, -0.0, 1e-3, 0.5, 6.0, 7.0, 10.0, 100.0, 1234.567, 3.0e19] {
+    for r in [
+        0.0f32, -0.0, 1e-3, 0.5, 6.0, 7.0, 10.0, 100.0, 1234.567, 3.0e19,
+    ] {
         let b = sqrt_le_bound(r);
         assert!(b.sqrt() <= r, "{r}");
         assert!(b == f32::MAX || b.next_up().sqrt() > r, "{r}");
@@ -91,7 +97,11 @@ fn the_squared_bound_decides_as_the_square_root() {
 #[test]
 fn pairs_are_those_of_the_square_root_test() {
     let mut rng = Rng(3);
-    let mut pt = |n: usize| -> Vec<f32> { (0..2 * n).map(|_| rng.next(4000) as f32 * 0.05 - 100.0).collect() };
+    let mut pt = |n: usize| -> Vec<f32> {
+        (0..2 * n)
+            .map(|_| rng.next(4000) as f32 * 0.05 - 100.0)
+            .collect()
+    };
     // The third scenario has no pair in range (the quirk's offsets stay behind).
     let tgt = [pt(40), pt(7), vec![1000.0, 1000.0], pt(25)];
     let ctx = [pt(30), pt(12), vec![-1000.0, -1000.0], pt(9)];

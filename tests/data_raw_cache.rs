@@ -95,7 +95,10 @@ fn a_changed_input_gives_a_fresh_cache() {
     let root = d.join("caches");
     let (a, reused) = cached_raw_source(&src, &opts, &root).unwrap();
     assert!(!reused);
-    assert_eq!(cached_raw_source(&src, &opts, &root).unwrap(), (a.clone(), true));
+    assert_eq!(
+        cached_raw_source(&src, &opts, &root).unwrap(),
+        (a.clone(), true)
+    );
     // Another number of scales is another cache.
     let three = LoadOptions {
         num_scales: Some(3),
@@ -134,7 +137,9 @@ fn a_cache_of_another_version_is_refused_whole() {
     std::fs::write(&p, b).unwrap();
     let e = format!("{:#}", CacheSet::open(&d).err().unwrap());
     assert!(
-        e.contains("shard_00001.lgshard") && e.contains("cache version 1") && e.contains("preprocess"),
+        e.contains("shard_00001.lgshard")
+            && e.contains("cache version 1")
+            && e.contains("preprocess"),
         "{e}"
     );
     let _ = std::fs::remove_dir_all(&d);

@@ -84,13 +84,8 @@ pub fn source(
     Ok(s)
 }
 
-/// The scenarios of `src` (at most `limit`), reporting what was skipped; an error when none
-/// loads or their horizons differ from the model's.
-pub fn load(src: &DataSource, limit: Option<usize>, cfg: &Config) -> Result<Vec<Scenario>> {
-    Ok(load_report(src, limit, cfg)?.0)
-}
-
-/// [`load`], with the report of what was skipped.
+/// The scenarios of `src` (at most `limit`) in memory, with the report of what was skipped; an
+/// error when none loads or their horizons differ from the model's.
 pub fn load_report(
     src: &DataSource,
     limit: Option<usize>,
@@ -132,7 +127,7 @@ pub const STREAM_RAW_ABOVE: usize = 1024;
 /// preprocessed for this model; a raw source of more than [`STREAM_RAW_ABOVE`] inputs is
 /// preprocessed into a cache under [`default_cache_root`] (reused while its files stay the same)
 /// and streamed from it; other sources (and caches of older builds) are loaded into memory with
-/// [`load`].
+/// [`load_report`].
 pub fn open_set(
     src: &DataSource,
     limit: Option<usize>,

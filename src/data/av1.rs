@@ -205,10 +205,18 @@ pub fn list_files(dir: &Path, ext: &str) -> Result<Vec<PathBuf>> {
     let rd = std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))?;
     let mut out = Vec::new();
     for e in rd {
-        let p = e
-            .with_context(|| format!("listing {}", dir.display()))?
-            .path();
-        if !p.is_dir() && p.extension().is_some_and(|x| x == ext) {
+        let e = e.with_context(|| format!("listing {}", dir.display()))?;
+        let p = e.path();
+        if !p.extension().is_some_and(|x| x == ext) {
+            continue;
+        }
+        // The entry's own type needs no stat (it matters at 200,000 files); only a symbolic
+        // link is followed to see whether it names a folder.
+        let is_dir = match e.file_type() {
+            Ok(t) if !t.is_symlink() => t.is_dir(),
+            _ => p.is_dir(),
+        };
+        if !is_dir {
             out.push(p);
         }
     }

@@ -187,7 +187,10 @@ impl Batch {
         b.has.reserve(na * cfg.pred_steps);
         b.frames.reserve(6 * na);
         for (r, (u, v)) in rel_u.iter_mut().zip(&mut rel_v).enumerate() {
-            let ne: usize = scenarios.iter().map(|s| relation(&s.graph, r, s_count).map_or(0, |e| e.u.len())).sum();
+            let ne: usize = scenarios
+                .iter()
+                .map(|s| relation(&s.graph, r, s_count).map_or(0, |e| e.u.len()))
+                .sum();
             u.reserve(ne);
             v.reserve(ne);
         }

@@ -359,7 +359,11 @@ fn progress(done: usize, total: usize, secs: f64) {
 /// ([`cached_raw_source`]): `$LANEGCN_CACHE_DIR`, else `$XDG_CACHE_HOME/lanegcn`, else
 /// `$HOME/.cache/lanegcn`, else `lanegcn-cache` in the system's temporary folder.
 pub fn default_cache_root() -> PathBuf {
-    let var = |k: &str| std::env::var_os(k).filter(|v| !v.is_empty()).map(PathBuf::from);
+    let var = |k: &str| {
+        std::env::var_os(k)
+            .filter(|v| !v.is_empty())
+            .map(PathBuf::from)
+    };
     var("LANEGCN_CACHE_DIR")
         .or_else(|| var("XDG_CACHE_HOME").map(|d| d.join("lanegcn")))
         .or_else(|| var("HOME").map(|d| d.join(".cache").join("lanegcn")))
@@ -435,7 +439,8 @@ pub fn cached_raw_source(
         // Another process finished the same cache first: keep its copy.
         let _ = std::fs::remove_dir_all(&tmp);
         if !super::cache::Manifest::read(&out).is_ok_and(|m| m.is_some()) {
-            return Err(e).with_context(|| format!("renaming {} to {}", tmp.display(), out.display()));
+            return Err(e)
+                .with_context(|| format!("renaming {} to {}", tmp.display(), out.display()));
         }
     }
     Ok((out, false))
