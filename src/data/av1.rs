@@ -207,7 +207,7 @@ pub fn list_files(dir: &Path, ext: &str) -> Result<Vec<PathBuf>> {
     for e in rd {
         let e = e.with_context(|| format!("listing {}", dir.display()))?;
         let p = e.path();
-        if !p.extension().is_some_and(|x| x == ext) {
+        if p.extension().is_none_or(|x| x != ext) {
             continue;
         }
         // The entry's own type needs no stat (it matters at 200,000 files); only a symbolic
