@@ -7,7 +7,8 @@
 # Builds synthetic:LARGE_N (default 50000, ~155 KB per scenario on disk) and synthetic:1000
 # caches in WORK_DIR (default /tmp/lanegcn-data-scale), then trains a small model (so that a
 # CPU step is quick; the data side is the paper's: 6 scales, full lane graphs) for STEPS steps
-# (default 300) on each with the CPU backend, and runs `bench --data` on each.
+# (default 300) on each with the CPU backend, and runs `bench --data` on each (it prints the
+# scenarios per second of wall time and per CPU second).
 set -euo pipefail
 work=${1:-/tmp/lanegcn-data-scale}
 large=${2:-50000}
@@ -31,8 +32,10 @@ for n in 1000 "$large"; do
 done
 for n in 1000 "$large"; do
   echo "== bench --data cache:$work/cache$n"
-  "$bin" bench --data "cache:$work/cache$n" --batch-size 32 --batches 100
-  "$bin" bench --data "cache:$work/cache$n" --batch-size 32 --batches 100 --data-workers 1
+  # Wall time and CPU time (on a shared machine the CPU time is the cost): 2, 1 and 0 workers.
+  for w in 2 1 0; do
+    "$bin" bench --data "cache:$work/cache$n" --batch-size 32 --batches 100 --data-workers "$w"
+  done
   echo "== train $steps steps on cache:$work/cache$n"
   /usr/bin/time -f "max resident set: %M KiB, %e s" "$bin" train --device cpu \
     --data "cache:$work/cache$n" --config "$work/small.toml" --batch-size 8 \
