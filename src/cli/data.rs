@@ -4,7 +4,7 @@ use anyhow::{bail, Context, Result};
 use lanegcn::config::Config;
 use lanegcn::data::cache::{CacheSet, Manifest};
 use lanegcn::data::pipeline::ScenarioSet;
-use lanegcn::data::source::{cached_raw_source, default_cache_root, DataSource, LoadOptions};
+use lanegcn::data::source::{cached_raw_loader, default_cache_root, DataSource, LoadOptions};
 use lanegcn::data::{Scenario, SkipReport};
 use std::path::PathBuf;
 
@@ -147,7 +147,8 @@ pub fn open_set_report(
         num_scales: Some(cfg.model.num_scales),
     };
     let raw = matches!(src, DataSource::Av1 { .. } | DataSource::Av2 { .. });
-    if raw && src.loader(&opts)?.items().len() > STREAM_RAW_ABOVE {
+    let loader = raw.then(|| src.loader(&opts)).transpose()?;
+    if let Some(loader) = loader.filter(|l| l.items().len() > STREAM_RAW_ABOVE) {
         let (obs, pred) = src.horizons();
         if (obs, pred) != (cfg.model.obs_steps, cfg.model.pred_steps) {
             bail!(
@@ -155,7 +156,7 @@ pub fn open_set_report(
                 cfg.model.obs_steps, cfg.model.pred_steps
             );
         }
-        let (dir, reused) = cached_raw_source(src, &opts, &default_cache_root())?;
+        let (dir, reused) = cached_raw_loader(src, &loader, &opts, &default_cache_root())?;
         let set = open_cache(src, &dir, None, cfg)?;
         let rep = set.set.manifest.build_report();
         eprintln!(

@@ -383,7 +383,16 @@ pub fn cached_raw_source(
     opts: &LoadOptions,
     root: &Path,
 ) -> Result<(PathBuf, bool)> {
-    let loader = source.loader(opts)?;
+    cached_raw_loader(source, &source.loader(opts)?, opts, root)
+}
+
+/// [`cached_raw_source`] with the source's loader already made (its files already listed).
+pub fn cached_raw_loader(
+    source: &DataSource,
+    loader: &Loader,
+    opts: &LoadOptions,
+    root: &Path,
+) -> Result<(PathBuf, bool)> {
     let (kind, dir) = match source {
         DataSource::Av1 { dir, .. } => ("av1", dir),
         DataSource::Av2 { dir } => ("av2", dir),
@@ -407,8 +416,7 @@ pub fn cached_raw_source(
     }
     for it in loader.items() {
         if let Item::File(p) = it {
-            key_line(&mut key, p);
-            if p.is_dir() {
+            if key_line(&mut key, p) {
                 // An AV2 scenario folder: its files carry the content.
                 for e in std::fs::read_dir(p).with_context(|| format!("listing {}", p.display()))? {
                     key_line(&mut key, &e?.path());
@@ -446,8 +454,9 @@ pub fn cached_raw_source(
     Ok((out, false))
 }
 
-/// Appends `path size mtime` to a cache key (`-` for what cannot be read).
-fn key_line(key: &mut String, p: &Path) {
+/// Appends `path size mtime` to a cache key (`-` for what cannot be read); true when `p` is a
+/// folder (one stat per input: it matters at 200,000 files).
+fn key_line(key: &mut String, p: &Path) -> bool {
     use std::fmt::Write;
     match std::fs::metadata(p) {
         Ok(md) => {
@@ -457,9 +466,11 @@ fn key_line(key: &mut String, p: &Path) {
                 .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
                 .map_or(0, |d| d.as_nanos());
             let _ = writeln!(key, "{}\t{}\t{t}", p.display(), md.len());
+            md.is_dir()
         }
         Err(_) => {
             let _ = writeln!(key, "{}\t-", p.display());
+            false
         }
     }
 }
