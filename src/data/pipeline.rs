@@ -150,7 +150,6 @@ where
     P: Fn(usize) -> T + Sync,
     C: FnMut(usize, T) -> Result<bool>,
 {
-    keep_freed_memory();
     let w = opts.workers.min(range.len());
     if w == 0 {
         for bi in range {
@@ -200,39 +199,6 @@ where
         drop(rxs);
         res
     })
-}
-
-/// Lets glibc's allocator keep freed batch buffers for the next batch. By default a buffer of
-/// more than 128 kB is a fresh mapping, given back when freed, and every batch (tens of MB of
-/// CSRs and features) then pays the kernel for zeroing new pages: a fifth of the preparation
-/// time on AV1 scenarios. Raising the mapping threshold to 32 MiB and the trim threshold to
-/// 128 MiB keeps those pages in the heap; the peak resident set is unchanged. A
-/// `MALLOC_*_` environment setting of the user's wins; other platforms are left as they are.
-fn keep_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    {
-        static ONCE: std::sync::Once = std::sync::Once::new();
-        ONCE.call_once(|| {
-            extern "C" {
-                fn mallopt(param: i32, value: i32) -> i32;
-            }
-            const M_TRIM_THRESHOLD: i32 = -1;
-            const M_TOP_PAD: i32 = -2;
-            const M_MMAP_THRESHOLD: i32 = -3;
-            for (param, var, value) in [
-                (M_MMAP_THRESHOLD, "MALLOC_MMAP_THRESHOLD_", 32 << 20),
-                (M_TRIM_THRESHOLD, "MALLOC_TRIM_THRESHOLD_", 128 << 20),
-                (M_TOP_PAD, "MALLOC_TOP_PAD_", 16 << 20),
-            ] {
-                if std::env::var_os(var).is_none() {
-                    // SAFETY: mallopt only sets allocator parameters; it is thread safe.
-                    unsafe {
-                        mallopt(param, value);
-                    }
-                }
-            }
-        });
-    }
 }
 
 /// Peak resident set of this process (VmHWM of /proc/self/status) in bytes, where the system
