@@ -222,6 +222,9 @@ impl<S: ScenarioSet> ScenarioSet for Limited<S> {
     fn num_nodes(&self, i: usize) -> usize {
         self.set.num_nodes(i)
     }
+    fn pair_weight(&self, i: usize) -> usize {
+        self.set.pair_weight(i)
+    }
     fn get(&self, i: usize) -> Result<std::borrow::Cow<'_, Scenario>> {
         self.set.get(i)
     }

@@ -58,6 +58,9 @@ impl ScenarioSet for Vec<Scenario> {
     fn num_nodes(&self, i: usize) -> usize {
         self[i].graph.num_nodes
     }
+    fn pair_weight(&self, i: usize) -> usize {
+        self[i].num_actors * self[i].num_actors
+    }
     fn get(&self, i: usize) -> Result<Cow<'_, Scenario>> {
         Ok(Cow::Borrowed(&self[i]))
     }
