@@ -17,7 +17,7 @@ fn main() {
         .nth(1)
         .and_then(|a| a.parse().ok())
         .unwrap_or(4000);
-    let mut g = GpuBackend::new().expect("a wgpu adapter");
+    let mut g = lanegcn::device::open_for_examples().expect("a wgpu adapter");
     println!("adapter: {}", g.name());
     let c = 128;
     // (label, M, N, K, lhs, rhs): y = x·wᵀ, the stacked LaneConv Z, dx = dy·w, dw = dyᵀ·x.

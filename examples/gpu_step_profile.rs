@@ -61,7 +61,7 @@ fn main() {
         b.m2a.len(),
         b.a2a.len()
     );
-    let mut be = GpuBackend::new().unwrap();
+    let mut be = lanegcn::device::open_for_examples().unwrap();
     let ps = ParamSet::init(&cfg.model, 0);
     let mut model = LaneGcn::new(&mut be, &cfg.model, &ps);
     let bt = DevBatch::upload(&mut be, &b, &cfg.model);

@@ -5,7 +5,8 @@
 //! CH (32), SCALES (2), BLOCKS (2), ATT (1), EPOCHS (10), LR (5e-3), LR2 (1e-3), LRE (8),
 //! CROP half-width in m (40), A0/A1 actors per scene (4/8), NTR training scenes (96), NVA
 //! held-out scenes (32), BS (8),
-//! GPU=1 to train on the GPU backend (the best adapter, lavapipe here) instead of the CPU.
+//! GPU=1 to train on the GPU backend (WGPU_ADAPTER_NAME, else the best adapter, software ones
+//! allowed) instead of the CPU.
 use lanegcn::backend::cpu::CpuBackend;
 use lanegcn::config::{Config, ModelConfig};
 use lanegcn::data::preprocess::PreprocessConfig;
@@ -66,7 +67,7 @@ fn main() {
     let t = std::time::Instant::now();
     let mut be = CpuBackend::<f32>::new();
     let s = if env("GPU", 0.0) > 0.0 {
-        let mut g = lanegcn::backend::gpu::GpuBackend::new().expect("wgpu adapter");
+        let mut g = lanegcn::device::open_for_examples().expect("wgpu adapter");
         train(&mut g, &cfg, &opts, &tr, Some(&va)).unwrap()
     } else {
         train(&mut be, &cfg, &opts, &tr, Some(&va)).unwrap()

@@ -20,7 +20,7 @@ fn main() -> anyhow::Result<()> {
     let rep = match (device, precision) {
         ("cpu", Precision::F64) => run(&mut CpuBackend::<f64>::new(), &dir, &sc, &opts)?,
         ("cpu", Precision::F32) => run(&mut CpuBackend::<f32>::new(), &dir, &sc, &opts)?,
-        ("gpu", Precision::F32) => run(&mut GpuBackend::new()?, &dir, &sc, &opts)?,
+        ("gpu", Precision::F32) => run(&mut lanegcn::device::open_for_examples()?, &dir, &sc, &opts)?,
         _ => anyhow::bail!("{device} {precision:?}: f64 runs on the cpu only"),
     };
     if !print_report(&rep) {

@@ -5,8 +5,9 @@
 # Writes one text file per step and summary.txt (the commit, each step's exit status and
 # time) to $OUT (default ./device-out): the GPU and its drivers, `lanegcn info`, `lanegcn bench`
 # at batch 4, 32 and 64 and on the CPU backend, the GEMM kernels' GFLOP/s, the per-kernel GPU
-# time of a batch-32 training step, the criterion kernel benchmarks and, when ../shared is
-# there, the official fixture check on the GPU. Each step has its own time limit, so one hang
+# time and memory of a batch-32 training step (with `info`'s estimate of that memory), the
+# criterion kernel benchmarks and, when ../shared is there, the official fixture check on the
+# GPU. Each step has its own time limit, so one hang
 # cannot take the whole run, and a failing step does not stop the others. Needs no data: the
 # bench builds AV1-sized synthetic scenes. ADAPTER=NAME picks the adapter, LANEGCN_DIST=DIR
 # the binaries' folder, BUDGET=SECONDS the time limit of the whole run.
@@ -73,6 +74,8 @@ step bench-bs32-table 120 "$B/lanegcn" bench --device gpu "${aa[@]}" --batch-siz
 step gemm-kernels 60 "$B/gemm_kernels" 48000
 # Where a batch-32 training step's GPU time goes, kernel by kernel (timestamp queries).
 step step-profile-bs32 90 "$B/gpu_step_profile" 128 32 6 4 2 av1
+# The estimate of that step's memory (the same AV1-sized scenes), to hold against its pool figure.
+step memory-estimate-bs32 60 "$B/lanegcn" info --batch-size 32
 # Smaller and larger batches.
 for bs in 4 64; do
   step "bench-bs$bs" 120 "$B/lanegcn" bench --device gpu "${aa[@]}" --batch-size "$bs" --steps 5 --json

@@ -150,3 +150,80 @@ fn named_or_indexed_software_adapter_runs_the_gpu_backend() {
         assert!(!err.contains("CPU backend"), "--adapter {sel}: {err}");
     }
 }
+
+/// An adapter as `list_adapters` reports it (only the fields the policy reads matter).
+fn adapter(name: &str, pci: &str, software: bool) -> lanegcn::backend::gpu::AdapterSummary {
+    lanegcn::backend::gpu::AdapterSummary {
+        name: name.into(),
+        backend: "Vulkan".into(),
+        device_type: if software { "Cpu" } else { "DiscreteGpu" }.into(),
+        driver: String::new(),
+        pci_bus_id: pci.into(),
+        is_software: software,
+        max_storage_buffer_binding_size: 1 << 30,
+        max_buffer_size: 1 << 30,
+        max_compute_workgroup_storage_size: 16384,
+        max_compute_invocations_per_workgroup: 256,
+        max_compute_workgroups_per_dimension: 65535,
+        max_storage_buffers_per_shader_stage: 8,
+        timestamp_query: true,
+    }
+}
+
+#[test]
+fn the_library_policy_picks_by_index_pci_bus_id_or_name_and_refuses_software_unless_named() {
+    use lanegcn::device::{choose, choose_for_rank, Choice, Software};
+    let list = [
+        adapter("NVIDIA GeForce RTX 4090", "0000:01:00.0", false),
+        adapter("NVIDIA GeForce RTX 4090", "0000:02:00.0", false),
+        adapter("llvmpipe (LLVM 15.0.7, 256 bits)", "", true),
+    ];
+    let pick = |want: Option<&str>, sw| match choose(&list, want, sw).unwrap() {
+        Choice::Adapter(i) => i,
+        Choice::OnlySoftware(a) => panic!("refused {}", a.name),
+    };
+    assert_eq!(pick(None, Software::Refuse), 0);
+    assert_eq!(pick(Some("2"), Software::Refuse), 2);
+    assert_eq!(pick(Some("0000:02:00.0"), Software::Refuse), 1);
+    assert_eq!(pick(Some("LLVMpipe"), Software::Refuse), 2);
+    let err = choose(&list, Some("radeon"), Software::Allow).unwrap_err().to_string();
+    assert!(err.contains("no adapter matches `radeon`"), "{err}");
+    assert!(err.contains("PCI 0000:02:00.0"), "the list shows bus ids: {err}");
+    // Only a software adapter: refused unless allowed or named.
+    let sw = [adapter("llvmpipe", "", true)];
+    assert!(matches!(
+        choose(&sw, None, Software::Refuse).unwrap(),
+        Choice::OnlySoftware(_)
+    ));
+    assert!(matches!(
+        choose(&sw, None, Software::Allow).unwrap(),
+        Choice::Adapter(0)
+    ));
+    assert!(choose(&[], None, Software::Allow).is_err());
+    // Ranks: the i-th hardware adapter, a named software one counts, indices refused.
+    assert_eq!(choose_for_rank(&list, None, 1).unwrap(), Some(1));
+    assert!(choose_for_rank(&list, None, 2).is_err());
+    assert_eq!(choose_for_rank(&list, Some("llvm"), 0).unwrap(), Some(2));
+    assert_eq!(choose_for_rank(&sw, None, 0).unwrap(), None);
+    assert!(choose_for_rank(&list, Some("1"), 0).is_err());
+}
+
+#[test]
+fn info_estimates_the_memory_of_a_training_step() {
+    let (ok, out, err) = cli(&["info", "--batch-size", "4", "--memory", "2G"], &[]);
+    assert!(ok, "{err}");
+    for part in [
+        "GPU memory of a training step at batch 4",
+        "AV1-sized synthetic scenes",
+        "parameters, gradients and Adam state:",
+        "live tensors at their peak:",
+        "expected pool peak:",
+        "within 2048.0 MiB: a batch of about",
+    ] {
+        assert!(out.contains(part), "lacks `{part}`: {out}");
+    }
+    let (ok, _, err) = cli(&["info", "--memory", "2G"], &[]);
+    assert!(!ok && err.contains("--batch-size"), "{err}");
+    let (ok, _, err) = cli(&["info", "--batch-size", "2", "--data", "av1:/no/such/dir"], &[]);
+    assert!(!ok && err.contains("/no/such/dir"), "{err}");
+}

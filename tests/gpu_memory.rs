@@ -106,3 +106,98 @@ fn zero_or_backward_timestamps_are_detected() {
     assert!(!timestamps_plausible(&[0, 0, 0, 0]));
     assert!(!timestamps_plausible(&[30, 20]));
 }
+
+/// `lanegcn info --batch-size` against the pool: one training step of the default (paper)
+/// model on four small synthetic scenes (4–8 actors, an 80 m crop, as `gpu_step_profile`),
+/// whose peaks the shape-only estimate must give within 15% (it leaves out the GPU's small
+/// scratch buffers, so it may fall short, never far).
+#[test]
+fn the_estimate_of_a_step_matches_the_pool_within_15_percent() {
+    use lanegcn::config::Config;
+    use lanegcn::data::batch::Batch;
+    use lanegcn::data::preprocess::PreprocessConfig;
+    use lanegcn::data::synthetic::{SyntheticConfig, SyntheticWorld};
+    use lanegcn::memory::{estimate, DeviceLimits};
+    use lanegcn::model::{DevBatch, LaneGcn, ParamSet};
+    let cfg = Config::default();
+    let world = SyntheticWorld::new(
+        &SyntheticConfig {
+            actors: (4, 8),
+            ..Default::default()
+        },
+        0,
+    );
+    let pc = PreprocessConfig {
+        pred_range: [-40.0, 40.0, -40.0, 40.0],
+        ..PreprocessConfig::av1()
+    };
+    let sc: Vec<_> = (0..4).map(|i| world.scenario(i, &pc).unwrap()).collect();
+    let b = Batch::new(&sc.iter().collect::<Vec<_>>(), &cfg.model);
+
+    let mut be = gpu();
+    let l = &be.context().limits;
+    let lim = DeviceLimits {
+        max_binding: l.max_storage_buffer_binding_size,
+        max_buffer: l.max_buffer_size,
+        align: l.min_storage_buffer_offset_alignment as u64,
+    };
+    let est = estimate(&cfg.model, &cfg.loss, &b, lim);
+    let ps = ParamSet::init(&cfg.model, 0);
+    let mut model = LaneGcn::new(&mut be, &cfg.model, &ps);
+    let zeros = |be: &mut GpuBackend, model: &LaneGcn<GpuBackend>| -> Vec<_> {
+        model.params.iter().map(|p| be.zeros(be.shape(p))).collect()
+    };
+    let (mut m, mut v) = (zeros(&mut be, &model), zeros(&mut be, &model));
+    let bt = DevBatch::upload(&mut be, &b, &cfg.model);
+    let (terms, g, fw) = model.loss_and_grads(&mut be, &bt, &cfg.loss);
+    drop(fw);
+    be.download(&terms);
+    assert_eq!(be.first_non_finite(&g.iter().collect::<Vec<_>>()), None);
+    let ap = lanegcn::backend::AdamParams {
+        lr: 1e-9,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        step: 1,
+    };
+    be.adam_step_all(&mut model.params, &g, &mut m, &mut v, &ap);
+    be.sync();
+    let st = be.pool_stats();
+    eprintln!("{est:?}\n{st:?}");
+    let near = |e: u64, got: u64, what: &str| {
+        let r = e as f64 / got as f64;
+        assert!(
+            (0.85..=1.15).contains(&r),
+            "{what}: estimated {e} B, measured {got} B ({r:.3})"
+        );
+    };
+    near(est.live_peak, st.peak_live_bytes, "live peak");
+    near(est.pool_peak, st.peak_held_bytes, "pool peak");
+    assert_eq!(est.params_grads_adam, 16 * ps.num_elements() as u64);
+    assert!(est.pool_peak >= est.live_peak);
+}
+
+/// Without a device: the estimate grows with the batch, and the pool's classes cost at most
+/// an eighth above 1 MiB, plus the free buffers kept for reuse.
+#[test]
+fn the_estimate_grows_with_the_batch() {
+    use lanegcn::config::Config;
+    use lanegcn::memory::{estimate, representative_batch, DeviceLimits};
+    let cfg = Config::default();
+    let e = |n| {
+        estimate(
+            &cfg.model,
+            &cfg.loss,
+            &representative_batch(&cfg.model, n),
+            DeviceLimits::default(),
+        )
+    };
+    let (e1, e4) = (e(1), e(4));
+    assert_eq!(e4.shape.scenarios, 4);
+    assert!(e4.shape.nodes > 3 * e1.shape.nodes, "{e1:?} {e4:?}");
+    assert!(e4.live_peak > e1.live_peak + 2 * (e1.live_peak - e1.params_grads_adam));
+    for x in [e1, e4] {
+        assert!(x.live_peak > x.params_grads_adam, "{x:?}");
+        assert!(x.pool_peak >= x.live_peak && x.pool_peak < 2 * x.live_peak, "{x:?}");
+    }
+}

@@ -26,6 +26,17 @@ enum Tol {
     Exact,
     Elem(f32),
     Rel(f32),
+    /// An absolute bound (see `reassociated`).
+    Abs(f32),
+}
+
+/// A sum of `terms` values of at most `max_abs` each, exact in its order, which a fast-math
+/// compiler (Metal's default, docs/gpu.md) may evaluate in another: each of the terms − 1
+/// additions rounds by at most half an ulp of Σ|x|, in either order, so the two differ by at
+/// most (terms − 1) ulps of it.
+fn reassociated(terms: usize, max_abs: f32) -> Tol {
+    let ulp = (terms as f32 * max_abs).log2().floor().exp2() * f32::EPSILON;
+    Tol::Abs((terms - 1) as f32 * ulp)
 }
 
 struct Out {
@@ -61,6 +72,7 @@ fn compare(case: &str, cpu: &Outs, gpu: &Outs) {
                 Tol::Exact => a.to_bits() == b.to_bits() || (a == 0.0 && b == 0.0),
                 Tol::Elem(t) => err <= t * a.abs().max(1.0),
                 Tol::Rel(t) => err <= t * maxc + 1e-7,
+                Tol::Abs(t) => err <= t,
             };
             assert!(
                 ok && b.is_finite() == a.is_finite(),
@@ -321,7 +333,7 @@ fn elementwise_case<B: Backend>(be: &mut B, n: usize, t: usize, c: usize) -> Out
     let same = be.add_forward(&x, &x, true);
     out(be, &mut v, "add_same_input", &same, Tol::Exact);
     let an = be.add_n(&[&x, &x2, &x3]);
-    out(be, &mut v, "add_n3", &an, Tol::Exact);
+    out(be, &mut v, "add_n3", &an, reassociated(3, 1.0));
     let a1 = be.add_n(&[&x3]);
     out(be, &mut v, "add_n1", &a1, Tol::Exact);
     let up = be.upsample2_forward(&x);
@@ -345,13 +357,14 @@ fn elementwise_case<B: Backend>(be: &mut B, n: usize, t: usize, c: usize) -> Out
     out(be, &mut v, "repeat_rows", &rr, Tol::Exact);
     let dyr = be.upload(&rnd(s + 5, n * 6 * t * c, -1.0, 1.0), &[n * 6, t * c]);
     let sg = be.sum_row_groups(&dyr, 6);
-    out(be, &mut v, "sum_row_groups", &sg, Tol::Exact);
+    out(be, &mut v, "sum_row_groups", &sg, reassociated(6, 1.0));
     // dest_offsets on off[n, K·T·2], K = 3.
     let kk = 3;
     let off = be.upload(&rnd(s + 6, n * kk * t * 2, -30.0, 30.0), &[n, kk * t * 2]);
     let ctrs = be.upload(&rnd(s + 7, n * 2, -50.0, 50.0), &[n, 2]);
     let e = be.dest_offsets(&off, &ctrs, kk);
-    out(be, &mut v, "dest_offsets", &e, Tol::Exact);
+    // ctr − (ctr + off): fast math may fold it to −off, skipping the rounding of ctr + off.
+    out(be, &mut v, "dest_offsets", &e, reassociated(2, 80.0));
     let z = be.zeros(&[n, 7]);
     out(be, &mut v, "zeros", &z, Tol::Exact);
     v
@@ -402,7 +415,7 @@ fn gather_case<B: Backend>(be: &mut B, rows: usize, src: usize, c: usize, nnz: u
     let bb = be.upload(&rnd(s + 4, rows * c, -1.0, 1.0), &[rows, c]);
     let (ibd, icd) = (be.upload_idx(&ib), be.upload_idx(&csr.idx));
     let pa = be.pair_add(&a, &bb, &ibd, &x, &icd);
-    out(be, &mut v, "pair_add", &pa, Tol::Exact);
+    out(be, &mut v, "pair_add", &pa, reassociated(3, 1.0));
     v
 }
 

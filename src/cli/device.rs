@@ -1,10 +1,11 @@
-//! The one device policy of every command: `--device cpu|gpu` and `--adapter`, resolved to a
-//! backend in `open_device`.
+//! `--device cpu|gpu` and `--adapter`, resolved to a backend in `open_device` by the one
+//! device policy of the library (`lanegcn::device`), which the examples share.
 
 use anyhow::Result;
 use clap::ValueEnum;
 use lanegcn::backend::cpu::CpuBackend;
 use lanegcn::backend::gpu::{list_adapters, GpuBackend};
+use lanegcn::device;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Device {
@@ -48,35 +49,35 @@ impl Dev {
     }
 }
 
-/// The device policy. `--device gpu` with `--adapter` (or WGPU_ADAPTER_NAME): that adapter, or
-/// an error listing the adapters when nothing matches (never a silent fallback). Without one:
-/// the best adapter; when it is a software one, or there is no usable adapter, `on_software`
-/// decides between the CPU backend (a one-line notice says why and how to force the adapter)
-/// and the adapter.
+/// The device policy (`lanegcn::device`, which the examples use too). `--device gpu` with
+/// `--adapter` (or WGPU_ADAPTER_NAME): that adapter, or an error listing the adapters when
+/// nothing matches (never a silent fallback). Without one: the best adapter; when it is a
+/// software one, or there is no usable adapter, `on_software` decides between the CPU backend
+/// (a one-line notice says why and how to force the adapter) and the adapter.
 pub fn open_device(args: &DeviceArgs, on_software: OnSoftware) -> Result<Dev> {
     if args.device == Device::Cpu {
         return Ok(Dev::Cpu(CpuBackend::new()));
     }
-    let named = args.adapter.is_some() || std::env::var_os("WGPU_ADAPTER_NAME").is_some();
-    if named || on_software == OnSoftware::KeepAdapter {
-        return Ok(Dev::Gpu(Box::new(open_gpu(args.adapter.as_deref())?)));
+    let want = args.adapter.clone().or_else(device::adapter_from_env);
+    if want.is_some() || on_software == OnSoftware::KeepAdapter {
+        return match device::open(want.as_deref(), device::Software::Allow)? {
+            Ok(g) => Ok(Dev::Gpu(Box::new(g))),
+            Err(a) => anyhow::bail!("the software adapter {} was refused", a.name),
+        };
     }
-    let list = list_adapters();
-    match list.first() {
-        Some(best) if best.is_software => {
+    match device::open(None, device::Software::Refuse) {
+        Ok(Ok(g)) => Ok(Dev::Gpu(Box::new(g))),
+        Ok(Err(best)) => {
             eprintln!(
                 "device: only a software adapter ({}) was found; running on the CPU backend instead (--adapter 0 or --adapter \"{}\" uses it anyway)",
                 best.name, best.name
             );
             Ok(Dev::Cpu(CpuBackend::new()))
         }
-        _ => match open_gpu(None) {
-            Ok(g) => Ok(Dev::Gpu(Box::new(g))),
-            Err(e) => {
-                eprintln!("device: no usable GPU ({e:#}); running on the CPU backend");
-                Ok(Dev::Cpu(CpuBackend::new()))
-            }
-        },
+        Err(e) => {
+            eprintln!("device: no usable GPU ({e:#}); running on the CPU backend");
+            Ok(Dev::Cpu(CpuBackend::new()))
+        }
     }
 }
 
@@ -84,90 +85,26 @@ pub fn open_device(args: &DeviceArgs, on_software: OnSoftware) -> Result<Dev> {
 /// `open_device(args, OnSoftware::UseCpu)`. With several ranks and `--device gpu`, the
 /// rank with node-local index i takes the i-th hardware adapter of its machine (best first)
 /// whose name contains `--adapter` (or WGPU_ADAPTER_NAME; a named software adapter counts
-/// too), so every rank has its own device; too few is an error naming the rank. Without a
-/// hardware adapter and none named, every rank runs on the CPU backend, as one process would.
+/// too), so every rank has its own device (`device::choose_for_rank`). Without a hardware
+/// adapter and none named, every rank runs on the CPU backend, as one process would.
 pub fn open_rank_device(args: &DeviceArgs, coll: &dyn lanegcn::dist::Collective) -> Result<Dev> {
     if coll.size() == 1 || args.device == Device::Cpu {
         return open_device(args, OnSoftware::UseCpu);
     }
-    let want = args
-        .adapter
-        .clone()
-        .or_else(|| std::env::var("WGPU_ADAPTER_NAME").ok());
-    if want
-        .as_deref()
-        .is_some_and(|w| w.trim().parse::<usize>().is_ok())
-    {
-        anyhow::bail!(
-            "--adapter {}: with several ranks, name the adapters by a name substring (each \
-             rank takes the i-th matching adapter of its machine), not by an index",
-            want.unwrap_or_default()
-        );
-    }
-    let list = list_adapters();
-    let wl = want.as_deref().map(str::to_lowercase);
-    let matching: Vec<usize> = (0..list.len())
-        .filter(|&i| match &wl {
-            Some(w) => list[i].name.to_lowercase().contains(w.as_str()),
-            None => !list[i].is_software,
-        })
-        .collect();
-    if matching.is_empty() && want.is_none() {
-        if coll.rank() == 0 {
-            eprintln!("device: no hardware GPU adapter; every rank runs on the CPU backend");
-        }
-        return Ok(Dev::Cpu(CpuBackend::new()));
-    }
+    let want = args.adapter.clone().or_else(device::adapter_from_env);
     let local = lanegcn::dist::local_rank(coll);
-    let Some(&i) = matching.get(local) else {
-        anyhow::bail!(
-            "node-local rank {local} needs its own GPU adapter, but only {} on this machine \
-             match{}: start at most {} ranks per machine, or use --device cpu",
-            matching.len(),
-            want.map_or(" (hardware adapters)".to_string(), |w| format!(" `{w}`")),
-            matching.len()
-        );
-    };
-    Ok(Dev::Gpu(Box::new(open_gpu(Some(&i.to_string()))?)))
-}
-
-/// Keep adapter probing quiet on a machine without a display server. Mesa's implicit Vulkan
-/// layer `VK_LAYER_MESA_device_select` connects to Wayland on every adapter enumeration, to
-/// find the GPU that drives the display, and on a headless machine prints
-/// `error: XDG_RUNTIME_DIR is invalid or not set in the environment.` (twice) to every command,
-/// which reads like a failure. Without a display there is nothing for it to select, and
-/// `list_adapters` ranks the adapters itself, so it is switched off (`NODEVICE_SELECT=1`, its
-/// documented switch) unless the user configured it (`MESA_VK_DEVICE_SELECT`, `DRI_PRIME`,
-/// `NODEVICE_SELECT`). Changes the process environment: call it first in `main`, before any
-/// thread exists.
-pub fn quiet_headless_probe() {
-    let unset = |k: &str| std::env::var_os(k).is_none();
-    let headless = unset("WAYLAND_DISPLAY") && unset("DISPLAY");
-    let configured = ["NODEVICE_SELECT", "MESA_VK_DEVICE_SELECT", "DRI_PRIME"]
-        .iter()
-        .any(|k| !unset(k));
-    if headless && !configured {
-        std::env::set_var("NODEVICE_SELECT", "1");
+    match device::choose_for_rank(&list_adapters(), want.as_deref(), local)? {
+        Some(i) => Ok(Dev::Gpu(Box::new(device::open_index(i)?))),
+        None => {
+            if coll.rank() == 0 {
+                eprintln!("device: no hardware GPU adapter; every rank runs on the CPU backend");
+            }
+            Ok(Dev::Cpu(CpuBackend::new()))
+        }
     }
 }
 
-/// Open the GPU backend on the adapter `adapter` selects (or the best one) and say which.
-fn open_gpu(adapter: Option<&str>) -> Result<GpuBackend> {
-    let g = GpuBackend::with_adapter(adapter)?;
-    let c = g.context();
-    eprintln!(
-        "adapter: {} ({:?}, {:?}){}",
-        c.info.name,
-        c.info.backend,
-        c.info.device_type,
-        if c.is_software {
-            " — software adapter"
-        } else {
-            ""
-        }
-    );
-    Ok(g)
-}
+pub use lanegcn::device::quiet_headless_probe;
 
 /// `with_backend!(dev, |be| body)`: evaluate `body` with `be` bound to the backend of `dev`
 /// (`&mut` CPU or GPU) inside `guarded`, so that a device fault (a tensor over the binding
@@ -198,7 +135,7 @@ pub fn print_adapters() {
     }
     for (i, a) in list.iter().enumerate() {
         println!(
-            "adapter {i}: {} | {} | {}{} | max storage binding {} MiB | workgroup memory {} KiB | {} invocations/workgroup | timestamps {}",
+            "adapter {i}: {} | {} | {}{} | max storage binding {} MiB | workgroup memory {} KiB | {} invocations/workgroup | timestamps {}{}",
             a.name,
             a.backend,
             a.device_type,
@@ -206,7 +143,12 @@ pub fn print_adapters() {
             a.max_storage_buffer_binding_size >> 20,
             a.max_compute_workgroup_storage_size >> 10,
             a.max_compute_invocations_per_workgroup,
-            if a.timestamp_query { "yes" } else { "no" }
+            if a.timestamp_query { "yes" } else { "no" },
+            if a.pci_bus_id.is_empty() {
+                String::new()
+            } else {
+                format!(" | PCI {}", a.pci_bus_id)
+            }
         );
     }
     if let Some(best) = list.first() {

@@ -11,6 +11,21 @@ use std::path::PathBuf;
 pub struct InfoArgs {
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Also estimate the GPU memory of a training step at this batch size: parameters with
+    /// gradients and Adam state, the peak of live tensors and the pool's expected peak.
+    #[arg(long, value_parser = super::data::parse_batch_size)]
+    batch_size: Option<usize>,
+    /// With --batch-size: size the batch from the first scenes of this source (av1:DIR,
+    /// av2:DIR, cache:DIR, synthetic) instead of AV1-sized synthetic scenes.
+    #[arg(long, value_name = "SOURCE", requires = "batch_size")]
+    data: Option<String>,
+    /// Map folder for --data av1:DIR (default: map_files/ next to DIR or its parent).
+    #[arg(long, requires = "data")]
+    maps: Option<PathBuf>,
+    /// With --batch-size: the GPU memory to fit (e.g. 6G; default LANEGCN_GPU_MEMORY): prints
+    /// the largest batch size expected to fit it.
+    #[arg(long, value_name = "BYTES", requires = "batch_size")]
+    memory: Option<String>,
 }
 
 impl InfoArgs {
@@ -23,6 +38,96 @@ impl InfoArgs {
         }
         println!("parameter tensors: {}", ps.len());
         print_adapters();
+        if let Some(bs) = self.batch_size {
+            self.memory_estimate(&cfg, bs)?;
+        }
+        Ok(())
+    }
+
+    /// `--batch-size`: the step's memory on the shape-only backend (`lanegcn::memory`).
+    fn memory_estimate(&self, cfg: &lanegcn::config::Config, bs: usize) -> Result<()> {
+        use lanegcn::memory::{estimate, representative_batch, DeviceLimits};
+        let budget = match &self.memory {
+            Some(m) => Some(lanegcn::backend::gpu::parse_bytes(m).ok_or_else(|| {
+                anyhow::anyhow!("--memory {m}: not a size like 6G or 6000M")
+            })?),
+            None => lanegcn::backend::gpu::memory_budget_from_env(),
+        };
+        // The best adapter's limits, else a typical desktop GPU's.
+        let mut lim = DeviceLimits::default();
+        let on = match lanegcn::backend::gpu::list_adapters().first() {
+            Some(a) => {
+                lim.max_binding = a.max_storage_buffer_binding_size;
+                lim.max_buffer = a.max_buffer_size;
+                format!("the limits of adapter 0 ({})", a.name)
+            }
+            None => "2 GiB buffers (no adapter found)".to_string(),
+        };
+        let scenes = match &self.data {
+            Some(spec) => {
+                let src = super::data::source(spec, &self.maps, None, 0)?;
+                let sc = super::data::load(&src, Some(bs), cfg)?;
+                if sc.len() < bs {
+                    bail!(
+                        "data {src}: only {} scenes loaded, fewer than --batch-size {bs}",
+                        sc.len()
+                    );
+                }
+                Some((sc, src))
+            }
+            None => None,
+        };
+        // The first n scenes of --data, else n representative ones.
+        let batch_of = |n: usize| match &scenes {
+            Some((sc, _)) => {
+                let refs: Vec<_> = sc[..n].iter().collect();
+                lanegcn::data::batch::Batch::new(&refs, &cfg.model)
+            }
+            None => representative_batch(&cfg.model, n),
+        };
+        let what = match &scenes {
+            Some((_, src)) => format!("the first {bs} scenes of {src}"),
+            None => "AV1-sized synthetic scenes (30 actors, 55 lanes of 21 nodes each, as bench)"
+                .to_string(),
+        };
+        let batch = batch_of(bs);
+        let e = estimate(&cfg.model, &cfg.loss, &batch, lim);
+        let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
+        let s = e.shape;
+        println!("GPU memory of a training step at batch {bs}, estimated from {what}, with {on}:");
+        println!(
+            "  batch: {} actors, {} lane nodes, attention pairs a2m {} m2a {} a2a {}",
+            s.actors, s.nodes, s.a2m, s.m2a, s.a2a
+        );
+        println!(
+            "  parameters, gradients and Adam state: {:.1} MiB",
+            mib(e.params_grads_adam)
+        );
+        println!("  live tensors at their peak: {:.1} MiB", mib(e.live_peak));
+        println!(
+            "  expected pool peak: {:.1} MiB (size classes and reused free buffers: {:+.0}%)",
+            mib(e.pool_peak),
+            (e.pool_peak as f64 / e.live_peak.max(1) as f64 - 1.0) * 100.0
+        );
+        if let Some(b) = budget {
+            // Memory grows about linearly with the batch: the slope from half this batch.
+            let half = (bs / 2).max(1);
+            let small = (half < bs)
+                .then(|| estimate(&cfg.model, &cfg.loss, &batch_of(half), lim).pool_peak);
+            let fits = match small {
+                Some(p1) if half < bs && e.pool_peak > p1 => {
+                    let slope = (e.pool_peak - p1) as f64 / (bs - half) as f64;
+                    let fixed = p1 as f64 - slope * half as f64;
+                    ((b as f64 - fixed) / slope).floor().max(0.0) as usize
+                }
+                _ => (b as f64 / e.pool_peak.max(1) as f64 * bs as f64).floor() as usize,
+            };
+            println!(
+                "  within {:.1} MiB: a batch of about {fits} such scenes fits{}",
+                mib(b),
+                if fits < bs { " (lower --batch-size)" } else { "" }
+            );
+        }
         Ok(())
     }
 }

@@ -9,6 +9,8 @@ pub struct AdapterSummary {
     pub backend: String,
     pub device_type: String,
     pub driver: String,
+    /// The PCI bus id (e.g. `0000:01:00.0`) where the driver reports one, else empty.
+    pub pci_bus_id: String,
     /// A CPU rasteriser (lavapipe/llvmpipe, SwiftShader, WARP): correct but slow.
     pub is_software: bool,
     pub max_storage_buffer_binding_size: u64,
@@ -53,6 +55,7 @@ fn summary(a: &wgpu::Adapter) -> AdapterSummary {
         driver: format!("{} {}", info.driver, info.driver_info)
             .trim()
             .to_string(),
+        pci_bus_id: info.device_pci_bus_id.clone(),
         is_software: is_software(&info),
         max_storage_buffer_binding_size: l.max_storage_buffer_binding_size,
         max_buffer_size: l.max_buffer_size,
@@ -86,9 +89,10 @@ pub fn list_adapters() -> Vec<AdapterSummary> {
     ranked_adapters().iter().map(summary).collect()
 }
 
-/// The index in `list` (best first) that `--adapter WANT` means: a number is an index, anything
-/// else the first adapter whose name contains it (case-insensitive); none: the best one. A
-/// `want` that matches nothing is an error listing the adapters.
+/// The index in `list` (best first) that `--adapter WANT` means: a number is an index, a PCI
+/// bus id (`0000:01:00.0`) that adapter, anything else the first adapter whose name contains
+/// it (case-insensitive); none: the best one. A `want` that matches nothing is an error
+/// listing the adapters.
 pub fn select_adapter(list: &[AdapterSummary], want: Option<&str>) -> anyhow::Result<usize> {
     if list.is_empty() {
         return Err(anyhow!(
@@ -100,14 +104,19 @@ pub fn select_adapter(list: &[AdapterSummary], want: Option<&str>) -> anyhow::Re
     let found = match w.trim().parse::<usize>() {
         Ok(i) => (i < list.len()).then_some(i),
         Err(_) => {
-            let wl = w.to_lowercase();
+            let wl = w.trim().to_lowercase();
             list.iter()
-                .position(|a| a.name.to_lowercase().contains(&wl))
+                .position(|a| !a.pci_bus_id.is_empty() && a.pci_bus_id.to_lowercase() == wl)
+                .or_else(|| {
+                    list.iter()
+                        .position(|a| a.name.to_lowercase().contains(&wl))
+                })
         }
     };
     found.ok_or_else(|| {
         anyhow!(
-            "no adapter matches `{w}` (an index or a name substring); the adapters:\n{}",
+            "no adapter matches `{w}` (an index, a PCI bus id or a name substring); the \
+             adapters:\n{}",
             adapter_lines(list)
         )
     })
@@ -119,10 +128,15 @@ fn adapter_lines(list: &[AdapterSummary]) -> String {
         .enumerate()
         .map(|(i, a)| {
             format!(
-                "  {i}: {} ({}, {}{})",
+                "  {i}: {} ({}, {}{}{})",
                 a.name,
                 a.backend,
                 a.device_type,
+                if a.pci_bus_id.is_empty() {
+                    String::new()
+                } else {
+                    format!(", PCI {}", a.pci_bus_id)
+                },
                 if a.is_software { ", software" } else { "" }
             )
         })

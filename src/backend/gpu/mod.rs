@@ -22,7 +22,7 @@ mod pool;
 mod runtime;
 mod shader;
 
-pub use context::{list_adapters, AdapterSummary, GpuContext};
+pub use context::{list_adapters, select_adapter, AdapterSummary, GpuContext};
 pub use laneconv::GpuRels;
 pub use matmul::GemmChoice;
 pub use norm::NormChoice;

@@ -1,0 +1,560 @@
+//! The GPU memory of one training step, estimated without a device (`lanegcn info
+//! --batch-size`).
+//!
+//! The step runs, as `train` runs it (parameters, Adam state and the batch uploaded; loss and
+//! gradients; the non-finite guard; Adam on everything), on a backend that computes nothing
+//! and only keeps shapes: each tensor holds a simulated buffer of the GPU pool, with its size
+//! classes and free lists (`backend::gpu::size_class`), so the estimate has the same two
+//! figures as `PoolStats`: the peak of what live tensors asked for, and the peak the pool
+//! held (class rounding and buffers kept free for reuse included). The GPU backend's own
+//! transient buffers are modelled where they are large (LaneConv's stacked products and
+//! gradients, conv1d's im2col columns, the packed Adam and guard arenas); smaller scratch
+//! (GEMM partials, norm partials, index tables other than LaneConv's) is left out, which is
+//! why the estimate may fall a few percent short of the measured peaks.
+
+use crate::backend::gpu::size_class;
+use crate::backend::{
+    AdamParams, Backend, Conv1dGrads, Csr, DxInto, GroupNormGrads, LaneConvGrads, LinearGrads,
+    LossInputs, LossParams,
+};
+use crate::config::{LossConfig, ModelConfig};
+use crate::data::batch::Batch;
+use crate::model::{DevBatch, LaneGcn, ParamSet};
+use std::cell::RefCell;
+use std::collections::HashMap;
+use std::rc::Rc;
+
+/// What the estimate assumes of the adapter.
+#[derive(Clone, Copy, Debug)]
+pub struct DeviceLimits {
+    /// `max_storage_buffer_binding_size`: LaneConv splits its stacked products to fit.
+    pub max_binding: u64,
+    /// `max_buffer_size`: size classes stop there.
+    pub max_buffer: u64,
+    /// `min_storage_buffer_offset_alignment` in bytes (the packed arenas' alignment).
+    pub align: u64,
+}
+
+impl Default for DeviceLimits {
+    /// A typical desktop GPU under Vulkan: 2 GiB bindings and buffers, 256 B alignment.
+    fn default() -> Self {
+        DeviceLimits {
+            max_binding: (1 << 31) - 1,
+            max_buffer: (1 << 31) - 1,
+            align: 256,
+        }
+    }
+}
+
+/// The sizes of a batch that memory depends on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BatchShape {
+    pub scenarios: usize,
+    pub actors: usize,
+    pub nodes: usize,
+    pub a2m: usize,
+    pub m2a: usize,
+    pub a2a: usize,
+}
+
+impl BatchShape {
+    pub fn of(b: &Batch) -> BatchShape {
+        BatchShape {
+            scenarios: b.num_scenarios,
+            actors: b.num_actors(),
+            nodes: b.num_nodes(),
+            a2m: b.a2m.len(),
+            m2a: b.m2a.len(),
+            a2a: b.a2a.len(),
+        }
+    }
+}
+
+/// The estimated GPU memory of one training step, in bytes.
+#[derive(Clone, Copy, Debug)]
+pub struct Estimate {
+    pub shape: BatchShape,
+    /// Parameters, their gradients and Adam's two moments (4 × 4 bytes per parameter).
+    pub params_grads_adam: u64,
+    /// The most bytes live tensors ask for at once (`PoolStats::peak_live_bytes`).
+    pub live_peak: u64,
+    /// The most bytes the pool holds (`PoolStats::peak_held_bytes`): what the device must have.
+    pub pool_peak: u64,
+}
+
+/// The training step of `batch` on the shape-only backend.
+pub fn estimate(cfg: &ModelConfig, lc: &LossConfig, batch: &Batch, lim: DeviceLimits) -> Estimate {
+    let mut be = Meta {
+        sim: Rc::new(RefCell::new(Sim::default())),
+        lim,
+    };
+    let ps = ParamSet::zeros(cfg);
+    let mut model = LaneGcn::new(&mut be, cfg, &ps);
+    let zeros = |be: &mut Meta, model: &LaneGcn<Meta>| -> Vec<MT> {
+        model.params.iter().map(|p| be.zeros(&p.shape)).collect()
+    };
+    let (mut m, mut v) = (zeros(&mut be, &model), zeros(&mut be, &model));
+    let bt = DevBatch::upload(&mut be, batch, cfg);
+    let (terms, g, fw) = model.loss_and_grads(&mut be, &bt, lc);
+    drop(fw);
+    be.download(&terms);
+    let refs: Vec<&MT> = g.iter().collect();
+    be.first_non_finite(&refs);
+    let ap = AdamParams {
+        lr: 0.0,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        step: 1,
+    };
+    be.adam_step_all(&mut model.params, &g, &mut m, &mut v, &ap);
+    let s = be.sim.borrow();
+    Estimate {
+        shape: BatchShape::of(batch),
+        params_grads_adam: 16 * ps.num_elements() as u64,
+        live_peak: s.peak_asked,
+        pool_peak: s.peak_held,
+    }
+}
+
+/// A representative batch of `n` AV1-sized scenes (those of `lanegcn bench`: 30 actors and
+/// 55 lanes of 21 nodes, ~1,100 lane nodes each), for an estimate without data.
+pub fn representative_batch(cfg: &ModelConfig, n: usize) -> Batch {
+    let sc: Vec<_> = (0..n as u64)
+        .map(|i| crate::data::toy::toy_scenario(1000 + i, 30, 55, 21, cfg))
+        .collect();
+    let refs: Vec<_> = sc.iter().collect();
+    Batch::new(&refs, cfg)
+}
+
+/// The simulated pool: the same classes and free lists as `backend::gpu::pool`, no budget.
+#[derive(Default)]
+struct Sim {
+    free: HashMap<(u64, bool), usize>,
+    held: u64,
+    free_bytes: u64,
+    asked: u64,
+    peak_held: u64,
+    peak_asked: u64,
+}
+
+struct Buf {
+    class: u64,
+    asked: u64,
+    readback: bool,
+    sim: Rc<RefCell<Sim>>,
+}
+
+impl Drop for Buf {
+    fn drop(&mut self) {
+        let mut s = self.sim.borrow_mut();
+        s.asked -= self.asked;
+        s.free_bytes += self.class;
+        *s.free.entry((self.class, self.readback)).or_default() += 1;
+    }
+}
+
+/// A tensor of the shape-only backend.
+#[derive(Clone)]
+pub struct MT {
+    shape: Vec<usize>,
+    buf: Rc<Buf>,
+}
+
+/// The LaneConv relations as the GPU lays them out: per chunk of stacked weights, the rows of
+/// the stacked products and the number of dW partials; the index tables they hold.
+#[derive(Clone)]
+pub struct MRels {
+    chunks: Vec<(usize, usize, usize)>,
+    _tables: Vec<Rc<Buf>>,
+}
+
+struct Meta {
+    sim: Rc<RefCell<Sim>>,
+    lim: DeviceLimits,
+}
+
+fn numel(s: &[usize]) -> usize {
+    s.iter().product()
+}
+
+impl Meta {
+    fn buf(&mut self, bytes: u64, readback: bool) -> Rc<Buf> {
+        let class = size_class(bytes, self.lim.max_buffer);
+        let mut s = self.sim.borrow_mut();
+        match s.free.get_mut(&(class, readback)) {
+            Some(n) if *n > 0 => {
+                *n -= 1;
+                s.free_bytes -= class;
+            }
+            _ => s.held += class,
+        }
+        s.asked += bytes;
+        s.peak_held = s.peak_held.max(s.held);
+        s.peak_asked = s.peak_asked.max(s.asked);
+        Rc::new(Buf {
+            class,
+            asked: bytes,
+            readback,
+            sim: self.sim.clone(),
+        })
+    }
+
+    fn t(&mut self, shape: &[usize]) -> MT {
+        MT {
+            shape: shape.to_vec(),
+            buf: self.buf(numel(shape) as u64 * 4, false),
+        }
+    }
+
+    fn like(&mut self, x: &MT) -> MT {
+        let s = x.shape.clone();
+        self.t(&s)
+    }
+
+    /// Where a backward writes dx: the accumulator (copied when shared), else a new tensor.
+    fn dx(&mut self, x: &MT, dx: DxInto<MT>) -> Option<MT> {
+        match dx {
+            DxInto::Skip => None,
+            DxInto::New => Some(self.like(x)),
+            DxInto::Add(acc) => Some(self.unique(acc)),
+        }
+    }
+
+    fn unique(&mut self, acc: MT) -> MT {
+        if Rc::strong_count(&acc.buf) > 1 {
+            self.like(&acc)
+        } else {
+            acc
+        }
+    }
+
+    fn rows(x: &MT) -> usize {
+        x.shape.first().copied().unwrap_or(1)
+    }
+
+    fn cols(x: &MT) -> usize {
+        numel(&x.shape) / Self::rows(x).max(1)
+    }
+
+    /// The packed arena layout of `lens` elements: its total in elements.
+    fn arena(&self, lens: &[usize]) -> Option<usize> {
+        let a = (self.lim.align as usize / 4).max(1);
+        let total: usize = lens.iter().map(|n| n.div_ceil(a) * a).sum();
+        (lens.len() > 1 && total > 0 && total as u64 * 4 <= self.lim.max_binding).then_some(total)
+    }
+
+    /// Make `ts` views of one arena (copying them there unless they already are).
+    fn pack_in_place(&mut self, ts: &mut [MT], total: usize) {
+        let packed = ts.iter().all(|t| Rc::ptr_eq(&t.buf, &ts[0].buf))
+            && Rc::strong_count(&ts[0].buf) == ts.len();
+        if !packed {
+            let arena = self.t(&[total]);
+            for t in ts.iter_mut() {
+                t.buf = arena.buf.clone();
+            }
+        }
+    }
+}
+
+impl Backend for Meta {
+    type T = MT;
+    type I = Rc<Buf>;
+    type R = MRels;
+
+    fn name(&self) -> String {
+        "memory estimate".into()
+    }
+    fn shape<'a>(&self, t: &'a MT) -> &'a [usize] {
+        &t.shape
+    }
+    fn upload(&mut self, _data: &[f32], shape: &[usize]) -> MT {
+        self.t(shape)
+    }
+    fn upload_idx(&mut self, data: &[u32]) -> Rc<Buf> {
+        self.buf(data.len() as u64 * 4, false)
+    }
+    fn download(&mut self, t: &MT) -> Vec<f32> {
+        let n = numel(&t.shape);
+        drop(self.buf(n as u64 * 4, true));
+        vec![0.0; n]
+    }
+    fn zeros(&mut self, shape: &[usize]) -> MT {
+        self.t(shape)
+    }
+    fn reshape(&mut self, t: &MT, shape: &[usize]) -> MT {
+        MT {
+            shape: shape.to_vec(),
+            buf: t.buf.clone(),
+        }
+    }
+
+    fn linear_forward(&mut self, x: &MT, w: &MT, _b: Option<&MT>) -> MT {
+        let rows = numel(&x.shape) / w.shape[1];
+        self.t(&[rows, w.shape[0]])
+    }
+    fn linear_backward(
+        &mut self,
+        x: &MT,
+        w: &MT,
+        _dy: &MT,
+        dx: DxInto<MT>,
+        bias: bool,
+    ) -> LinearGrads<MT> {
+        let dx = self.dx(x, dx);
+        let dw = self.like(w);
+        let db = bias.then(|| self.t(&[w.shape[0]]));
+        LinearGrads { dx, dw, db }
+    }
+
+    fn conv1d_forward(&mut self, x: &MT, w: &MT, stride: usize) -> MT {
+        let (n, t, ci) = (x.shape[0], x.shape[1], x.shape[2]);
+        let (co, k) = (w.shape[0], w.shape[2]);
+        let to = (t + 2 * ((k - 1) / 2) - k) / stride + 1;
+        let cols = self.t(&[n * to, ci * k]);
+        let y = self.t(&[n, to, co]);
+        drop(cols);
+        y
+    }
+    fn conv1d_backward(
+        &mut self,
+        x: &MT,
+        w: &MT,
+        dy: &MT,
+        _stride: usize,
+        dx: DxInto<MT>,
+    ) -> Conv1dGrads<MT> {
+        let (ci, k) = (w.shape[1], w.shape[2]);
+        let m = dy.shape[0] * dy.shape[1];
+        let cols = self.t(&[m, ci * k]);
+        let dw = self.like(w);
+        let wanted = dx.wanted();
+        let dx = self.dx(x, dx);
+        let dcols = wanted.then(|| self.t(&[m, ci * k]));
+        drop((dcols, cols));
+        Conv1dGrads { dx, dw }
+    }
+
+    fn group_norm_forward(
+        &mut self,
+        x: &MT,
+        _gamma: &MT,
+        _beta: &MT,
+        _res: Option<&MT>,
+        _relu: bool,
+    ) -> (MT, MT) {
+        let y = self.like(x);
+        let stats = self.t(&[Self::rows(x), 2]);
+        (y, stats)
+    }
+    fn group_norm_backward(
+        &mut self,
+        x: &MT,
+        gamma: &MT,
+        _stats: &MT,
+        _y: &MT,
+        _dy: &MT,
+        _relu: bool,
+        acc: Option<MT>,
+    ) -> GroupNormGrads<MT> {
+        let dx = match acc {
+            Some(a) => self.unique(a),
+            None => self.like(x),
+        };
+        GroupNormGrads {
+            dx,
+            dgamma: self.like(gamma),
+            dbeta: self.like(gamma),
+        }
+    }
+
+    fn relu_forward(&mut self, x: &MT) -> MT {
+        self.like(x)
+    }
+    fn relu_backward(&mut self, y: &MT, _dy: &MT) -> MT {
+        self.like(y)
+    }
+    fn add_forward(&mut self, a: &MT, _b: &MT, _relu: bool) -> MT {
+        self.like(a)
+    }
+    fn upsample2_forward(&mut self, x: &MT) -> MT {
+        self.t(&[x.shape[0], 2 * x.shape[1], x.shape[2]])
+    }
+    fn upsample2_backward(&mut self, dy: &MT) -> MT {
+        self.t(&[dy.shape[0], dy.shape[1] / 2, dy.shape[2]])
+    }
+    fn last_step_forward(&mut self, x: &MT) -> MT {
+        self.t(&[x.shape[0], x.shape[2]])
+    }
+    fn last_step_backward(&mut self, dy: &MT, t: usize) -> MT {
+        self.t(&[dy.shape[0], t, dy.shape[1]])
+    }
+
+    fn csr_gather_sum(
+        &mut self,
+        _offsets: &Rc<Buf>,
+        _idx: &Rc<Buf>,
+        rows: usize,
+        x: &MT,
+        acc: Option<MT>,
+    ) -> MT {
+        match acc {
+            Some(a) => self.unique(a),
+            None => {
+                let mut s = x.shape.clone();
+                s[0] = rows;
+                self.t(&s)
+            }
+        }
+    }
+    fn pair_add(&mut self, a: &MT, _b: &MT, _ib: &Rc<Buf>, _c: &MT, _ic: &Rc<Buf>) -> MT {
+        self.like(a)
+    }
+    fn concat_cols(&mut self, xs: &[&MT]) -> MT {
+        let n = Self::rows(xs[0]);
+        let c: usize = xs.iter().map(|x| Self::cols(x)).sum();
+        self.t(&[n, c])
+    }
+    fn split_cols(&mut self, x: &MT, widths: &[usize]) -> Vec<MT> {
+        let n = Self::rows(x);
+        widths.iter().map(|&w| self.t(&[n, w])).collect()
+    }
+    fn repeat_rows(&mut self, x: &MT, k: usize) -> MT {
+        self.t(&[Self::rows(x) * k, Self::cols(x)])
+    }
+    fn sum_row_groups(&mut self, dy: &MT, k: usize) -> MT {
+        self.t(&[Self::rows(dy) / k.max(1), Self::cols(dy)])
+    }
+    fn add_n(&mut self, xs: &[&MT]) -> MT {
+        self.like(xs[0])
+    }
+    fn dest_offsets(&mut self, off: &MT, _ctrs: &MT, k: usize) -> MT {
+        self.t(&[Self::rows(off) * k, 2])
+    }
+
+    /// The stacked layout of `lane_relations_tables`: the centre and every non-empty relation,
+    /// each block the rows of its senders, as many blocks per chunk as fit one binding.
+    fn lane_relations(&mut self, rels: &[Csr], rels_t: &[Csr], n: usize, c: usize) -> MRels {
+        let c = c.max(1);
+        let senders = |t: &Csr| t.offsets.windows(2).filter(|w| w[1] > w[0]).count();
+        let blocks: Vec<usize> = std::iter::once(n)
+            .chain(
+                rels.iter()
+                    .zip(rels_t)
+                    .filter(|(r, _)| !r.idx.is_empty())
+                    .map(|(_, t)| senders(t)),
+            )
+            .collect();
+        let per_rel = (n.max(1) * c * 4) as u64;
+        let max_parts = (self.lim.max_binding / (c * c * 4) as u64) as usize;
+        let g = ((self.lim.max_binding / per_rel) as usize)
+            .min(max_parts)
+            .clamp(1, blocks.len());
+        let nnz: usize = rels.iter().map(|r| r.idx.len()).sum();
+        let mut chunks = Vec::new();
+        let mut tables = Vec::new();
+        for b in blocks.chunks(g) {
+            let rows: usize = b.iter().sum();
+            let kch = rows.div_ceil(256).max(256);
+            let ranges: usize = b.iter().map(|r| r.div_ceil(kch)).sum();
+            chunks.push((b.len(), rows, ranges.min(max_parts.max(1))));
+            // Row map, forward and backward CSRs, sender map, tiles and K ranges (u32 each).
+            let words = 4 * rows + 3 * (n + 1) + 2 * nnz + 3 * rows.div_ceil(64) + 2 * ranges;
+            tables.push(self.buf(words as u64 * 4, false));
+        }
+        MRels {
+            chunks,
+            _tables: tables,
+        }
+    }
+    fn lane_conv_forward(&mut self, x: &MT, ws: &[&MT], rels: &MRels) -> MT {
+        let (m, c) = (Self::rows(x), Self::cols(x));
+        let o = ws[0].shape[0];
+        let y = self.t(&[m, o]);
+        for &(g, rows, _) in &rels.chunks {
+            let w = (g > 1).then(|| self.t(&[g * o, c]));
+            let z = self.t(&[rows, o]);
+            drop((z, w));
+        }
+        y
+    }
+    fn lane_conv_backward(
+        &mut self,
+        x: &MT,
+        ws: &[&MT],
+        rels: &MRels,
+        _dy: &MT,
+        dx: DxInto<MT>,
+    ) -> LaneConvGrads<MT> {
+        let (c, o) = (Self::cols(x), ws[0].shape[0]);
+        let wanted = dx.wanted();
+        let dx = self.dx(x, dx);
+        let mut dws = Vec::new();
+        for &(g, rows, parts) in &rels.chunks {
+            let dz = self.t(&[rows, o]);
+            let dw = self.t(&[g * o, c]);
+            if wanted {
+                let w = (g > 1).then(|| self.t(&[g * o, c]));
+                let t = self.t(&[rows, c]);
+                drop((t, w));
+            }
+            let part = self.t(&[parts, o, c]);
+            drop((part, dz));
+            dws.extend((0..g).map(|_| self.t(&[o, c])));
+            drop(dw);
+        }
+        // Empty relations get zero gradients of their own.
+        while dws.len() < ws.len() {
+            dws.push(self.t(&[o, c]));
+        }
+        LaneConvGrads { dx, dws }
+    }
+
+    fn pred_loss(
+        &mut self,
+        off: &MT,
+        cls: &MT,
+        _inp: &LossInputs<MT, Rc<Buf>>,
+        _p: &LossParams,
+    ) -> (MT, MT, MT) {
+        let n = Self::rows(off);
+        let part = self.t(&[n, 4]);
+        let info = self.t(&[n]);
+        let terms = self.t(&[8]);
+        let d_cls = self.like(cls);
+        let d_off = self.like(off);
+        drop((part, info));
+        (terms, d_off, d_cls)
+    }
+
+    fn first_non_finite(&mut self, xs: &[&MT]) -> Option<usize> {
+        let flags = self.t(&[xs.len()]);
+        let lens: Vec<usize> = xs.iter().map(|x| numel(&x.shape)).collect();
+        if let Some(total) = self.arena(&lens) {
+            drop(self.t(&[total]));
+        }
+        self.download(&flags);
+        None
+    }
+
+    fn adam_step(&mut self, _p: &mut MT, _g: &MT, _m: &mut MT, _v: &mut MT, _a: &AdamParams) {}
+
+    fn adam_step_all(
+        &mut self,
+        params: &mut [MT],
+        _grads: &[MT],
+        m: &mut [MT],
+        v: &mut [MT],
+        _p: &AdamParams,
+    ) {
+        let lens: Vec<usize> = params.iter().map(|t| numel(&t.shape)).collect();
+        let Some(total) = self.arena(&lens) else {
+            return;
+        };
+        self.pack_in_place(params, total);
+        self.pack_in_place(m, total);
+        self.pack_in_place(v, total);
+        // The gradients' packed copy, for the one update dispatch.
+        drop(self.t(&[total]));
+    }
+}
