@@ -1,8 +1,9 @@
 //! The two GPU GEMM kernels side by side on LaneGCN's product shapes, timed with timestamp
 //! queries: `cargo run --release --example gemm_kernels [-- ROWS]` (default 4000 rows, the
 //! lavapipe size of `benches/gpu_kernels.rs`). For each shape: the GFLOP/s of the 64×64-tiled
-//! `gemm` and of the barrier-free `gemm_small`, and which one `Auto` picks.
-use lanegcn::backend::gpu::{GemmChoice, GpuBackend};
+//! `gemm` and of the barrier-free `gemm_small`, and which one `Auto` picks. The adapter:
+//! `WGPU_ADAPTER_NAME`, else the best one, software ones allowed (`lanegcn::device`).
+use lanegcn::backend::gpu::GemmChoice;
 use lanegcn::backend::{Backend, DxInto};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

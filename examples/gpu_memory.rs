@@ -28,7 +28,10 @@ fn main() -> anyhow::Result<()> {
         vec![4]
     } else {
         args.iter()
-            .map(|a| a.parse().map_err(|_| anyhow::anyhow!("`{a}` is not a batch size")))
+            .map(|a| {
+                a.parse()
+                    .map_err(|_| anyhow::anyhow!("`{a}` is not a batch size"))
+            })
             .collect::<anyhow::Result<_>>()?
     };
     let cfg = Config::default();
@@ -57,7 +60,10 @@ fn main() -> anyhow::Result<()> {
         eprintln!("data {src}: {rep}");
         scenes
     };
-    anyhow::ensure!(scenes.len() >= most, "data {spec}: fewer than {most} scenes loaded");
+    anyhow::ensure!(
+        scenes.len() >= most,
+        "data {spec}: fewer than {most} scenes loaded"
+    );
     let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
     for &bs in &batches {
         let refs: Vec<_> = scenes[..bs].iter().collect();

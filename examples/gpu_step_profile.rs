@@ -4,6 +4,7 @@
 //! [scales] [lane blocks] [att blocks] [av1]`. Uses small synthetic scenes (4–8 actors, an 80 m
 //! crop) so it also runs on lavapipe; with `av1` as the sixth argument, the AV1-sized scenes of
 //! `lanegcn bench` (~30 actors, ~1,100 lane nodes each), for a hardware GPU.
+//! The adapter: `WGPU_ADAPTER_NAME`, else the best one, software ones allowed (`lanegcn::device`).
 use lanegcn::backend::gpu::GpuBackend;
 use lanegcn::backend::Backend;
 use lanegcn::config::{Config, ModelConfig};

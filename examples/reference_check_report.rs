@@ -3,7 +3,6 @@
 //! (defaults: cpu f32 ../shared/fixtures/official_lanegcn). f64 runs on the CPU backend.
 
 use lanegcn::backend::cpu::CpuBackend;
-use lanegcn::backend::gpu::GpuBackend;
 use lanegcn::data::fixture::load_fixture_scenarios;
 use lanegcn::reference_check::{print_report, run, Options, Precision};
 use std::path::PathBuf;
@@ -20,7 +19,9 @@ fn main() -> anyhow::Result<()> {
     let rep = match (device, precision) {
         ("cpu", Precision::F64) => run(&mut CpuBackend::<f64>::new(), &dir, &sc, &opts)?,
         ("cpu", Precision::F32) => run(&mut CpuBackend::<f32>::new(), &dir, &sc, &opts)?,
-        ("gpu", Precision::F32) => run(&mut lanegcn::device::open_for_examples()?, &dir, &sc, &opts)?,
+        ("gpu", Precision::F32) => {
+            run(&mut lanegcn::device::open_for_examples()?, &dir, &sc, &opts)?
+        }
         _ => anyhow::bail!("{device} {precision:?}: f64 runs on the cpu only"),
     };
     if !print_report(&rep) {

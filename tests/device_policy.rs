@@ -186,9 +186,14 @@ fn the_library_policy_picks_by_index_pci_bus_id_or_name_and_refuses_software_unl
     assert_eq!(pick(Some("2"), Software::Refuse), 2);
     assert_eq!(pick(Some("0000:02:00.0"), Software::Refuse), 1);
     assert_eq!(pick(Some("LLVMpipe"), Software::Refuse), 2);
-    let err = choose(&list, Some("radeon"), Software::Allow).unwrap_err().to_string();
+    let err = choose(&list, Some("radeon"), Software::Allow)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("no adapter matches `radeon`"), "{err}");
-    assert!(err.contains("PCI 0000:02:00.0"), "the list shows bus ids: {err}");
+    assert!(
+        err.contains("PCI 0000:02:00.0"),
+        "the list shows bus ids: {err}"
+    );
     // Only a software adapter: refused unless allowed or named.
     let sw = [adapter("llvmpipe", "", true)];
     assert!(matches!(
@@ -224,6 +229,9 @@ fn info_estimates_the_memory_of_a_training_step() {
     }
     let (ok, _, err) = cli(&["info", "--memory", "2G"], &[]);
     assert!(!ok && err.contains("--batch-size"), "{err}");
-    let (ok, _, err) = cli(&["info", "--batch-size", "2", "--data", "av1:/no/such/dir"], &[]);
+    let (ok, _, err) = cli(
+        &["info", "--batch-size", "2", "--data", "av1:/no/such/dir"],
+        &[],
+    );
     assert!(!ok && err.contains("/no/such/dir"), "{err}");
 }

@@ -109,10 +109,10 @@ fn zero_or_backward_timestamps_are_detected() {
 
 /// `lanegcn info --batch-size` against the pool: one training step of the default (paper)
 /// model on four small synthetic scenes (4–8 actors, an 80 m crop, as `gpu_step_profile`),
-/// whose peaks the shape-only estimate must give within 15% (it leaves out the GPU's small
+/// whose peaks the shape-only estimate must give within 10% (it leaves out the GPU's small
 /// scratch buffers, so it may fall short, never far).
 #[test]
-fn the_estimate_of_a_step_matches_the_pool_within_15_percent() {
+fn the_estimate_of_a_step_matches_the_pool_within_10_percent() {
     use lanegcn::config::Config;
     use lanegcn::data::batch::Batch;
     use lanegcn::data::preprocess::PreprocessConfig;
@@ -167,7 +167,7 @@ fn the_estimate_of_a_step_matches_the_pool_within_15_percent() {
     let near = |e: u64, got: u64, what: &str| {
         let r = e as f64 / got as f64;
         assert!(
-            (0.85..=1.15).contains(&r),
+            (0.9..=1.1).contains(&r),
             "{what}: estimated {e} B, measured {got} B ({r:.3})"
         );
     };
@@ -198,6 +198,9 @@ fn the_estimate_grows_with_the_batch() {
     assert!(e4.live_peak > e1.live_peak + 2 * (e1.live_peak - e1.params_grads_adam));
     for x in [e1, e4] {
         assert!(x.live_peak > x.params_grads_adam, "{x:?}");
-        assert!(x.pool_peak >= x.live_peak && x.pool_peak < 2 * x.live_peak, "{x:?}");
+        assert!(
+            x.pool_peak >= x.live_peak && x.pool_peak < 2 * x.live_peak,
+            "{x:?}"
+        );
     }
 }

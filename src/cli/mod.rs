@@ -37,7 +37,8 @@ enum Cmd {
     Synth(tools::SynthArgs),
     /// Training and forward throughput on reproducible AV1-sized synthetic scenarios.
     Bench(tools::BenchArgs),
-    /// Parameter counts, and the adapters wgpu sees (with the index `--adapter` takes).
+    /// Parameter counts, the adapters wgpu sees (with the index `--adapter` takes), and with
+    /// --batch-size the expected GPU memory of a training step.
     Info(tools::InfoArgs),
     /// Write the agent's K trajectories (world frame, best-scored first) with raw scores and
     /// probabilities: JSON (see README, "Predictions"), or for AV2 data and a .parquet FILE the

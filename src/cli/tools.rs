@@ -48,9 +48,10 @@ impl InfoArgs {
     fn memory_estimate(&self, cfg: &lanegcn::config::Config, bs: usize) -> Result<()> {
         use lanegcn::memory::{estimate, representative_batch, DeviceLimits};
         let budget = match &self.memory {
-            Some(m) => Some(lanegcn::backend::gpu::parse_bytes(m).ok_or_else(|| {
-                anyhow::anyhow!("--memory {m}: not a size like 6G or 6000M")
-            })?),
+            Some(m) => Some(
+                lanegcn::backend::gpu::parse_bytes(m)
+                    .ok_or_else(|| anyhow::anyhow!("--memory {m}: not a size like 6G or 6000M"))?,
+            ),
             None => lanegcn::backend::gpu::memory_budget_from_env(),
         };
         // The best adapter's limits, else a typical desktop GPU's.
@@ -125,7 +126,11 @@ impl InfoArgs {
             println!(
                 "  within {:.1} MiB: a batch of about {fits} such scenes fits{}",
                 mib(b),
-                if fits < bs { " (lower --batch-size)" } else { "" }
+                if fits < bs {
+                    " (lower --batch-size)"
+                } else {
+                    ""
+                }
             );
         }
         Ok(())
