@@ -8,9 +8,10 @@
 //! figures as `PoolStats`: the peak of what live tensors asked for, and the peak the pool
 //! held (class rounding and buffers kept free for reuse included). The GPU backend's own
 //! transient buffers are modelled where they are large (LaneConv's stacked products and
-//! gradients, conv1d's im2col columns, the packed Adam and guard arenas); smaller scratch
-//! (GEMM partials, norm partials, index tables other than LaneConv's) is left out, which is
-//! why the estimate may fall a few percent short of the measured peaks.
+//! gradients and its index tables, conv1d's im2col columns, the packed Adam and guard
+//! arenas); smaller scratch (split-K GEMM, column-sum and GroupNorm partials, the arena
+//! start table) is left out, which is why the estimate falls a few percent short of the peaks
+//! (1–5% on lavapipe, `tests/gpu_memory.rs`).
 
 use crate::backend::gpu::size_class;
 use crate::backend::{
