@@ -1,8 +1,9 @@
 //! The two GPU GEMM kernels side by side on LaneGCN's product shapes, timed with timestamp
 //! queries: `cargo run --release --example gemm_kernels [-- ROWS]` (default 4000 rows, the
 //! lavapipe size of `benches/gpu_kernels.rs`). For each shape: the GFLOP/s of the 64×64-tiled
-//! `gemm` and of the barrier-free `gemm_small`, and which one `Auto` picks.
-use lanegcn::backend::gpu::{GemmChoice, GpuBackend};
+//! `gemm` and of the barrier-free `gemm_small`, and which one `Auto` picks. The adapter:
+//! `WGPU_ADAPTER_NAME`, else the best one, software ones allowed (`lanegcn::device`).
+use lanegcn::backend::gpu::GemmChoice;
 use lanegcn::backend::{Backend, DxInto};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -17,7 +18,7 @@ fn main() {
         .nth(1)
         .and_then(|a| a.parse().ok())
         .unwrap_or(4000);
-    let mut g = GpuBackend::new().expect("a wgpu adapter");
+    let mut g = lanegcn::device::open_for_examples().expect("a wgpu adapter");
     println!("adapter: {}", g.name());
     let c = 128;
     // (label, M, N, K, lhs, rhs): y = x·wᵀ, the stacked LaneConv Z, dx = dy·w, dw = dyᵀ·x.

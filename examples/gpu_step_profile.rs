@@ -4,6 +4,7 @@
 //! [scales] [lane blocks] [att blocks] [av1]`. Uses small synthetic scenes (4–8 actors, an 80 m
 //! crop) so it also runs on lavapipe; with `av1` as the sixth argument, the AV1-sized scenes of
 //! `lanegcn bench` (~30 actors, ~1,100 lane nodes each), for a hardware GPU.
+//! The adapter: `WGPU_ADAPTER_NAME`, else the best one, software ones allowed (`lanegcn::device`).
 use lanegcn::backend::gpu::GpuBackend;
 use lanegcn::backend::Backend;
 use lanegcn::config::{Config, ModelConfig};
@@ -61,7 +62,7 @@ fn main() {
         b.m2a.len(),
         b.a2a.len()
     );
-    let mut be = GpuBackend::new().unwrap();
+    let mut be = lanegcn::device::open_for_examples().unwrap();
     let ps = ParamSet::init(&cfg.model, 0);
     let mut model = LaneGcn::new(&mut be, &cfg.model, &ps);
     let bt = DevBatch::upload(&mut be, &b, &cfg.model);
