@@ -36,7 +36,7 @@ fn chain(m: usize, hop: usize) -> Csr {
 }
 
 fn bench(c: &mut Criterion) {
-    let mut g = GpuBackend::new().expect("a wgpu adapter (lavapipe works)");
+    let mut g = lanegcn::device::open_for_examples().expect("a wgpu adapter (lavapipe works)");
     let sw = g.context().is_software;
     let s = if sw {
         Sizes {
