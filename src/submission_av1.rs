@@ -66,16 +66,20 @@ pub fn write_av1_h5(path: &Path, preds: &[ScenarioPred]) -> Result<()> {
     ));
     let written = (|| -> Result<()> {
         let f = hdf5::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        let ds = f
-            .new_dataset::<f64>()
-            .chunk((n.clamp(1, 1 << 16), 4))
-            .deflate(9)
-            .shape((n, 4))
-            .create(DATASET)
-            .with_context(|| format!("{}: creating dataset {DATASET}", tmp.display()))?;
-        if n > 0 {
-            ds.write_raw(&rows)
-                .with_context(|| format!("writing {}", tmp.display()))?;
+        {
+            // The dataset's handle is closed before the file, or the file stays open (and
+            // locked) behind `close`.
+            let ds = f
+                .new_dataset::<f64>()
+                .chunk((n.clamp(1, 1 << 16), 4))
+                .deflate(9)
+                .shape((n, 4))
+                .create(DATASET)
+                .with_context(|| format!("{}: creating dataset {DATASET}", tmp.display()))?;
+            if n > 0 {
+                ds.write_raw(&rows)
+                    .with_context(|| format!("writing {}", tmp.display()))?;
+            }
         }
         f.close()
             .with_context(|| format!("closing {}", tmp.display()))?;
