@@ -179,6 +179,38 @@ pub fn evaluate_set<B: Backend>(
     })
 }
 
+/// Which parameters a finished run was judged by (see [`evaluate_run`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RunParams {
+    /// `best.safetensors` of the run directory (best validation minFDE6).
+    Best,
+    /// The parameters the run ended with: it recorded no best.
+    Final,
+}
+
+/// The end of a training run: its best checkpoint (`run_dir/best.safetensors`), or its final
+/// parameters when it recorded none, against the baselines on the validation set: the
+/// comparison `lanegcn eval` prints, without a second command.
+pub fn evaluate_run<B: Backend>(
+    be: &mut B,
+    cfg: &Config,
+    run_dir: &std::path::Path,
+    final_params: &ParamSet,
+    val: &dyn ScenarioSet,
+    batch_size: usize,
+    pipe: &PipelineOptions,
+) -> Result<(EvalReport, RunParams)> {
+    let best = run_dir.join("best.safetensors");
+    if best.exists() {
+        let ck = crate::checkpoint::Checkpoint::load(&best, cfg)?;
+        let r = evaluate_set(be, &ck.config, &ck.params, val, batch_size, pipe)?;
+        Ok((r, RunParams::Best))
+    } else {
+        let r = evaluate_set(be, cfg, final_params, val, batch_size, pipe)?;
+        Ok((r, RunParams::Final))
+    }
+}
+
 /// A metric as the tables print it: NaN stays NaN (never a perfect 0.000).
 fn cell(v: f64) -> String {
     if v.is_nan() {

@@ -7,7 +7,8 @@ use lanegcn::backend::Backend;
 use lanegcn::config::{Config, InitRng, LrSchedule, OptimConfig};
 use lanegcn::data::pipeline::{PipelineOptions, ScenarioSet};
 use lanegcn::dist::{self, Collective};
-use lanegcn::train::{NanPolicy, TrainOptions, TrainSummary};
+use lanegcn::eval::{evaluate_run, RunParams};
+use lanegcn::train::{NanPolicy, TrainOptions};
 use std::path::PathBuf;
 
 // Training defaults to the GPU; the other commands to the CPU.
@@ -98,26 +99,20 @@ impl TrainArgs {
 
     fn run_rank(self, coll: &dyn Collective) -> Result<()> {
         let lead = coll.rank() == 0;
-        let mut cfg = self.config()?;
         let dev = open_rank_device(&self.device, coll)?;
-        let synthetic = self.data.synthetic();
-        // The synthetic demo is sized to finish in minutes: 512 scenarios on a GPU, fewer on the CPU.
         let on_cpu = dev.is_cpu();
-        if lead
-            && synthetic
-            && on_cpu
-            && self.data.scenarios.is_none()
-            && !self.data.data.contains(':')
-        {
-            eprintln!("synthetic demo on the CPU backend: 192 scenarios, batch 16 (use --scenarios / --batch-size for more)");
+        let demo = self.data.synthetic().then(|| Demo::for_device(on_cpu));
+        let mut cfg = self.config(demo.as_ref())?;
+        if let (Some(d), true) = (&demo, lead) {
+            if let Some(line) = self.describe_demo(d, &cfg, on_cpu) {
+                eprintln!("{line}");
+            }
         }
         let bs = self
             .batch_size
-            .unwrap_or(if synthetic && on_cpu { 16 } else { 32 });
-        let scen = self
-            .data
-            .scenarios
-            .or(synthetic.then_some(if on_cpu { 192 } else { 512 }));
+            .or(demo.as_ref().map(|d| d.batch_size))
+            .unwrap_or(32);
+        let scen = self.data.scenarios.or(demo.as_ref().map(|d| d.scenarios));
         let train_src = self.data.source_with(scen)?;
         if self.config.is_none() {
             // Without a config file the horizons follow the data (AV2: 50 observed / 60 predicted).
@@ -128,7 +123,7 @@ impl TrainArgs {
         let train_set = open_set(&train_src, self.limit, &cfg)?;
         let val_set = self.validation_set(&cfg, on_cpu)?;
         let opts = TrainOptions {
-            epochs: self.epochs(),
+            epochs: self.epochs(demo.as_ref()),
             batch_size: bs,
             seed: self.data.seed,
             out: self.out.clone(),
@@ -147,33 +142,29 @@ impl TrainArgs {
             ..Default::default()
         };
         let (train, val) = (&*train_set, val_set.as_deref());
-        let summary = match dev {
-            Dev::Gpu(mut g) => train_on(&mut *g, &cfg, &opts, &pipe, train, val, coll)?,
-            Dev::Cpu(mut c) => train_on(&mut c, &cfg, &opts, &pipe, train, val, coll)?,
-        };
-        if !lead {
-            return Ok(());
+        match dev {
+            Dev::Gpu(mut g) => train_on(&mut *g, &cfg, &opts, &pipe, train, val, coll),
+            Dev::Cpu(mut c) => train_on(&mut c, &cfg, &opts, &pipe, train, val, coll),
         }
-        eprintln!(
-            "done: {} steps, loss {:.4} -> {:.4}, {} batches skipped; run directory {}",
-            summary.steps,
-            summary.first_loss.unwrap_or(f64::NAN),
-            summary.last_loss.unwrap_or(f64::NAN),
-            summary.skipped_batches,
-            self.out.display()
-        );
-        Ok(())
     }
 
-    /// Defaults sized so the synthetic demo finishes in minutes.
-    fn epochs(&self) -> usize {
-        let synthetic = self.data.synthetic();
-        self.epochs.unwrap_or(if synthetic { 4 } else { 36 })
+    /// The number of epochs: --epochs, the demo's, or the long default for real data.
+    fn epochs(&self, demo: Option<&Demo>) -> usize {
+        self.epochs.or(demo.map(|d| d.epochs)).unwrap_or(36)
     }
 
-    /// The config file (or the defaults) with the command line's overrides, validated.
-    fn config(&self) -> Result<Config> {
+    /// The config file (or the defaults) with the command line's overrides and, for the
+    /// synthetic demo, its model and learning rates where neither set them; validated.
+    fn config(&self, demo: Option<&Demo>) -> Result<Config> {
         let mut cfg = load_config(self.config.as_ref())?;
+        if let Some(narrow) = demo.and_then(|d| d.narrow.as_ref()) {
+            // Only without --config (it sets the model) and --init (its weights fix the widths).
+            if self.config.is_none() && self.init.is_none() {
+                cfg.model.channels = narrow.channels;
+                cfg.model.actor_widths = narrow.actor_widths.to_vec();
+                cfg.optim.lr = narrow.lr.to_vec();
+            }
+        }
         if let Some(lr) = &self.lr {
             cfg.optim.lr = lr.clone();
         }
@@ -189,14 +180,63 @@ impl TrainArgs {
         if let Some(r) = self.init_rng {
             cfg.init.rng = r;
         }
-        if self.data.synthetic() && cfg.optim.lr_epochs == OptimConfig::default().lr_epochs {
-            cfg.optim.lr_epochs = vec![(self.epochs() as f32 * 0.8).ceil()];
+        if demo.is_some() && cfg.optim.lr_epochs == OptimConfig::default().lr_epochs {
+            cfg.optim.lr_epochs = vec![(self.epochs(demo) as f32 * 0.8).ceil()];
         }
         if cfg.optim.lr.len() != cfg.optim.lr_epochs.len() + 1 {
             bail!("--lr needs one more value than --lr-epochs");
         }
         cfg.validate()?;
         Ok(cfg)
+    }
+
+    /// One line naming what the synthetic demo chose (None when the command line set it all).
+    fn describe_demo(&self, d: &Demo, cfg: &Config, on_cpu: bool) -> Option<String> {
+        let mut chose = Vec::new();
+        if d.narrow.is_some() && self.config.is_none() && self.init.is_none() {
+            let w: Vec<String> = cfg
+                .model
+                .actor_widths
+                .iter()
+                .map(|w| w.to_string())
+                .collect();
+            chose.push(format!(
+                "a {}-channel model (actor widths {})",
+                cfg.model.channels,
+                w.join("/")
+            ));
+        }
+        if self.data.scenarios.is_none() && !self.data.data.contains(':') {
+            chose.push(format!("{} scenarios", d.scenarios));
+        }
+        if self.epochs.is_none() {
+            chose.push(format!("{} epochs", d.epochs));
+        }
+        if self.batch_size.is_none() {
+            chose.push(format!("batch {}", d.batch_size));
+        }
+        if self.lr.is_none() && self.lr_epochs.is_none() && self.config.is_none() {
+            let lr: Vec<String> = cfg.optim.lr.iter().map(|v| format!("{v:e}")).collect();
+            let at: Vec<String> = cfg.optim.lr_epochs.iter().map(|v| v.to_string()).collect();
+            chose.push(format!(
+                "lr {} (steps at epoch {})",
+                lr.join(" then "),
+                at.join(", ")
+            ));
+        }
+        if chose.is_empty() {
+            return None;
+        }
+        let why = if on_cpu {
+            "narrow, so that it beats the baselines within minutes on a CPU; the paper's 128 channels need a GPU for that"
+        } else {
+            "the paper's model"
+        };
+        Some(format!(
+            "synthetic demo on the {} backend: {} ({why}; --config, --scenarios, --epochs, --batch-size and --lr override it)",
+            if on_cpu { "CPU" } else { "GPU" },
+            chose.join(", ")
+        ))
     }
 
     /// `--val`, or for synthetic training a held-out synthetic world (another seed).
@@ -228,11 +268,89 @@ fn train_on<B: Backend>(
     train: &dyn ScenarioSet,
     val: Option<&(dyn ScenarioSet + Send)>,
     coll: &dyn Collective,
-) -> Result<TrainSummary> {
+) -> Result<()> {
     match coll.size() {
         1 => eprintln!("backend: {}", be.name()),
         _ => eprintln!("{}: backend {}", coll.describe(), be.name()),
     }
     let val = val.map(|v| v as &dyn ScenarioSet);
-    lanegcn::train::train_dist(be, cfg, opts, pipe, train, val, coll)
+    let summary = lanegcn::train::train_dist(be, cfg, opts, pipe, train, val, coll)?;
+    if coll.rank() != 0 {
+        return Ok(());
+    }
+    eprintln!(
+        "done: {} steps, loss {:.4} -> {:.4}, {} batches skipped; run directory {}",
+        summary.steps,
+        summary.first_loss.unwrap_or(f64::NAN),
+        summary.last_loss.unwrap_or(f64::NAN),
+        summary.skipped_batches,
+        opts.out.display()
+    );
+    if let Some(val) = val {
+        // The comparison `lanegcn eval` prints, on the validation set, so that the first run
+        // already says whether the model beats the baselines.
+        let (report, which) = evaluate_run(
+            be,
+            cfg,
+            &opts.out,
+            &summary.params,
+            val,
+            opts.batch_size,
+            pipe,
+        )?;
+        let what = match which {
+            RunParams::Best => format!("{}", opts.out.join("best.safetensors").display()),
+            RunParams::Final => "the final parameters (no best checkpoint was recorded)".into(),
+        };
+        println!("{what} against the baselines on the validation data:");
+        print!("{}", report.table());
+    }
+    Ok(())
 }
+
+/// What the synthetic demo sets where the command line leaves it open.
+struct Demo {
+    scenarios: usize,
+    epochs: usize,
+    batch_size: usize,
+    /// A narrower model and its learning rates (None: the paper's model and rates).
+    narrow: Option<NarrowModel>,
+}
+
+struct NarrowModel {
+    channels: usize,
+    actor_widths: &'static [usize],
+    lr: &'static [f32],
+}
+
+impl Demo {
+    /// On the CPU backend the paper's 128-channel model does not get past lane following in
+    /// the minutes a demo has (minFDE6 5.76 against 4.65 after 4 epochs on 192 scenarios); a
+    /// 32-channel one at a higher learning rate beats both baselines in about the same time.
+    /// A GPU trains the paper's model.
+    fn for_device(on_cpu: bool) -> Self {
+        if on_cpu {
+            Demo {
+                scenarios: CPU_DEMO_SCENARIOS,
+                epochs: CPU_DEMO_EPOCHS,
+                batch_size: 16,
+                narrow: Some(NarrowModel {
+                    channels: 32,
+                    actor_widths: &[16, 24, 32],
+                    lr: &[3e-3, 1e-3],
+                }),
+            }
+        } else {
+            Demo {
+                scenarios: 512,
+                epochs: GPU_DEMO_EPOCHS,
+                batch_size: 32,
+                narrow: None,
+            }
+        }
+    }
+}
+
+const CPU_DEMO_SCENARIOS: usize = 512;
+const CPU_DEMO_EPOCHS: usize = 16;
+const GPU_DEMO_EPOCHS: usize = 12;
