@@ -59,7 +59,14 @@ fn train_prints_the_comparison_with_the_baselines_at_the_end() {
     let out = dir.join("run");
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_lanegcn"))
         .args(["train", "--device", "cpu", "--data", "synthetic:12:3"])
-        .args(["--val", "synthetic:8:4", "--epochs", "1", "--batch-size", "6"])
+        .args([
+            "--val",
+            "synthetic:8:4",
+            "--epochs",
+            "1",
+            "--batch-size",
+            "6",
+        ])
         .arg("--config")
         .arg(&cfg)
         .arg("--out")
@@ -81,7 +88,14 @@ fn train_prints_the_comparison_with_the_baselines_at_the_end() {
     assert!(stdout.contains("8 scenarios (agent): 8 scored"), "{stdout}");
     // The table of `lanegcn eval` on the same checkpoint and data, line for line.
     let e = std::process::Command::new(env!("CARGO_BIN_EXE_lanegcn"))
-        .args(["eval", "--data", "synthetic:8:4", "--batch-size", "6", "--checkpoint"])
+        .args([
+            "eval",
+            "--data",
+            "synthetic:8:4",
+            "--batch-size",
+            "6",
+            "--checkpoint",
+        ])
         .arg(&best)
         .output()
         .unwrap();
@@ -94,7 +108,10 @@ fn train_prints_the_comparison_with_the_baselines_at_the_end() {
         "lane_following",
     ] {
         let line = table.lines().find(|l| l.starts_with(name)).unwrap();
-        assert!(stdout.lines().any(|l| l == line), "{line}\nnot in\n{stdout}");
+        assert!(
+            stdout.lines().any(|l| l == line),
+            "{line}\nnot in\n{stdout}"
+        );
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -25,7 +25,14 @@ pub struct Cli {
 // Parsed once per process: the size of the largest variant does not matter.
 #[allow(clippy::large_enum_variant)]
 enum Cmd {
-    /// Train LaneGCN (default: the paper's model on the embedded synthetic world).
+    /// Train LaneGCN (default: the embedded synthetic world; on the CPU backend a narrower model).
+    ///
+    /// Without --data it trains the synthetic demo, sized to end in minutes with a model that
+    /// beats the baselines: on a GPU the paper's 128-channel model (512 scenarios, 12 epochs,
+    /// batch 32); on the CPU backend a 32-channel one (512 scenarios, 16 epochs, batch 16, lr
+    /// 3e-3 then 1e-3), as the paper's model needs far more CPU time to get past lane following.
+    /// Every option given (--config, --scenarios, --epochs, --batch-size, --lr, ...) wins over the
+    /// demo's choice. A run with validation data ends with the table of `eval`.
     Train(train::TrainArgs),
     /// Evaluate a checkpoint next to the constant-velocity and lane-following baselines.
     Eval(infer::EvalArgs),

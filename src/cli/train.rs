@@ -20,8 +20,10 @@ pub struct TrainArgs {
     /// Validation data (same forms as --data). Default for synthetic: a held-out synthetic set.
     #[arg(long)]
     val: Option<String>,
+    /// Epochs (default 36; the synthetic demo: 16 on the CPU backend, 12 on a GPU).
     #[arg(long)]
     epochs: Option<usize>,
+    /// Scenarios per step (default 32; the synthetic demo on the CPU backend: 16).
     #[arg(long, value_parser = super::data::parse_batch_size)]
     batch_size: Option<usize>,
     /// Learning rates of the step schedule, comma separated (e.g. 1e-3,1e-4).
@@ -216,24 +218,23 @@ impl TrainArgs {
             chose.push(format!("batch {}", d.batch_size));
         }
         if self.lr.is_none() && self.lr_epochs.is_none() && self.config.is_none() {
-            let lr: Vec<String> = cfg.optim.lr.iter().map(|v| format!("{v:e}")).collect();
-            let at: Vec<String> = cfg.optim.lr_epochs.iter().map(|v| v.to_string()).collect();
-            chose.push(format!(
-                "lr {} (steps at epoch {})",
-                lr.join(" then "),
-                at.join(", ")
-            ));
+            let o = &cfg.optim;
+            let mut lr = format!("lr {:e}", o.lr[0]);
+            for (v, e) in o.lr[1..].iter().zip(&o.lr_epochs) {
+                lr += &format!(" then {v:e} from epoch {e}");
+            }
+            chose.push(lr);
         }
         if chose.is_empty() {
             return None;
         }
-        let why = if on_cpu {
+        let why = if d.narrow.is_some() {
             "narrow, so that it beats the baselines within minutes on a CPU; the paper's 128 channels need a GPU for that"
         } else {
             "the paper's model"
         };
         Some(format!(
-            "synthetic demo on the {} backend: {} ({why}; --config, --scenarios, --epochs, --batch-size and --lr override it)",
+            "synthetic demo on the {} backend: {} ({why}); --config, --scenarios, --epochs, --batch-size and --lr override these",
             if on_cpu { "CPU" } else { "GPU" },
             chose.join(", ")
         ))
