@@ -14,8 +14,8 @@ use crate::metrics::AgentPred;
 
 /// Observed steps (displacements) the averaged constant-velocity baseline averages over: 5 steps
 /// (0.5 s at 10 Hz). The papers average the observed velocity; a short recent window keeps the
-/// baseline responsive to braking and turning, and on a 450-sequence AV1 hold-out it measured minFDE
-/// 6.005 against 9.285 for the last two positions.
+/// baseline responsive to braking and turning: on the 225 shared AV1 val sequences it reaches
+/// minFDE 5.942 against 9.347 for the last two positions (docs/results.md, "Baselines").
 pub const CV_PAPER_WINDOW: usize = 5;
 
 /// Agent position and per-step velocity at the current step, agent frame. `avg` averages the
