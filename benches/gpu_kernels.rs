@@ -8,7 +8,7 @@
 //! Run: `cargo bench --bench gpu_kernels` (`WGPU_ADAPTER_NAME=llvmpipe` to pick lavapipe).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use lanegcn::backend::gpu::{GpuBackend, NormChoice};
+use lanegcn::backend::gpu::NormChoice;
 use lanegcn::backend::{AdamParams, Backend, Csr, DxInto, LossInputs, LossParams};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

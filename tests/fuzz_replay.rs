@@ -259,7 +259,7 @@ fn checkpoint() {
 /// The shard's checksums recomputed over its (mutated) bytes, as the target does, so that
 /// mutants get past the checksum to the record decoder.
 fn fix_checksums(b: &mut [u8]) {
-    use lanegcn::data::cache::fnv64;
+    use lanegcn::data::cache::sum64;
     if b.len() < 24 || &b[..8] != b"LGCNSHRD" {
         return;
     }
@@ -275,11 +275,11 @@ fn fix_checksums(b: &mut [u8]) {
         let off = u64::from_le_bytes(b[e..e + 8].try_into().unwrap()) as usize;
         let len = u64::from_le_bytes(b[e + 8..e + 16].try_into().unwrap()) as usize;
         if let Some(p) = off.checked_add(len).and_then(|end| b.get(off..end)) {
-            let h = fnv64(p);
+            let h = sum64(p);
             b[e + 16..e + 24].copy_from_slice(&h.to_le_bytes());
         }
     }
-    let h = fnv64(&b[..header_len - 8]);
+    let h = sum64(&b[..header_len - 8]);
     b[header_len - 8..header_len].copy_from_slice(&h.to_le_bytes());
 }
 

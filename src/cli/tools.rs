@@ -67,7 +67,7 @@ impl InfoArgs {
         let scenes = match &self.data {
             Some(spec) => {
                 let src = super::data::source(spec, &self.maps, None, 0)?;
-                let sc = super::data::load(&src, Some(bs), cfg)?;
+                let (sc, _) = super::data::load_report(&src, Some(bs), cfg)?;
                 if sc.len() < bs {
                     bail!(
                         "data {src}: only {} scenes loaded, fewer than --batch-size {bs}",
