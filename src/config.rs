@@ -71,11 +71,13 @@ impl ModelConfig {
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct LossConfig {
-    pub cls_coef: f32,
-    pub reg_coef: f32,
-    pub mgn: f32,
-    pub cls_th: f32,
-    pub cls_ignore: f32,
+    // f64, so that a float64 backend computes with the decimal values as written (0.2, not
+    // 0.20000000298); each backend rounds them to its own scalar type.
+    pub cls_coef: f64,
+    pub reg_coef: f64,
+    pub mgn: f64,
+    pub cls_th: f64,
+    pub cls_ignore: f64,
 }
 
 impl Default for LossConfig {

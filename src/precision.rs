@@ -7,7 +7,7 @@ use crate::backend::cpu::{CpuBackend, Real, Tensor};
 use crate::backend::gpu::GpuBackend;
 use crate::backend::Backend;
 use crate::config::Config;
-use crate::data::batch::{Batch, Pairs};
+use crate::data::batch::Batch;
 use crate::data::Scenario;
 use crate::model::tape::Op;
 use crate::model::{DevBatch, Forward, LaneGcn, ParamSet};
@@ -19,8 +19,6 @@ pub trait Exact: Backend {
     /// Whether the backend computes in f64.
     const F64: bool;
     fn values(&mut self, t: &Self::T) -> Vec<f64>;
-    /// Upload f64 values (rounded to the backend's width).
-    fn upload_values(&mut self, data: &[f64], shape: &[usize]) -> Self::T;
 }
 
 impl<R: Real> Exact for CpuBackend<R> {
@@ -28,42 +26,12 @@ impl<R: Real> Exact for CpuBackend<R> {
     fn values(&mut self, t: &Tensor<R>) -> Vec<f64> {
         t.data.iter().map(|v| v.f64()).collect()
     }
-    fn upload_values(&mut self, data: &[f64], shape: &[usize]) -> Tensor<R> {
-        Tensor::new(data.iter().map(|&v| R::c(v)).collect(), shape)
-    }
 }
 
 impl Exact for GpuBackend {
     const F64: bool = false;
     fn values(&mut self, t: &Self::T) -> Vec<f64> {
         self.download(t).into_iter().map(f64::from).collect()
-    }
-    fn upload_values(&mut self, data: &[f64], shape: &[usize]) -> Self::T {
-        let v: Vec<f32> = data.iter().map(|&x| x as f32).collect();
-        self.upload(&v, shape)
-    }
-}
-
-/// Att pair offsets (target centre − context centre) evaluated in f64 from the batch's
-/// centres. `Batch` subtracts in f32, which rounds; the reference in f64 subtracts the same
-/// (f32-valued) centres in f64. On an f32 backend the result is the same f32 difference.
-pub fn exact_pair_offsets<B: Exact>(be: &mut B, bt: &mut DevBatch<B>, b: &Batch) {
-    let off = |p: &Pairs, t: &[f32], c: &[f32]| -> Vec<f64> {
-        let mut d = Vec::with_capacity(2 * p.len());
-        for (&ti, &ci) in p.tgt.iter().zip(&p.ctx) {
-            let (ti, ci) = (ti as usize, ci as usize);
-            d.push(t[2 * ti] as f64 - c[2 * ci] as f64);
-            d.push(t[2 * ti + 1] as f64 - c[2 * ci + 1] as f64);
-        }
-        d
-    };
-    let (a, n) = (&b.actor_ctrs, &b.node_ctrs);
-    for (dp, p, t, c) in [
-        (&mut bt.a2m, &b.a2m, n, a),
-        (&mut bt.m2a, &b.m2a, a, n),
-        (&mut bt.a2a, &b.a2a, a, a),
-    ] {
-        dp.dist = be.upload_values(&off(p, t, c), &[p.len(), 2]);
     }
 }
 
@@ -124,6 +92,25 @@ pub struct Run {
     pub terms: Vec<f64>,
 }
 
+/// The data inputs of an op (parameters excluded: they are the same on both sides).
+fn op_inputs<B: Backend>(op: &Op<B>) -> Vec<usize> {
+    match op {
+        Op::Input | Op::Param(_) => vec![],
+        Op::Linear { x, .. } | Op::Conv1d { x, .. } | Op::LaneConv { x, .. } => vec![*x],
+        Op::GroupNorm { x, res, .. } => std::iter::once(*x).chain(*res).collect(),
+        Op::Relu { x }
+        | Op::Upsample2 { x }
+        | Op::LastStep { x, .. }
+        | Op::Gather { x, .. }
+        | Op::SplitPart { x, .. }
+        | Op::RepeatRows { x, .. }
+        | Op::Reshape { x } => vec![*x],
+        Op::Add { a, b, .. } => vec![*a, *b],
+        Op::PairAdd { a, b, c, .. } => vec![*a, *b, *c],
+        Op::Concat { xs } => xs.clone(),
+    }
+}
+
 fn op_kind<B: Backend>(op: &Op<B>) -> &'static str {
     match op {
         Op::Input => "input",
@@ -148,8 +135,7 @@ fn op_kind<B: Backend>(op: &Op<B>) -> &'static str {
 }
 
 /// Forward, loss and backward of `scenarios` on `be` with the weights `ps`; every output read
-/// back at f64 width. Pair offsets are evaluated as the f64 reference does (see
-/// [`exact_pair_offsets`]).
+/// back at f64 width.
 pub fn run_batch<B: Exact>(
     be: &mut B,
     ps: &ParamSet,
@@ -157,8 +143,7 @@ pub fn run_batch<B: Exact>(
 ) -> (Run, Forward<B>) {
     let cfg = Config::default();
     let batch = Batch::new(scenarios, &cfg.model);
-    let mut bt = DevBatch::upload(be, &batch, &cfg.model);
-    exact_pair_offsets(be, &mut bt, &batch);
+    let bt = DevBatch::upload(be, &batch, &cfg.model);
     let model = LaneGcn::new(be, &cfg.model, ps);
     let (terms, grads, fw) = model.loss_and_grads(be, &bt, &cfg.loss);
     let mut stages: Vec<(String, Vec<f64>)> = fw
@@ -186,6 +171,10 @@ pub struct Errors {
     /// Per op kind: the deviation of each of its forward tape values; GroupNorm statistics
     /// (per row) as "group_norm.mean" and "group_norm.rstd".
     pub ops: BTreeMap<&'static str, Vec<f64>>,
+    /// Per op kind: what each op adds, its output's deviation less the largest deviation of
+    /// its data inputs (at least 0). The tape deviations accumulate along the model; this
+    /// isolates the op whose own rounding (or a flipped decision) the error comes from.
+    pub added: BTreeMap<&'static str, Vec<f64>>,
     /// Elements whose ReLU decision (output > 0) differs from the oracle's, and the total.
     pub relu_flips: (usize, usize),
     /// Relative error of the loss.
@@ -218,14 +207,23 @@ pub fn tape_errors<A: Exact, B: Exact>(
     e: &mut Errors,
 ) {
     assert_eq!(fa.tape.ops.len(), fb.tape.ops.len(), "tapes differ");
+    // Deviation of every tape value. Parameters are the same on both sides; inputs too,
+    // except those computed from the model's own outputs (the detached AttDest offsets).
+    let mut dev = vec![0.0f64; fa.tape.ops.len()];
     for (i, op) in fa.tape.ops.iter().enumerate() {
         let k = op_kind(op);
-        if matches!(k, "input" | "param") {
+        if k == "param" {
             continue;
         }
         let w = a.values(&fa.tape.vals[i]);
         let g = b.values(&fb.tape.vals[i]);
-        e.ops.entry(k).or_default().push(rel_tensor_max(&g, &w));
+        dev[i] = rel_tensor_max(&g, &w);
+        e.ops.entry(k).or_default().push(dev[i]);
+        let inherited = op_inputs(op).iter().map(|&j| dev[j]).fold(0.0, f64::max);
+        e.added
+            .entry(k)
+            .or_default()
+            .push((dev[i] - inherited).max(0.0));
         if k.ends_with("relu") {
             e.relu_flips.0 += w
                 .iter()

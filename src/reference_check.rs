@@ -1,13 +1,13 @@
 //! `lanegcn reference-check`: compare this implementation with the numbers the official
 //! LaneGCN produced on real Argoverse sequences (`shared/fixtures/official_lanegcn/`).
 
-use crate::backend::AdamParams;
+use crate::backend::{AdamParams, Backend};
 use crate::config::{Config, ModelConfig};
 use crate::data::batch::Batch;
 use crate::data::Scenario;
 use crate::loss::loss_from_terms;
-use crate::model::{DevBatch, LaneGcn, ParamSet};
-use crate::precision::{exact_pair_offsets, Dist, Exact};
+use crate::model::{DevBatch, Forward, LaneGcn, ParamSet};
+use crate::precision::{Dist, Exact};
 use anyhow::{anyhow, Context, Result};
 use serde::Serialize;
 use std::path::Path;
@@ -177,12 +177,6 @@ pub fn sort_modes<T: Copy + Into<f64>>(cls: &[T], k: usize) -> Vec<Vec<usize>> {
         .collect()
 }
 
-/// The value a decimal constant held as f32 stands for: its shortest decimal form read as
-/// f64 (0.2f32 → 0.2, not 0.20000000298).
-fn decimal(x: f32) -> f64 {
-    format!("{x}").parse().unwrap_or(x as f64)
-}
-
 /// Compare the model parts (forward, loss, gradients, one Adam step) on the fixture's own
 /// preprocessed inputs, at the backend's own precision (see [`run`]).
 pub fn check_model<B: Exact>(be: &mut B, dir: &Path, scenarios: &[Scenario]) -> Result<Vec<Item>> {
@@ -192,6 +186,93 @@ pub fn check_model<B: Exact>(be: &mut B, dir: &Path, scenarios: &[Scenario]) -> 
         Precision::F32
     };
     Ok(run(be, dir, scenarios, &Options { precision })?.items)
+}
+
+/// The float64 companion of a fixture: gradients, outputs and the reference's own float32
+/// deviations (`f64.json`).
+struct Companion {
+    grads: Fixture,
+    outputs: Fixture,
+    json: serde_json::Value,
+}
+
+/// The fixture files the model check reads (weights are loaded with the model).
+struct FixtureFiles {
+    outputs: Fixture,
+    grads: Fixture,
+    loss: serde_json::Value,
+    companion: Option<Companion>,
+}
+
+impl FixtureFiles {
+    /// The required files, and the float64 companion all or nothing (its absence is noted).
+    fn load(dir: &Path, rep: &mut Report) -> Result<Self> {
+        let g64 = Fixture::open_opt(&dir.join("grads64.safetensors"))?;
+        let o64 = Fixture::open_opt(&dir.join("outputs64.safetensors"))?;
+        let j64_path = dir.join("f64.json");
+        let j64 = if j64_path.exists() {
+            Some(read_json(&j64_path)?)
+        } else {
+            None
+        };
+        let companion = match (g64, o64, j64) {
+            (Some(grads), Some(outputs), Some(json)) => Some(Companion {
+                grads,
+                outputs,
+                json,
+            }),
+            (None, None, None) => {
+                rep.notes.push(
+                    "no float64 companion (grads64.safetensors, outputs64.safetensors, \
+                     f64.json): gradients judged per tensor against the float32 fixture"
+                        .into(),
+                );
+                None
+            }
+            _ => anyhow::bail!(
+                "{}: the float64 companion is incomplete (grads64.safetensors, \
+                 outputs64.safetensors and f64.json come together)",
+                dir.display()
+            ),
+        };
+        Ok(FixtureFiles {
+            outputs: Fixture::open(&dir.join("outputs.safetensors"))?,
+            grads: Fixture::open(&dir.join("grads.safetensors"))?,
+            loss: read_json(&dir.join("loss.json"))?,
+            companion,
+        })
+    }
+}
+
+/// Forward, loss and backward of the fixture batch on the checked backend.
+struct ModelRun<B: Backend> {
+    batch: Batch,
+    model: LaneGcn<B>,
+    terms: B::T,
+    grads: Vec<B::T>,
+    fw: Forward<B>,
+}
+
+fn forward_backward<B: Exact>(
+    be: &mut B,
+    cfg: &Config,
+    dir: &Path,
+    scenarios: &[Scenario],
+) -> Result<ModelRun<B>> {
+    let mut ps = ParamSet::zeros(&cfg.model);
+    ps.load_safetensors(&dir.join("weights.safetensors"))?;
+    let refs: Vec<&Scenario> = scenarios.iter().collect();
+    let batch = Batch::new(&refs, &cfg.model);
+    let bt = DevBatch::upload(be, &batch, &cfg.model);
+    let model = LaneGcn::new(be, &cfg.model, &ps);
+    let (terms, grads, fw) = model.loss_and_grads(be, &bt, &cfg.loss);
+    Ok(ModelRun {
+        batch,
+        model,
+        terms,
+        grads,
+        fw,
+    })
 }
 
 /// The model check on any fixture of the official layout. `scenarios` are the fixture samples
@@ -223,55 +304,41 @@ pub fn run<B: Exact>(
             be.name()
         );
     }
-    let f64_run = B::F64;
     let cfg = Config::default();
-    let mc: &ModelConfig = &cfg.model;
     let mut rep = Report::default();
-    let mut items = Vec::new();
-    let mut ps = ParamSet::zeros(mc);
-    ps.load_safetensors(&dir.join("weights.safetensors"))?;
-    let refs: Vec<&Scenario> = scenarios.iter().collect();
-    let batch = Batch::new(&refs, mc);
-    let mut bt = DevBatch::upload(be, &batch, mc);
-    // Pair offsets as the reference evaluates them (f32 centres subtracted at the run's width).
-    exact_pair_offsets(be, &mut bt, &batch);
-    let mut model = LaneGcn::new(be, mc, &ps);
-    let (terms, grads, fw) = model.loss_and_grads(be, &bt, &cfg.loss);
-
-    // The float64 companion, all or nothing.
-    let g64 = Fixture::open_opt(&dir.join("grads64.safetensors"))?;
-    let o64 = Fixture::open_opt(&dir.join("outputs64.safetensors"))?;
-    let j64_path = dir.join("f64.json");
-    let j64 = if j64_path.exists() {
-        Some(read_json(&j64_path)?)
-    } else {
-        None
-    };
-    let companion = match (g64, o64, j64) {
-        (Some(g), Some(o), Some(j)) => Some((g, o, j)),
-        (None, None, None) => {
-            rep.notes.push(
-                "no float64 companion (grads64.safetensors, outputs64.safetensors, f64.json): \
-                 gradients judged per tensor against the float32 fixture"
-                    .into(),
-            );
-            None
+    let mut r = forward_backward(be, &cfg, dir, scenarios)?;
+    let files = FixtureFiles::load(dir, &mut rep)?;
+    compare_stages(be, &cfg.model, &r, &files, &mut rep)?;
+    compare_outputs(be, &cfg.model, &r, scenarios, &files, &mut rep)?;
+    compare_loss(be, &r, &files, &mut rep)?;
+    let got_grads: Vec<Vec<f64>> = r.grads.iter().map(|g| be.values(g)).collect();
+    compare_gradients(&r.model.names, &got_grads, &files, &mut rep)?;
+    if let Some(c) = &files.companion {
+        let devs = compare_gradients_f64::<B>(&r.model.names, &got_grads, c, &mut rep)?;
+        if !B::F64 && !devs.is_empty() {
+            float32_verdict(&devs, &c.json, &mut rep);
         }
-        _ => anyhow::bail!(
-            "{}: the float64 companion is incomplete (grads64.safetensors, \
-             outputs64.safetensors and f64.json come together)",
-            dir.display()
-        ),
-    };
+    }
+    adam_step(be, &mut r, dir, &mut rep)?;
+    Ok(rep)
+}
 
-    // Forward intermediates.
-    let out = Fixture::open(&dir.join("outputs.safetensors"))?;
+/// Forward intermediates against `outputs.safetensors` (map-level stages on the fixture's
+/// `map_rows` only).
+fn compare_stages<B: Exact>(
+    be: &mut B,
+    mc: &ModelConfig,
+    r: &ModelRun<B>,
+    files: &FixtureFiles,
+    rep: &mut Report,
+) -> Result<()> {
+    let out = &files.outputs;
     let rows: Option<Vec<usize>> = if out.has("map_rows") {
         Some(out.f64s("map_rows")?.iter().map(|&v| v as usize).collect())
     } else {
         None
     };
-    for (name, var) in &fw.stages {
+    for (name, var) in &r.fw.stages {
         let map_level =
             name.starts_with("map_net") || name.starts_with("a2m") || name.starts_with("m2m");
         if !out.has(name) || (map_level && rows.is_none()) {
@@ -280,7 +347,7 @@ pub fn run<B: Exact>(
             ));
             continue;
         }
-        let got = be.values(fw.tape.val(*var));
+        let got = be.values(r.fw.tape.val(*var));
         let c = mc.channels;
         let got: Vec<f64> = match (&rows, map_level) {
             (Some(rows), true) => rows
@@ -289,7 +356,7 @@ pub fn run<B: Exact>(
                 .collect(),
             _ => got,
         };
-        items.push(Item::compare(
+        rep.items.push(Item::compare(
             name,
             &got,
             &out.f64s(name)?,
@@ -297,28 +364,42 @@ pub fn run<B: Exact>(
             "rel_max1",
         ));
     }
-    // Outputs: sorted scores, sorted local trajectories (+ centre) and world trajectories,
-    // evaluated in f64 from the backend's values.
+    Ok(())
+}
+
+/// Per sample: sorted scores, sorted local trajectories (+ centre) and world trajectories,
+/// evaluated in f64 from the backend's values, against the float32 outputs and the float64
+/// companion.
+fn compare_outputs<B: Exact>(
+    be: &mut B,
+    mc: &ModelConfig,
+    r: &ModelRun<B>,
+    scenarios: &[Scenario],
+    files: &FixtureFiles,
+    rep: &mut Report,
+) -> Result<()> {
+    let (out, items) = (&files.outputs, &mut rep.items);
     let k = mc.num_modes;
     let per = mc.pred_steps * 2;
-    let off = be.values(fw.tape.val(fw.off));
-    let cls = be.values(fw.tape.val(fw.cls));
+    let off = be.values(r.fw.tape.val(r.fw.off));
+    let cls = be.values(r.fw.tape.val(r.fw.cls));
+    let ctrs = &r.batch.actor_ctrs;
     let order = sort_modes(&cls, k);
     let mut a0 = 0;
     for (si, s) in scenarios.iter().enumerate() {
         let (mut c_got, mut l_got, mut w_got) = (Vec::new(), Vec::new(), Vec::new());
-        let r: Vec<f64> = s.rot.iter().map(|&v| v as f64).collect();
+        let rot: Vec<f64> = s.rot.iter().map(|&v| v as f64).collect();
         let o: Vec<f64> = s.orig.iter().map(|&v| v as f64).collect();
         for a in a0..a0 + s.num_actors {
             for &m in &order[a] {
                 c_got.push(cls[a * k + m]);
                 for t in 0..mc.pred_steps {
                     let b = a * k * per + m * per + 2 * t;
-                    let lx = off[b] + batch.actor_ctrs[2 * a] as f64;
-                    let ly = off[b + 1] + batch.actor_ctrs[2 * a + 1] as f64;
+                    let lx = off[b] + ctrs[2 * a] as f64;
+                    let ly = off[b + 1] + ctrs[2 * a + 1] as f64;
                     l_got.extend([lx, ly]);
-                    w_got.push(lx * r[0] + ly * r[2] + o[0]);
-                    w_got.push(lx * r[1] + ly * r[3] + o[1]);
+                    w_got.push(lx * rot[0] + ly * rot[2] + o[0]);
+                    w_got.push(lx * rot[1] + ly * rot[3] + o[1]);
                 }
             }
         }
@@ -345,36 +426,37 @@ pub fn run<B: Exact>(
         if out.has(&wn) {
             items.push(Item::compare(&wn, &w_got, &out.f64s(&wn)?, 1e-3, "abs"));
         }
-        if let Some((_, o64, _)) = &companion {
-            for (n, got) in [(&cn, &c_got), (&wn, &w_got)] {
-                if !o64.has(n) {
-                    rep.notes
-                        .push(format!("outputs64.safetensors: no `{n}`, not compared"));
-                    continue;
-                }
-                let want = o64.f64s(n)?;
-                let item = if f64_run {
-                    Item::compare(&format!("{n} (f64)"), got, &want, F64_TOL, "rel_tensor_max")
-                } else if n == &cn {
-                    Item::compare(&format!("{n} (f64)"), got, &want, 1e-4, "rel_max1")
-                } else {
-                    Item::compare(&format!("{n} (f64)"), got, &want, 1e-3, "abs")
-                };
-                items.push(item);
+        let Some(c) = &files.companion else {
+            continue;
+        };
+        for (n, got) in [(&cn, &c_got), (&wn, &w_got)] {
+            if !c.outputs.has(n) {
+                rep.notes
+                    .push(format!("outputs64.safetensors: no `{n}`, not compared"));
+                continue;
             }
+            let want = c.outputs.f64s(n)?;
+            let name = format!("{n} (f64)");
+            items.push(if B::F64 {
+                Item::compare(&name, got, &want, F64_TOL, "rel_tensor_max")
+            } else if n == &cn {
+                Item::compare(&name, got, &want, 1e-4, "rel_max1")
+            } else {
+                Item::compare(&name, got, &want, 1e-3, "abs")
+            });
         }
     }
-    // Loss terms.
-    let lj = read_json(&dir.join("loss.json"))?;
-    let mut t: Vec<f64> = be.values(&terms);
-    if f64_run {
-        // The loss takes its margin from `LossParams`, which holds it as f32 (0.2 becomes
-        // 0.20000000298); each of the num_cls violators adds it once, so the f32 rounding of
-        // the constant is taken back out here. The violator set and the gradients do not
-        // depend on the margin's value.
-        let lc = &cfg.loss;
-        t[0] += lc.cls_coef as f64 * t[1] * (decimal(lc.mgn) - lc.mgn as f64);
-    }
+    Ok(())
+}
+
+/// The loss terms against `loss.json` (float32) and the companion's float64 values.
+fn compare_loss<B: Exact>(
+    be: &mut B,
+    r: &ModelRun<B>,
+    files: &FixtureFiles,
+    rep: &mut Report,
+) -> Result<()> {
+    let t: Vec<f64> = be.values(&r.terms);
     let num = |j: &serde_json::Value, k: &str, f: &str| {
         j[k].as_f64().ok_or_else(|| anyhow!("{f}: `{k}` missing"))
     };
@@ -388,16 +470,12 @@ pub fn run<B: Exact>(
         ("loss.num_reg", t[3], "num_reg", 0.0, "abs"),
         ("loss", loss, "loss", rl, "rel"),
     ] {
-        items.push(Item::compare(
-            name,
-            &[got],
-            &[num(&lj, key, "loss.json")?],
-            tol,
-            mode,
-        ));
+        let want = num(&files.loss, key, "loss.json")?;
+        rep.items
+            .push(Item::compare(name, &[got], &[want], tol, mode));
     }
-    if let Some((_, _, j)) = &companion {
-        let tol = if f64_run { F64_TOL } else { 1e-5 };
+    if let Some(c) = &files.companion {
+        let tol = if B::F64 { F64_TOL } else { 1e-5 };
         for (name, got, key, tol) in [
             ("loss.cls_loss (f64)", t[0], "cls_loss64", tol),
             ("loss.num_cls (f64)", t[1], "num_cls", 0.0),
@@ -406,197 +484,221 @@ pub fn run<B: Exact>(
             ("loss (f64)", loss, "loss64", tol),
         ] {
             let mode = if tol == 0.0 { "abs" } else { "rel" };
-            items.push(Item::compare(
-                name,
-                &[got],
-                &[num(j, key, "f64.json")?],
-                tol,
-                mode,
+            let want = num(&c.json, key, "f64.json")?;
+            rep.items
+                .push(Item::compare(name, &[got], &[want], tol, mode));
+        }
+    }
+    Ok(())
+}
+
+/// Note the parameters a gradient file lacks and the tensors in it that name no parameter.
+fn note_absent(names: &[String], f: &Fixture, file: &str, rep: &mut Report) {
+    let missing: Vec<&String> = names.iter().filter(|n| !f.has(n)).collect();
+    if !missing.is_empty() {
+        rep.notes.push(format!(
+            "{file}: {} of {} gradients present; {} not compared (first: {})",
+            names.len() - missing.len(),
+            names.len(),
+            missing.len(),
+            missing[0]
+        ));
+    }
+    if let Ok(stored) = f.names() {
+        let extra = stored.iter().filter(|n| !names.contains(n)).count();
+        if extra > 0 {
+            rep.notes.push(format!(
+                "{file}: {extra} tensors name no parameter, ignored"
             ));
         }
     }
+}
 
-    // Gradients: those the fixture holds.
-    let gf = Fixture::open(&dir.join("grads.safetensors"))?;
-    let got_grads: Vec<Vec<f64>> = grads.iter().map(|g| be.values(g)).collect();
-    let absent = |f: &Fixture, file: &str, rep: &mut Report| {
-        let missing: Vec<&String> = model.names.iter().filter(|n| !f.has(n)).collect();
-        if !missing.is_empty() {
-            rep.notes.push(format!(
-                "{file}: {} of {} gradients present; {} not compared (first: {})",
-                model.names.len() - missing.len(),
-                model.names.len(),
-                missing.len(),
-                missing[0]
-            ));
-        }
-        if let Ok(names) = f.names() {
-            let extra = names.iter().filter(|n| !model.names.contains(n)).count();
-            if extra > 0 {
-                rep.notes.push(format!(
-                    "{file}: {extra} tensors name no parameter, ignored"
-                ));
-            }
-        }
-    };
-    absent(&gf, "grads.safetensors", &mut rep);
-    for (i, name) in model.names.iter().enumerate() {
+/// Each gradient the float32 fixture holds, per tensor; with the companion present these
+/// lines are information and the float64 gradients are the judge.
+fn compare_gradients(
+    names: &[String],
+    got: &[Vec<f64>],
+    files: &FixtureFiles,
+    rep: &mut Report,
+) -> Result<()> {
+    let gf = &files.grads;
+    note_absent(names, gf, "grads.safetensors", rep);
+    for (name, got) in names.iter().zip(got) {
         if !gf.has(name) {
             continue;
         }
         let want = gf.f64s(name)?;
-        let got = &got_grads[i];
+        let n = format!("grad.{name}");
         let item = if name == "pred_net.cls.1.bias" {
             // Analytically zero (the loss sees score differences only): absolute floor.
-            Item::compare(&format!("grad.{name}"), got, &want, 1e-6, "abs")
+            Item::compare(&n, got, &want, 1e-6, "abs")
         } else {
-            Item::compare(&format!("grad.{name}"), got, &want, 1e-3, "rel_tensor_max")
+            Item::compare(&n, got, &want, 1e-3, "rel_tensor_max")
         };
-        // With the companion the float64 gradients are the judge.
-        items.push(if companion.is_some() {
+        rep.items.push(if files.companion.is_some() {
             item.info()
         } else {
             item
         });
     }
-    if let Some((g64, _, j)) = &companion {
-        absent(g64, "grads64.safetensors", &mut rep);
-        let mut devs = Vec::new();
-        for (i, name) in model.names.iter().enumerate() {
-            if !g64.has(name) {
-                continue;
-            }
-            let want = g64.f64s(name)?;
-            let got = &got_grads[i];
-            let n = format!("grad.{name} (f64)");
-            if name == "pred_net.cls.1.bias" {
-                let tol = if f64_run { F64_ZERO_TOL } else { 1e-6 };
-                items.push(Item::compare(&n, got, &want, tol, "abs"));
-                continue;
-            }
-            if f64_run {
-                items.push(Item::compare(&n, got, &want, F64_TOL, "rel_tensor_max"));
-            } else {
-                // Per tensor for information; tol shows the reference's own float32
-                // deviation (its rerun) on that tensor.
-                let own = j["grad_dev_rerun_f32_vs_64_rel_tensor_max"][name.as_str()]
-                    .as_f64()
-                    .unwrap_or(f64::NAN);
-                let it = Item::compare(&n, got, &want, own, "rel_tensor_max");
-                devs.push(it.max_rel);
-                items.push(it.info());
-            }
+    Ok(())
+}
+
+/// Each gradient against the float64 companion: judged per tensor for an f64 run; for a
+/// float32 run shown for information (tol = the reference's own rerun deviation on that
+/// tensor) and its deviations returned for [`float32_verdict`].
+fn compare_gradients_f64<B: Exact>(
+    names: &[String],
+    got: &[Vec<f64>],
+    c: &Companion,
+    rep: &mut Report,
+) -> Result<Vec<f64>> {
+    note_absent(names, &c.grads, "grads64.safetensors", rep);
+    let mut devs = Vec::new();
+    for (name, got) in names.iter().zip(got) {
+        if !c.grads.has(name) {
+            continue;
         }
-        if !f64_run && !devs.is_empty() {
-            let own = |key: &str| -> Vec<f64> {
-                j[key]
-                    .as_object()
-                    .map(|o| {
-                        o.iter()
-                            .filter(|(n, _)| n.as_str() != "pred_net.cls.1.bias")
-                            .filter_map(|(_, v)| v.as_f64())
-                            .collect()
-                    })
-                    .unwrap_or_default()
-            };
-            let (stored, rerun) = (
-                own("grad_dev_stored_f32_vs_64_rel_tensor_max"),
-                own("grad_dev_rerun_f32_vs_64_rel_tensor_max"),
-            );
-            if stored.is_empty() && rerun.is_empty() {
-                rep.notes.push(
-                    "f64.json holds no float32 deviations of the reference: the float32 \
-                     gradients are judged per tensor against the float32 fixture"
-                        .into(),
-                );
-                for it in items.iter_mut().filter(|i| i.name.starts_with("grad.")) {
-                    it.info = it.name.ends_with("(f64)");
-                }
-            } else {
-                let (ds, dr, dd) = (Dist::of(&stored), Dist::of(&rerun), Dist::of(&devs));
-                rep.notes.push(format!(
-                    "reference's own float32 deviation from float64 over tensors: stored \
-                     median {:.3e} max {:.3e}; rerun median {:.3e} max {:.3e}; this backend \
-                     median {:.3e} p99 {:.3e} max {:.3e} (margin {F32_MARGIN})",
-                    ds.median, ds.max, dr.median, dr.max, dd.median, dd.p99, dd.max
-                ));
-                for (name, got, yard) in [
-                    (
-                        "grad (f64): median over tensors",
-                        dd.median,
-                        ds.median.max(dr.median),
-                    ),
-                    ("grad (f64): max over tensors", dd.max, ds.max.max(dr.max)),
-                ] {
-                    let tol = F32_MARGIN * yard;
-                    items.push(Item {
-                        name: name.into(),
-                        max_abs: got,
-                        max_rel: got,
-                        tol,
-                        mode: if name.contains("median") {
-                            "median_over_tensors"
-                        } else {
-                            "max_over_tensors"
-                        },
-                        pass: got <= tol,
-                        info: false,
-                    });
-                }
-            }
+        let want = c.grads.f64s(name)?;
+        let n = format!("grad.{name} (f64)");
+        if name == "pred_net.cls.1.bias" {
+            let tol = if B::F64 { F64_ZERO_TOL } else { 1e-6 };
+            rep.items.push(Item::compare(&n, got, &want, tol, "abs"));
+        } else if B::F64 {
+            rep.items
+                .push(Item::compare(&n, got, &want, F64_TOL, "rel_tensor_max"));
+        } else {
+            let own = c.json["grad_dev_rerun_f32_vs_64_rel_tensor_max"][name.as_str()]
+                .as_f64()
+                .unwrap_or(f64::NAN);
+            let it = Item::compare(&n, got, &want, own, "rel_tensor_max");
+            devs.push(it.max_rel);
+            rep.items.push(it.info());
         }
     }
+    Ok(devs)
+}
 
-    // One Adam step (the fixture's first step: lr 1e-3 at epoch 1.0).
-    let adam_path = dir.join("adam.json");
-    if adam_path.exists() {
-        let aj = read_json(&adam_path)?;
-        let lr = aj["lr"].as_f64().unwrap_or(1e-3) as f32;
-        let ap = AdamParams {
-            lr,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            step: 1,
-        };
-        let params = aj["params"]
+/// The float32 gradient verdict: the median and largest deviation over tensors against
+/// [`F32_MARGIN`] × the reference's own (see [`run`]).
+fn float32_verdict(devs: &[f64], j: &serde_json::Value, rep: &mut Report) {
+    let own = |key: &str| -> Vec<f64> {
+        j[key]
             .as_object()
-            .ok_or_else(|| anyhow!("adam.json: no params"))?;
-        for (name, v) in params {
-            let i = model
-                .names
-                .iter()
-                .position(|n| n == name)
-                .ok_or_else(|| anyhow!("adam.json names unknown `{name}`"))?;
-            let shape = be.shape(&model.params[i]).to_vec();
-            let mut m = be.zeros(&shape);
-            let mut vv = be.zeros(&shape);
-            let mut p = model.params[i].clone();
-            be.adam_step(&mut p, &grads[i], &mut m, &mut vv, &ap);
-            model.params[i] = p;
-            let got: Vec<f64> = be.values(&model.params[i])[..8].to_vec();
-            let want: Vec<f64> = v["after_first8"]
-                .as_array()
-                .ok_or_else(|| anyhow!("adam.json: {name}.after_first8"))?
-                .iter()
-                .filter_map(|x| x.as_f64())
-                .collect();
-            // Adam's first step moves each value by ≈ lr·sign(g): compare to 1e-6 absolute
-            // (1e-3 of the step), which an error in the update formula would exceed.
-            items.push(Item::compare(
-                &format!("adam.{name}"),
-                &got,
-                &want,
-                1e-6,
-                "abs",
-            ));
+            .map(|o| {
+                o.iter()
+                    .filter(|(n, _)| n.as_str() != "pred_net.cls.1.bias")
+                    .filter_map(|(_, v)| v.as_f64())
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let (stored, rerun) = (
+        own("grad_dev_stored_f32_vs_64_rel_tensor_max"),
+        own("grad_dev_rerun_f32_vs_64_rel_tensor_max"),
+    );
+    if stored.is_empty() && rerun.is_empty() {
+        rep.notes.push(
+            "f64.json holds no float32 deviations of the reference: the float32 \
+             gradients are judged per tensor against the float32 fixture"
+                .into(),
+        );
+        for it in rep.items.iter_mut().filter(|i| i.name.starts_with("grad.")) {
+            it.info = it.name.ends_with("(f64)");
         }
-    } else {
+        return;
+    }
+    let (ds, dr, dd) = (Dist::of(&stored), Dist::of(&rerun), Dist::of(devs));
+    rep.notes.push(format!(
+        "reference's own float32 deviation from float64 over tensors: stored \
+         median {:.3e} max {:.3e}; rerun median {:.3e} max {:.3e}; this backend \
+         median {:.3e} p99 {:.3e} max {:.3e} (margin {F32_MARGIN})",
+        ds.median, ds.max, dr.median, dr.max, dd.median, dd.p99, dd.max
+    ));
+    for (name, got, yard, mode) in [
+        (
+            "grad (f64): median over tensors",
+            dd.median,
+            ds.median.max(dr.median),
+            "median_over_tensors",
+        ),
+        (
+            "grad (f64): max over tensors",
+            dd.max,
+            ds.max.max(dr.max),
+            "max_over_tensors",
+        ),
+    ] {
+        let tol = F32_MARGIN * yard;
+        rep.items.push(Item {
+            name: name.into(),
+            max_abs: got,
+            max_rel: got,
+            tol,
+            mode,
+            pass: got <= tol,
+            info: false,
+        });
+    }
+}
+
+/// One Adam step (the fixture's first step: lr 1e-3 at epoch 1.0) against `adam.json`.
+fn adam_step<B: Exact>(
+    be: &mut B,
+    r: &mut ModelRun<B>,
+    dir: &Path,
+    rep: &mut Report,
+) -> Result<()> {
+    let adam_path = dir.join("adam.json");
+    if !adam_path.exists() {
         rep.notes
             .push("no adam.json: the optimizer step is not compared".into());
+        return Ok(());
     }
-    rep.items = items;
-    Ok(rep)
+    let aj = read_json(&adam_path)?;
+    let lr = aj["lr"].as_f64().unwrap_or(1e-3) as f32;
+    let ap = AdamParams {
+        lr,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        step: 1,
+    };
+    let params = aj["params"]
+        .as_object()
+        .ok_or_else(|| anyhow!("adam.json: no params"))?;
+    let model = &mut r.model;
+    for (name, v) in params {
+        let i = model
+            .names
+            .iter()
+            .position(|n| n == name)
+            .ok_or_else(|| anyhow!("adam.json names unknown `{name}`"))?;
+        let shape = be.shape(&model.params[i]).to_vec();
+        let mut m = be.zeros(&shape);
+        let mut vv = be.zeros(&shape);
+        let mut p = model.params[i].clone();
+        be.adam_step(&mut p, &r.grads[i], &mut m, &mut vv, &ap);
+        model.params[i] = p;
+        let got: Vec<f64> = be.values(&model.params[i])[..8].to_vec();
+        let want: Vec<f64> = v["after_first8"]
+            .as_array()
+            .ok_or_else(|| anyhow!("adam.json: {name}.after_first8"))?
+            .iter()
+            .filter_map(|x| x.as_f64())
+            .collect();
+        // Adam's first step moves each value by ≈ lr·sign(g): compare to 1e-6 absolute
+        // (1e-3 of the step), which an error in the update formula would exceed.
+        rep.items.push(Item::compare(
+            &format!("adam.{name}"),
+            &got,
+            &want,
+            1e-6,
+            "abs",
+        ));
+    }
+    Ok(())
 }
 
 /// Print the notes, then the items and a verdict (see [`print_items`]).

@@ -1,18 +1,26 @@
-//! The GPU backend's float32 error, measured against the CPU backend in float64 on real
-//! batches, stays within a stated factor of the CPU backend's own float32 error on the same
-//! batches: a kernel change that loses precision (a sum order that grows error, an f16
+//! The GPU backend's float32 error, measured against the CPU backend in float64 on a real
+//! batch, stays within a stated factor of the CPU backend's own float32 error on the same
+//! batch: a kernel change that loses precision (a sum order that grows error, an f16
 //! intermediate, a less accurate rsqrt) fails here even while the 1e-3 fixture check passes.
+//! One batch of 2 validation sequences keeps the test short on a software adapter; the full
+//! distribution over 20 + 1 batches is `examples/precision_study.rs` (docs/precision.md).
 
 use lanegcn::backend::cpu::CpuBackend;
 use lanegcn::backend::gpu::GpuBackend;
 use lanegcn::config::Config;
 use lanegcn::data::source::{DataSource, LoadOptions};
 use lanegcn::model::ParamSet;
-use lanegcn::precision::{errors, run_batch, Dist};
+use lanegcn::precision::{errors, run_batch, Dist, Errors};
 
-/// GPU deviation allowed over the CPU f32 deviation (median and max over tensors), and a
-/// floor below which any deviation passes (a few f32 ulps of accumulated rounding).
+/// GPU deviation allowed over the CPU f32 deviation on the same batch. Both backends round
+/// in f32 with different summation orders; over 20 batches the GPU's largest gradient
+/// deviation stays within 0.5–2× the CPU's (docs/precision.md), so 4 leaves room for a
+/// batch where a different ReLU or margin decision flips on one side only, while a precision
+/// loss in a kernel (f16 storage: 2⁻¹¹ ≈ 5e-4 relative; a naive one-pass variance) moves
+/// the median by far more than 4×.
 const FACTOR: f64 = 4.0;
+/// Deviations below this pass whatever the CPU's: a few f32 ulps (2⁻²⁴ ≈ 6e-8) grown
+/// through ~60 layers, where a ratio of two tiny numbers says nothing.
 const FLOOR: f64 = 1e-5;
 
 #[test]
@@ -27,36 +35,42 @@ fn gpu_float32_error_is_within_a_factor_of_the_cpu_float32_error() {
         .unwrap();
     let (sc, _) = src
         .load_scenarios(&LoadOptions {
-            limit: Some(8),
+            limit: Some(2),
             ..Default::default()
         })
         .expect("val sequences");
+    assert_eq!(sc.len(), 2, "two validation sequences expected");
     let mut gpu = GpuBackend::new().unwrap_or_else(|e| {
         panic!("the GPU tests need a wgpu adapter (CI installs Mesa lavapipe): {e:#}")
     });
-    for b in sc.chunks(4).take(2) {
-        let b: Vec<_> = b.iter().collect();
-        let (r64, _) = run_batch(&mut CpuBackend::<f64>::new(), &ps, &b);
-        let (r32, _) = run_batch(&mut CpuBackend::<f32>::new(), &ps, &b);
-        let (rg, _) = run_batch(&mut gpu, &ps, &b);
-        let (ec, eg) = (errors(&r64, &r32, &ps.names), errors(&r64, &rg, &ps.names));
-        let d = |e: &lanegcn::precision::Errors| {
-            Dist::of(&e.grads.iter().map(|g| g.1).collect::<Vec<_>>())
-        };
-        let (dc, dg) = (d(&ec), d(&eg));
-        println!("cpu f32 {dc:?}\ngpu     {dg:?}");
-        for (what, c, g) in [("median", dc.median, dg.median), ("max", dc.max, dg.max)] {
-            assert!(
-                g <= (FACTOR * c).max(FLOOR),
-                "GPU gradient deviation from f64 ({what} over tensors) {g:.3e} exceeds \
-                 {FACTOR} × the CPU f32 deviation {c:.3e}"
-            );
-        }
-        for ((n, c), (_, g)) in ec.stages.iter().zip(&eg.stages) {
-            assert!(
-                *g <= (FACTOR * c).max(FLOOR),
-                "forward stage {n}: GPU deviation {g:.3e} vs CPU f32 {c:.3e}"
-            );
-        }
+    let b: Vec<_> = sc.iter().collect();
+    let (r64, _) = run_batch(&mut CpuBackend::<f64>::new(), &ps, &b);
+    let (r32, _) = run_batch(&mut CpuBackend::<f32>::new(), &ps, &b);
+    let (rg, _) = run_batch(&mut gpu, &ps, &b);
+    let (ec, eg) = (errors(&r64, &r32, &ps.names), errors(&r64, &rg, &ps.names));
+    let d = |e: &Errors| Dist::of(&e.grads.iter().map(|g| g.1).collect::<Vec<_>>());
+    let (dc, dg) = (d(&ec), d(&eg));
+    println!("cpu f32 {dc:?}\ngpu     {dg:?}");
+    // The errors are real: the f32 runs do deviate from f64, and not by O(1).
+    assert!(dc.n >= 400 && dc.max > 0.0 && dc.max < 1e-2, "{dc:?}");
+    for (what, c, g) in [("median", dc.median, dg.median), ("max", dc.max, dg.max)] {
+        assert!(
+            g <= (FACTOR * c).max(FLOOR),
+            "GPU gradient deviation from f64 ({what} over tensors) {g:.3e} exceeds \
+             {FACTOR} × the CPU f32 deviation {c:.3e}"
+        );
     }
+    for ((n, c), (_, g)) in ec.stages.iter().zip(&eg.stages) {
+        assert!(
+            *g <= (FACTOR * c).max(FLOOR),
+            "forward stage {n}: GPU deviation {g:.3e} vs CPU f32 {c:.3e}"
+        );
+    }
+    let loss = (ec.loss, eg.loss);
+    assert!(
+        loss.1 <= (FACTOR * loss.0).max(1e-6),
+        "loss: GPU relative deviation {:.3e} vs CPU f32 {:.3e}",
+        loss.1,
+        loss.0
+    );
 }

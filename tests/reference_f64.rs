@@ -43,6 +43,21 @@ fn f64_run_matches_the_float64_reference() {
         .fold(0.0f64, f64::max);
     println!("largest gradient deviation from float64: {worst:.3e} of the tensor's largest");
     assert!(worst <= F64_TOL);
+    // No float32 rounding is left on the path (the loss constants and the Att pair offsets
+    // are f64 throughout): what remains is float64 summation order, measured at 4.2e-14 of
+    // the tensor's largest value. 1e-12 leaves room for another summation order and fails
+    // on a constant held as f32 (its rounding shows at ~1e-8).
+    assert!(worst <= 1e-12, "gradient deviation {worst:.3e} above 1e-12");
+    for it in rep.items.iter().filter(|i| i.name.starts_with("loss")) {
+        if it.name.ends_with("(f64)") {
+            assert!(
+                it.max_rel <= 1e-13,
+                "{} deviates by {:.3e}",
+                it.name,
+                it.max_rel
+            );
+        }
+    }
     assert_eq!(
         rep.items
             .iter()

@@ -77,16 +77,17 @@ pub struct LossInputs<T, I> {
     pub _idx: std::marker::PhantomData<I>,
 }
 
-/// Hyper-parameters of the LaneGCN loss.
+/// Hyper-parameters of the LaneGCN loss. The constants are held in f64 so that an f64 backend
+/// uses the exact decimal values; each backend rounds them to its own scalar type.
 #[derive(Clone, Copy, Debug)]
 pub struct LossParams {
     pub num_modes: usize,
     pub pred_steps: usize,
-    pub cls_coef: f32,
-    pub reg_coef: f32,
-    pub mgn: f32,
-    pub cls_th: f32,
-    pub cls_ignore: f32,
+    pub cls_coef: f64,
+    pub reg_coef: f64,
+    pub mgn: f64,
+    pub cls_th: f64,
+    pub cls_ignore: f64,
 }
 
 /// Adam hyper-parameters for one step.
@@ -200,6 +201,12 @@ pub trait Backend {
     fn name(&self) -> String;
     fn shape<'a>(&self, t: &'a Self::T) -> &'a [usize];
     fn upload(&mut self, data: &[f32], shape: &[usize]) -> Self::T;
+    /// Upload values computed on the host in f64, rounded once to the backend's scalar type
+    /// (an f64 backend keeps them whole).
+    fn upload_f64(&mut self, data: &[f64], shape: &[usize]) -> Self::T {
+        let v: Vec<f32> = data.iter().map(|&x| x as f32).collect();
+        self.upload(&v, shape)
+    }
     fn upload_idx(&mut self, data: &[u32]) -> Self::I;
     fn download(&mut self, t: &Self::T) -> Vec<f32>;
     fn zeros(&mut self, shape: &[usize]) -> Self::T;

@@ -10,8 +10,10 @@ use crate::config::ModelConfig;
 pub struct Pairs {
     pub tgt: Vec<u32>,
     pub ctx: Vec<u32>,
-    /// [P, 2] target centre − context centre (m).
-    pub dist: Vec<f32>,
+    /// [P, 2] target centre − context centre (m), subtracted in f64 so that each backend
+    /// rounds the exact difference of the f32 centres once, to its own width (for f32 this is
+    /// the f32 subtraction: f64 has more than 2·24 + 2 bits, so the double rounding is exact).
+    pub dist: Vec<f64>,
     /// Row t lists the pair ids of target t (for the per-target sum).
     pub by_tgt: Csr,
     /// Row c lists the pair ids of context c (for the context gradient).
@@ -69,8 +71,9 @@ pub fn find_pairs(tgt_ctrs: &[&[f32]], ctx_ctrs: &[&[f32]], radius: f32, quirk: 
     let tgt: Vec<u32> = order.iter().map(|&i| tgt[i]).collect();
     let ctx: Vec<u32> = order.iter().map(|&i| ctx[i]).collect();
     for (&t, &c) in tgt.iter().zip(&ctx) {
-        dist.push(all_t[2 * t as usize] - all_c[2 * c as usize]);
-        dist.push(all_t[2 * t as usize + 1] - all_c[2 * c as usize + 1]);
+        let (t, c) = (2 * t as usize, 2 * c as usize);
+        dist.push(all_t[t] as f64 - all_c[c] as f64);
+        dist.push(all_t[t + 1] as f64 - all_c[c + 1] as f64);
     }
     let ids: Vec<u32> = (0..tgt.len() as u32).collect();
     let by_tgt = Csr::from_edges(total_t, &tgt, &ids);

@@ -99,7 +99,7 @@ fn dev_pairs<B: Backend>(be: &mut B, p: &Pairs) -> DevPairs<B> {
     };
     DevPairs {
         num: n,
-        dist: be.upload(&p.dist, &[n, 2]),
+        dist: be.upload_f64(&p.dist, &[n, 2]),
         tgt: be.upload_idx(&tgt),
         ctx: be.upload_idx(&ctx),
         sel_tgt: dev_csr(be, &sel_tgt),

@@ -37,7 +37,7 @@ pub fn pred_loss_cpu<R: Real>(
         &inp.has.data,
     );
     let zero = R::zero();
-    let mgn = R::c(p.mgn as f64);
+    let mgn = R::c(p.mgn);
     let mut cls_sum = zero;
     let mut num_cls = 0usize;
     let mut reg_sum = zero;
@@ -76,9 +76,9 @@ pub fn pred_loss_cpu<R: Real>(
             }
         }
         pos[a] = kh;
-        if dist[kh] < R::c(p.cls_th as f64) {
+        if dist[kh] < R::c(p.cls_th) {
             for m in 0..k {
-                if dist[m] - dist[kh] > R::c(p.cls_ignore as f64) {
+                if dist[m] - dist[kh] > R::c(p.cls_ignore) {
                     let margin = cls.data[a * k + kh] - cls.data[a * k + m];
                     if margin < mgn {
                         cls_sum = cls_sum + (mgn - margin);
@@ -105,8 +105,8 @@ pub fn pred_loss_cpu<R: Real>(
             }
         }
     }
-    let cls_coef = R::c(p.cls_coef as f64);
-    let reg_coef = R::c(p.reg_coef as f64);
+    let cls_coef = R::c(p.cls_coef);
+    let reg_coef = R::c(p.reg_coef);
     let cls_scale = cls_coef / R::c(num_cls as f64 + 1e-10);
     let reg_scale = reg_coef / R::c(num_reg as f64 + 1e-10);
 

@@ -74,6 +74,9 @@ impl<R: Real> Backend for CpuBackend<R> {
     fn upload(&mut self, data: &[f32], shape: &[usize]) -> Tensor<R> {
         Tensor::new(data.iter().map(|&x| R::c(x as f64)).collect(), shape)
     }
+    fn upload_f64(&mut self, data: &[f64], shape: &[usize]) -> Tensor<R> {
+        Tensor::new(data.iter().map(|&x| R::c(x)).collect(), shape)
+    }
     fn upload_idx(&mut self, data: &[u32]) -> Self::I {
         Arc::new(data.to_vec())
     }

@@ -59,11 +59,12 @@ impl GpuBackend {
             k: k as u32,
             t: t as u32,
             pad: 0,
-            cls_coef: p.cls_coef,
-            reg_coef: p.reg_coef,
-            mgn: p.mgn,
-            cls_th: p.cls_th,
-            cls_ignore: p.cls_ignore,
+            // The uniform is f32: the constants round as the f32 CPU backend rounds them.
+            cls_coef: p.cls_coef as f32,
+            reg_coef: p.reg_coef as f32,
+            mgn: p.mgn as f32,
+            cls_th: p.cls_th as f32,
+            cls_ignore: p.cls_ignore as f32,
         };
         let part = self.alloc(&[n, 4], "pred_loss per-actor terms");
         let info = self.alloc(&[n], "pred_loss per-actor modes");
