@@ -13,11 +13,11 @@ use lanegcn::model::ParamSet;
 use lanegcn::precision::{errors, run_batch, Dist, Errors};
 
 /// GPU deviation allowed over the CPU f32 deviation on the same batch. Both backends round
-/// in f32 with different summation orders; over 20 batches the GPU's largest gradient
-/// deviation stays within 0.5–2× the CPU's (docs/precision.md), so 4 leaves room for a
-/// batch where a different ReLU or margin decision flips on one side only, while a precision
-/// loss in a kernel (f16 storage: 2⁻¹¹ ≈ 5e-4 relative; a naive one-pass variance) moves
-/// the median by far more than 4×.
+/// in f32 with different summation orders: on this batch the GPU's median over tensors is
+/// 1.6× the CPU's and its largest 1.0×; per module over the study's batches 0.4–1.3×
+/// (docs/precision.md). 4 leaves room for a decision near a kink that flips on one side
+/// only, while a precision loss in a kernel (f16 storage: 2⁻¹¹ ≈ 5e-4 relative, 60× the
+/// median; a one-pass variance) moves the median far beyond 4×.
 const FACTOR: f64 = 4.0;
 /// Deviations below this pass whatever the CPU's: a few f32 ulps (2⁻²⁴ ≈ 6e-8) grown
 /// through ~60 layers, where a ratio of two tiny numbers says nothing.
