@@ -2,7 +2,8 @@
 //! batch, stays within a stated factor of the CPU backend's own float32 error on the same
 //! batch: a kernel change that loses precision (a sum order that grows error, an f16
 //! intermediate, a less accurate rsqrt) fails here even while the 1e-3 fixture check passes.
-//! One batch of 2 validation sequences keeps the test short on a software adapter; the full
+//! One batch of 2 validation sequences (the two with the fewest lane nodes among the first 8:
+//! the GPU's time on a software adapter grows with the nodes) keeps the test short; the full
 //! distribution over 20 + 1 batches is `examples/precision_study.rs` (docs/precision.md).
 
 use lanegcn::backend::cpu::CpuBackend;
@@ -14,9 +15,9 @@ use lanegcn::precision::{errors, run_batch, Dist, Errors};
 
 /// GPU deviation allowed over the CPU f32 deviation on the same batch. Both backends round
 /// in f32 with different summation orders: on this batch the GPU's median over tensors is
-/// 1.6× the CPU's and its largest 1.0×; per module over the study's batches 0.4–1.3×
+/// 1.4× the CPU's and its largest 1.0×; per module over the study's batches 0.4–1.3×
 /// (docs/precision.md). 4 leaves room for a decision near a kink that flips on one side
-/// only, while a precision loss in a kernel (f16 storage: 2⁻¹¹ ≈ 5e-4 relative, 60× the
+/// only, while a precision loss in a kernel (f16 storage: 2⁻¹¹ ≈ 5e-4 relative, 30× the
 /// median; a one-pass variance) moves the median far beyond 4×.
 const FACTOR: f64 = 4.0;
 /// Deviations below this pass whatever the CPU's: a few f32 ulps (2⁻²⁴ ≈ 6e-8) grown
@@ -33,12 +34,14 @@ fn gpu_float32_error_is_within_a_factor_of_the_cpu_float32_error() {
     let src: DataSource = format!("av1:{root}/data/argoverse1/val/data")
         .parse()
         .unwrap();
-    let (sc, _) = src
+    let (mut sc, _) = src
         .load_scenarios(&LoadOptions {
-            limit: Some(2),
+            limit: Some(8),
             ..Default::default()
         })
         .expect("val sequences");
+    sc.sort_by_key(|s| s.graph.num_nodes);
+    sc.truncate(2);
     assert_eq!(sc.len(), 2, "two validation sequences expected");
     let mut gpu = GpuBackend::new().unwrap_or_else(|e| {
         panic!("the GPU tests need a wgpu adapter (CI installs Mesa lavapipe): {e:#}")
