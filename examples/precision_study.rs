@@ -10,7 +10,6 @@
 //! the official fixture). Per batch, the time of each part goes to stderr.
 
 use lanegcn::backend::cpu::CpuBackend;
-use lanegcn::backend::gpu::GpuBackend;
 use lanegcn::backend::Backend;
 use lanegcn::config::Config;
 use lanegcn::data::source::{DataSource, LoadOptions};
@@ -106,7 +105,7 @@ fn main() -> anyhow::Result<()> {
     if big > 0 && last.len() >= used + big {
         batches.push((nd - 1, last[used..used + big].iter().collect()));
     }
-    let mut gpu = GpuBackend::new()?;
+    let mut gpu = lanegcn::device::open_for_examples()?;
     println!("adapter: {}", gpu.name());
     let t_all = (Instant::now(), cpu_s());
     let (mut e32, mut egpu) = (Vec::new(), Vec::new());
