@@ -3,9 +3,11 @@
 //! as perfect; partly scorable sets report how many scenarios were scored; brier-minFDE follows
 //! argoverse-api for AV1; the averaged constant-velocity baseline is in the table.
 
+mod common;
+
+use common::{save_checkpoint, tiny};
 use lanegcn::backend::cpu::CpuBackend;
-use lanegcn::checkpoint::{Checkpoint, Progress};
-use lanegcn::config::{Config, ModelConfig};
+use lanegcn::config::ModelConfig;
 use lanegcn::data::toy::toy_scenario;
 use lanegcn::data::Scenario;
 use lanegcn::eval::{evaluate, require_future, require_targets, Coverage};
@@ -17,32 +19,7 @@ use std::process::Command;
 const SHARED: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data");
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("lanegcn-test-et-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn tiny(obs: usize, pred: usize) -> Config {
-    let mut c = Config {
-        model: ModelConfig::tiny(),
-        ..Default::default()
-    };
-    c.model.obs_steps = obs;
-    c.model.pred_steps = pred;
-    c
-}
-
-fn save_checkpoint(cfg: &Config, path: &Path) {
-    Checkpoint {
-        params: ParamSet::init(&cfg.model, 3),
-        m: Vec::new(),
-        v: Vec::new(),
-        progress: Progress::default(),
-        config: cfg.clone(),
-    }
-    .save(path)
-    .unwrap();
+    common::scratch("et", name)
 }
 
 fn cli(args: &[&str]) -> (bool, String, String) {

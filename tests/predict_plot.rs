@@ -1,9 +1,11 @@
 //! `predict`, `plot` and `plot-run`: predictions files (JSON and the AV2 submission parquet),
 //! scene and curve plots, and clear errors on bad input.
 
+mod common;
+
+use common::{save_checkpoint, tiny};
 use lanegcn::backend::cpu::CpuBackend;
-use lanegcn::checkpoint::{Checkpoint, Progress};
-use lanegcn::config::{Config, ModelConfig};
+use lanegcn::config::ModelConfig;
 use lanegcn::data::source::{DataSource, LoadOptions};
 use lanegcn::data::toy::toy_scenario;
 use lanegcn::data::Scenario;
@@ -14,32 +16,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("lanegcn-test-pp-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn tiny(obs: usize, pred: usize) -> Config {
-    let mut c = Config {
-        model: ModelConfig::tiny(),
-        ..Default::default()
-    };
-    c.model.obs_steps = obs;
-    c.model.pred_steps = pred;
-    c
-}
-
-fn save_checkpoint(cfg: &Config, path: &Path) {
-    Checkpoint {
-        params: ParamSet::init(&cfg.model, 3),
-        m: Vec::new(),
-        v: Vec::new(),
-        progress: Progress::default(),
-        config: cfg.clone(),
-    }
-    .save(path)
-    .unwrap();
+    common::scratch("pp", name)
 }
 
 fn toy_set(n: usize, cfg: &ModelConfig, track_ids: bool) -> Vec<Scenario> {

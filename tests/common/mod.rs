@@ -2,9 +2,12 @@
 
 use lanegcn::backend::gpu::GpuBackend;
 use lanegcn::backend::Csr;
+use lanegcn::checkpoint::{Checkpoint, Progress};
+use lanegcn::config::{Config, ModelConfig};
+use lanegcn::model::ParamSet;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// The GPU backend on the best adapter; with none, the test fails (it never skips).
 #[allow(dead_code)]
@@ -56,4 +59,42 @@ pub fn first_last_mean_loss(run: &Path, k: usize) -> (f64, f64) {
         .collect();
     let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len() as f64;
     (mean(&losses[..k]), mean(&losses[losses.len() - k..]))
+}
+
+/// An empty scratch folder `lanegcn-test-{prefix}-{name}-{pid}` under the system temp folder.
+#[allow(dead_code)]
+pub fn scratch(prefix: &str, name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!(
+        "lanegcn-test-{prefix}-{name}-{}",
+        std::process::id()
+    ));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// The tiny model of `ModelConfig::tiny` with `obs` observed and `pred` predicted steps.
+#[allow(dead_code)]
+pub fn tiny(obs: usize, pred: usize) -> Config {
+    let mut c = Config {
+        model: ModelConfig::tiny(),
+        ..Default::default()
+    };
+    c.model.obs_steps = obs;
+    c.model.pred_steps = pred;
+    c
+}
+
+/// An untrained checkpoint of `cfg` (weights drawn with seed 3) written to `path`.
+#[allow(dead_code)]
+pub fn save_checkpoint(cfg: &Config, path: &Path) {
+    Checkpoint {
+        params: ParamSet::init(&cfg.model, 3),
+        m: Vec::new(),
+        v: Vec::new(),
+        progress: Progress::default(),
+        config: cfg.clone(),
+    }
+    .save(path)
+    .unwrap();
 }
