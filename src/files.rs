@@ -19,6 +19,20 @@ pub fn temp_file_pid(name: &str) -> Option<u32> {
 /// When any step fails (disk full, a directory in the way) the temp file is removed and the
 /// target is left as it was.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    write_atomic_with(path, |tmp| {
+        let mut f =
+            std::fs::File::create(tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        f.write_all(bytes)
+            .with_context(|| format!("writing {}", tmp.display()))?;
+        f.sync_all()
+            .with_context(|| format!("syncing {}", tmp.display()))
+    })
+}
+
+/// [`write_atomic`] for writers that create the file themselves (the HDF5 library): `write`
+/// creates and completes the temp file at the path it is given, which is then renamed over
+/// `path`; on any failure the temp file is removed and `path` is untouched.
+pub fn write_atomic_with(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let dir = path
         .parent()
         .filter(|d| !d.as_os_str().is_empty())
@@ -29,18 +43,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         path.file_name().and_then(|n| n.to_str()).unwrap_or("out"),
         std::process::id()
     ));
-    // Only a temp file this call created is ours to remove.
-    let mut f =
-        std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    let written = f
-        .write_all(bytes)
-        .with_context(|| format!("writing {}", tmp.display()))
-        .and_then(|_| {
-            f.sync_all()
-                .with_context(|| format!("syncing {}", tmp.display()))
-        });
-    drop(f);
-    let done = written.and_then(|_| {
+    let done = write(&tmp).and_then(|_| {
         std::fs::rename(&tmp, path)
             .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
     });

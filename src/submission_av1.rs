@@ -54,18 +54,8 @@ pub fn write_av1_h5(path: &Path, preds: &[ScenarioPred]) -> Result<()> {
     use anyhow::Context;
     let rows = av1_rows(preds)?;
     let n = rows.len() / 4;
-    let dir = path
-        .parent()
-        .filter(|d| !d.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        path.file_name().and_then(|n| n.to_str()).unwrap_or("out"),
-        std::process::id()
-    ));
-    let written = (|| -> Result<()> {
-        let f = hdf5::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    crate::files::write_atomic_with(path, |tmp| {
+        let f = hdf5::File::create(tmp).with_context(|| format!("creating {}", tmp.display()))?;
         {
             // The dataset's handle is closed before the file, or the file stays open (and
             // locked) behind `close`.
@@ -82,14 +72,8 @@ pub fn write_av1_h5(path: &Path, preds: &[ScenarioPred]) -> Result<()> {
             }
         }
         f.close()
-            .with_context(|| format!("closing {}", tmp.display()))?;
-        std::fs::rename(&tmp, path)
-            .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
-    })();
-    if written.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    written
+            .with_context(|| format!("closing {}", tmp.display()))
+    })
 }
 
 #[cfg(not(feature = "hdf5"))]
