@@ -22,8 +22,19 @@ fn shared_av1() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/argoverse1")
 }
 
+/// Held while this process has an h5 file open and while it starts a child. The HDF5 library
+/// opens files without close-on-exec and locks them (flock): a CLI child started by a test
+/// running in parallel would inherit the open file, and its lock, and the round trip's read
+/// would find the file locked.
+static H5_FILES: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn h5_files() -> std::sync::MutexGuard<'static, ()> {
+    H5_FILES.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// Run the CLI; returns (success, stdout, stderr).
 fn cli(args: &[&str]) -> (bool, String, String) {
+    let _files = h5_files();
     let o = Command::new(env!("CARGO_BIN_EXE_lanegcn"))
         .args(args)
         .output()
@@ -93,6 +104,7 @@ fn h5_round_trip_has_every_waypoint_row() {
         .collect();
     let dir = tmp("roundtrip");
     let path = dir.join("sub.h5");
+    let _files = h5_files();
     write_av1_h5(&path, &preds).unwrap();
     let (rows, shape) = read_av1_h5(&path).unwrap();
     assert_eq!(shape, vec![2 * 6 * 30, 4]);
