@@ -91,7 +91,7 @@ fn bench(c: &mut Criterion) {
     let (y, st) = cpu::group_norm_forward(&x, &gam, &bet, None, true);
     g.throughput(Throughput::Bytes(bytes * 2));
     g.bench_function("group_norm_backward+relu (bytes)", |b| {
-        b.iter(|| cpu::group_norm_backward(&x, &gam, &st, &y, &dy, true, None))
+        b.iter(|| cpu::group_norm_backward(&x, &gam, &st, &y, &dy, true, None, false))
     });
 
     let (off, idx) = chain(m, 1);

@@ -124,7 +124,7 @@ fn bench(c: &mut Criterion) {
             |bn| {
                 bn.iter(|| {
                     let (y, st) = g.group_norm_forward(&x, &gm, &b, None, true);
-                    let _d = g.group_norm_backward(&x, &gm, &st, &y, &dy, true, None);
+                    let _d = g.group_norm_backward(&x, &gm, &st, &y, &dy, true, None, false);
                     g.sync();
                 })
             },
@@ -313,7 +313,7 @@ fn bench(c: &mut Criterion) {
         let _ = g.conv1d_forward(&xa, &wc, 1);
         let _ = g.conv1d_backward(&xa, &wc, &dya, 1, DxInto::New);
         let (y, st) = g.group_norm_forward(&x, &gm, &b, None, true);
-        let _ = g.group_norm_backward(&x, &gm, &st, &y, &dy, true, None);
+        let _ = g.group_norm_backward(&x, &gm, &st, &y, &dy, true, None, false);
         let _ = g.lane_conv_forward(&x, &wr, &rels);
         let _ = g.lane_conv_backward(&x, &wr, &rels, &dy, DxInto::New);
         let _ = g.pair_add(&pa, &x, &it, &xa, &ic);

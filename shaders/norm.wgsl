@@ -17,6 +17,11 @@ struct Params {
     // 1: add dx to the gradient already in binding 9 (backward kernels only): the
     // accumulation of a gradient whose input has several uses, without an add dispatch.
     acc_dx: u32,
+    // 1: also write the masked dy (the residual's gradient) to binding 15 (backward kernels).
+    want_dres: u32,
+    // `reduce_deferred`: jobs in the table and workgroups over all of them.
+    jobs: u32,
+    groups: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -34,6 +39,12 @@ struct Params {
 @group(0) @binding(12) var<storage, read_write> dgamma: array<f32>;
 @group(0) @binding(13) var<storage, read_write> dbeta: array<f32>;
 @group(0) @binding(14) var<storage, read> res: array<f32>;
+@group(0) @binding(15) var<storage, read_write> dres: array<f32>;
+@group(0) @binding(16) var<storage, read> jobs: array<u32>;
+@group(0) @binding(17) var<storage, read_write> dst0: array<f32>;
+@group(0) @binding(18) var<storage, read_write> dst1: array<f32>;
+@group(0) @binding(19) var<storage, read_write> dst2: array<f32>;
+@group(0) @binding(20) var<storage, read_write> dst3: array<f32>;
 
 var<workgroup> red: array<f32, WG_ROW>;
 
@@ -82,12 +93,20 @@ fn group_norm_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgr
     }
 }
 
-// dy after the ReLU mask (the mask reads the forward output y).
+// dy after the ReLU mask (the mask reads the forward output y): dy where y > 0, as
+// `relu_backward` (so the residual's gradient written from it equals that kernel's output).
 fn masked_dy(i: u32) -> f32 {
-    if P.relu != 0u && y[i] <= 0.0 {
+    if P.relu != 0u && !(y[i] > 0.0) {
         return 0.0;
     }
     return dy[i];
+}
+
+// The residual's gradient (the masked dy), when asked.
+fn store_dres(i: u32) {
+    if P.want_dres != 0u {
+        dres[i] = masked_dy(i);
+    }
 }
 
 // Output j of a row starting at `base`: x̂·γ + β, + r if asked, then ReLU if asked (both
@@ -139,6 +158,7 @@ fn gn_dx_row(row: u32, lid: u32) {
     let mgx = wg_sum(sgx, lid) / nf;
     for (var j = lid; j < f; j += WG_ROW) {
         store_dx(base + j, gn_dx(base, j, mean, rstd, mg, mgx));
+        store_dres(base + j);
     }
 }
 
@@ -209,6 +229,7 @@ fn gn_dx_row_seq(row: u32) {
     let mgx = sgx / nf;
     for (var j = 0u; j < f; j++) {
         store_dx(base + j, gn_dx(base, j, mean, rstd, mg, mgx));
+        store_dres(base + j);
     }
 }
 
@@ -290,6 +311,80 @@ fn group_norm_backward_reduce(@builtin(workgroup_id) wid: vec3<u32>, @builtin(lo
             dgamma[i] = tree[lid];
         } else {
             dbeta[i - c] = tree[lid];
+        }
+    }
+}
+
+// Every queued stage 2 of a step in one dispatch (deferred.rs): the parameter-gradient sums
+// (dγ/dβ above, the bias gradient's column sums in matmul.wgsl) that nothing reads before the
+// optimizer. Job j is JOB_WORDS words of `jobs`: its first workgroup, the offset of its
+// partials [chunks, width] in `part`, chunks, width, `split`, the destination slots (a | b << 8)
+// and the destination offsets of a and b: value i < split goes to a[i], the rest to
+// b[i − split]. Each workgroup does exactly what one workgroup of those kernels does (the same
+// lanes, the same tree), so the sums are bit-identical to theirs.
+const JOB_WORDS: u32 = 8u;
+
+fn put_dst(slot: u32, i: u32, v: f32) {
+    switch slot {
+        case 0u: {
+            dst0[i] = v;
+        }
+        case 1u: {
+            dst1[i] = v;
+        }
+        case 2u: {
+            dst2[i] = v;
+        }
+        default: {
+            dst3[i] = v;
+        }
+    }
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn reduce_deferred(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let g = wid.y * nwg.x + wid.x;
+    if g >= P.groups {
+        return;
+    }
+    // The last job starting at or before workgroup g (jobs are in workgroup order).
+    var lo = 0u;
+    var hi = P.jobs;
+    while hi - lo > 1u {
+        let mid = (lo + hi) / 2u;
+        if jobs[mid * JOB_WORDS] <= g {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    let jb = lo * JOB_WORDS;
+    let base = jobs[jb + 1u];
+    let chunks = jobs[jb + 2u];
+    let width = jobs[jb + 3u];
+    let split = jobs[jb + 4u];
+    let i = (g - jobs[jb]) * RED_VALS + lid % RED_VALS;
+    let lane = lid / RED_VALS;
+    var s = 0.0;
+    if i < width {
+        for (var k = lane; k < chunks; k += RED_LANES) {
+            s = s + part[base + k * width + i];
+        }
+    }
+    tree[lid] = s;
+    workgroupBarrier();
+    for (var h = RED_LANES / 2u; h > 0u; h = h / 2u) {
+        if lane < h {
+            tree[lid] = tree[lid] + tree[lid + h * RED_VALS];
+        }
+        workgroupBarrier();
+    }
+    if lane == 0u && i < width {
+        let slots = jobs[jb + 5u];
+        if i < split {
+            put_dst(slots & 255u, jobs[jb + 6u] + i, tree[lid]);
+        } else {
+            put_dst(slots >> 8u, jobs[jb + 7u] + i - split, tree[lid]);
         }
     }
 }

@@ -103,7 +103,7 @@ fn main() {
     });
     let (yg, st) = be.group_norm_forward(&x, &g, &bb, None, true);
     time("group_norm_backward+relu", &mut be, &|be| {
-        drop(be.group_norm_backward(&x, &g, &st, &yg, &x, true, None))
+        drop(be.group_norm_backward(&x, &g, &st, &yg, &x, true, None, false))
     });
     time("add_forward+relu", &mut be, &|be| {
         drop(be.add_forward(&x, &x, true))

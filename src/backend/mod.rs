@@ -303,6 +303,8 @@ pub struct GroupNormGrads<T> {
     pub dx: T,
     pub dgamma: T,
     pub dbeta: T,
+    /// The residual's gradient (the masked dy), when asked for.
+    pub dres: Option<T>,
 }
 
 /// Gradients of `lane_conv_backward`.

@@ -134,9 +134,9 @@ pub trait NormOps: TensorOps {
     /// GroupNorm with one group: each row of x[N, F] (F = L·C, channel = f mod C) is
     /// normalised over all F values, then y = x̂·γ[c] + β[c], plus the residual `res` (same
     /// shape as x) if given, then ReLU if `relu`: the residual block's epilogue in one pass.
-    /// Returns (y, stats[N, 2] = (mean, rstd)). The residual's gradient is
-    /// `relu_backward(y, dy)` (or dy), and `group_norm_backward` with that and `relu = false`
-    /// gives the rest.
+    /// Returns (y, stats[N, 2] = (mean, rstd)). The residual's gradient is the masked dy
+    /// (`relu_backward(y, dy)`, or dy itself), which `group_norm_backward` returns as `dres`
+    /// when asked.
     fn group_norm_forward(
         &mut self,
         x: &Self::T,
@@ -146,7 +146,10 @@ pub trait NormOps: TensorOps {
         relu: bool,
     ) -> (Self::T, Self::T);
     /// (dx, dγ, dβ). `y` is the forward output (for the ReLU mask when `relu`). With `acc`
-    /// (the gradient of x collected so far) dx is added into it, as `DxInto::Add`.
+    /// (the gradient of x collected so far) dx is added into it, as `DxInto::Add`. With
+    /// `want_dres` also dres = dy masked as dx's computation masks it (dy where y > 0 when
+    /// `relu`, else dy): the gradient of the forward's residual, bit for bit
+    /// `relu_backward(y, dy)`, written in the same pass.
     #[allow(clippy::too_many_arguments)]
     fn group_norm_backward(
         &mut self,
@@ -157,6 +160,7 @@ pub trait NormOps: TensorOps {
         dy: &Self::T,
         relu: bool,
         acc: Option<Self::T>,
+        want_dres: bool,
     ) -> GroupNormGrads<Self::T>;
 }
 

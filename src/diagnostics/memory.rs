@@ -437,15 +437,18 @@ impl NormOps for Meta {
         _dy: &MT,
         _relu: bool,
         acc: Option<MT>,
+        want_dres: bool,
     ) -> GroupNormGrads<MT> {
         let dx = match acc {
             Some(a) => self.unique(a),
             None => self.like(x),
         };
+        let dres = want_dres.then(|| self.like(x));
         GroupNormGrads {
             dx,
             dgamma: self.like(gamma),
             dbeta: self.like(gamma),
+            dres,
         }
     }
 }

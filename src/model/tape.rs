@@ -476,19 +476,21 @@ impl<B: Backend> Tape<B> {
                     relu,
                     stats,
                 } => {
-                    // With a residual, the ReLU mask is applied once, here: the residual's
-                    // gradient is the masked dy, and the norm's backward takes it unmasked.
-                    let (d, relu) = match res {
-                        Some(_) if *relu => (be.relu_backward(&self.vals[i], &dy), false),
-                        Some(_) => (dy, false),
-                        None => (dy, *relu),
-                    };
+                    // The residual's gradient is the masked dy: with a ReLU the norm's
+                    // backward writes it in its own pass (no relu_backward dispatch), without
+                    // one it is dy itself.
+                    let want_dres = res.is_some() && *relu;
                     let (xv, gv, yv) = (&self.vals[*x], &self.vals[*g], &self.vals[i]);
                     let old = grads[*x].take();
                     be.write_grads_into(vec![dest(*g), dest(*b)]);
-                    let gr = be.group_norm_backward(xv, gv, stats, yv, &d, relu, old);
+                    let gr = be.group_norm_backward(xv, gv, stats, yv, &dy, *relu, old, want_dres);
                     grads[*x] = Some(gr.dx);
                     if let Some(r) = res {
+                        let d = if want_dres {
+                            gr.dres.expect("asked for")
+                        } else {
+                            dy
+                        };
                         acc(be, &mut grads, *r, d);
                     }
                     acc(be, &mut grads, *g, gr.dgamma);

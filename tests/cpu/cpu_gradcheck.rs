@@ -158,7 +158,9 @@ fn group_norm_on_rows_and_on_conv_maps_with_and_without_relu() {
                 dx,
                 dgamma: dg,
                 dbeta: db,
-            } = cpu::group_norm_backward(&x, &gam, &st, &y, &r, relu, None);
+                dres,
+            } = cpu::group_norm_backward(&x, &gam, &st, &y, &r, relu, None, false);
+            assert!(dres.is_none(), "dres only when asked for");
             let f =
                 |x: &T, gm: &T, bt: &T| dot(&cpu::group_norm_forward(x, gm, bt, None, relu).0, &r);
             check("gn dx", &x, &dx, &|x| f(x, &gam, &bet), 1e-6);
@@ -180,9 +182,10 @@ fn group_norm_on_rows_and_on_conv_maps_with_and_without_relu() {
 
 #[test]
 fn group_norm_with_fused_residual_and_relu() {
-    // y = act(GN(x)·γ + β + res): the backward the tape uses (mask once, the residual takes
-    // the masked dy, the norm's backward runs unmasked) against finite differences, and the
-    // forward against the unfused add(gn(x), res) bit for bit.
+    // y = act(GN(x)·γ + β + res): the backward the tape uses (one call: the norm's gradients
+    // and the residual's, the masked dy) against finite differences and bit for bit against
+    // the unfused form (relu_backward, then the norm's backward unmasked), and the forward
+    // against the unfused add(gn(x), res) bit for bit.
     let mut g = rng(14);
     for (shape, c) in [(vec![6, 8], 8), (vec![3, 5, 4], 4)] {
         for relu in [false, true] {
@@ -199,11 +202,18 @@ fn group_norm_with_fused_residual_and_relu() {
             } else {
                 w.clone()
             };
+            let unfused = cpu::group_norm_backward(&x, &gam, &st, &y, &d, false, None, false);
             let GroupNormGrads {
                 dx,
                 dgamma: dg,
                 dbeta: db,
-            } = cpu::group_norm_backward(&x, &gam, &st, &y, &d, false, None);
+                dres,
+            } = cpu::group_norm_backward(&x, &gam, &st, &y, &w, relu, None, true);
+            let dres = dres.expect("dres asked for");
+            assert_eq!(dres.data, d.data, "dres is the masked dy");
+            assert_eq!(dx.data, unfused.dx.data);
+            assert_eq!(dg.data, unfused.dgamma.data);
+            assert_eq!(db.data, unfused.dbeta.data);
             let f = |x: &T, gm: &T, bt: &T, rs: &T| {
                 dot(&cpu::group_norm_forward(x, gm, bt, Some(rs), relu).0, &w)
             };
@@ -216,7 +226,13 @@ fn group_norm_with_fused_residual_and_relu() {
                 1e-6,
             );
             check("gn+res dbeta", &bet, &db, &|bt| f(&x, &gam, bt, &res), 1e-6);
-            check("gn+res dres", &res, &d, &|rs| f(&x, &gam, &bet, rs), 1e-6);
+            check(
+                "gn+res dres",
+                &res,
+                &dres,
+                &|rs| f(&x, &gam, &bet, rs),
+                1e-6,
+            );
         }
     }
 }

@@ -393,3 +393,118 @@ fn bind_groups_are_reused_across_batch_shapes() {
         "steady state creates {steady:?} bind groups per step of ~{dispatches} dispatches"
     );
 }
+
+/// GroupNorm's dγ/dβ and a bias gradient are queued sums (deferred.rs): whatever touches a
+/// pending one first records the queued dispatch. Each case runs with deferral on and off on
+/// the same adapter, and must give the same bits.
+fn pending_cases(be: &mut GpuBackend) -> Vec<Vec<u32>> {
+    use lanegcn::backend::DxInto;
+    let pending::Inputs {
+        x,
+        gm,
+        bt,
+        dy,
+        w,
+        wt,
+    } = pending::inputs(be);
+    let bits = |be: &mut GpuBackend, t: &lanegcn::backend::gpu::GpuTensor| -> Vec<u32> {
+        be.download(t).iter().map(|f| f.to_bits()).collect()
+    };
+    let mut out = Vec::new();
+    let (y, st) = be.group_norm_forward(&x, &gm, &bt, None, true);
+    // A download of a pending dγ right after the backward.
+    let g1 = be.group_norm_backward(&x, &gm, &st, &y, &dy, true, None, false);
+    out.push(bits(be, &g1.dgamma));
+    // A parameter used twice: add_n reads two pending gradients (and one twice).
+    let g2 = be.group_norm_backward(&x, &gm, &st, &y, &w, true, None, false);
+    let sum = be.add_n(&[&g1.dbeta, &g2.dbeta, &g2.dgamma]);
+    out.push(bits(be, &sum));
+    // A pending bias gradient read by a dispatch (add_n), and one written in place (Adam).
+    let lg = be.linear_backward(&x, &wt, &dy, DxInto::Skip, true);
+    let lg2 = be.linear_backward(&x, &wt, &w, DxInto::Skip, true);
+    let db = lg.db.expect("bias");
+    let db2 = be.add_n(&[&db, &lg2.db.expect("bias")]);
+    let ap = lanegcn::backend::AdamParams {
+        lr: 1e-3,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        step: 1,
+    };
+    let g3 = be.group_norm_backward(&x, &gm, &st, &y, &dy, true, None, false);
+    let (mut p, mut m, mut v) = (gm.clone(), be.zeros(&[C]), be.zeros(&[C]));
+    be.adam_step(&mut p, &g3.dgamma, &mut m, &mut v, &ap);
+    out.extend([bits(be, &db2), bits(be, &p), bits(be, &m)]);
+    // Pending destinations dropped unread: their buffers stay held until the sums are
+    // recorded, so a tensor uploaded meanwhile keeps its values.
+    let g4 = be.group_norm_backward(&x, &gm, &st, &y, &dy, true, None, false);
+    drop(g4);
+    let vals: Vec<f32> = (0..C).map(|i| i as f32 + 0.5).collect();
+    let fresh: Vec<_> = (0..8).map(|_| be.upload(&vals, &[C])).collect();
+    be.sync();
+    for t in &fresh {
+        assert_eq!(
+            be.download(t),
+            vals,
+            "a queued sum wrote into a recycled buffer"
+        );
+    }
+    out
+}
+
+const C: usize = 128;
+
+mod pending {
+    use super::C;
+    use lanegcn::backend::gpu::{GpuBackend, GpuTensor};
+    use lanegcn::backend::prelude::*;
+
+    pub struct Inputs {
+        pub x: GpuTensor,
+        pub gm: GpuTensor,
+        pub bt: GpuTensor,
+        pub dy: GpuTensor,
+        pub w: GpuTensor,
+        pub wt: GpuTensor,
+    }
+
+    fn vals(seed: u32, n: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| ((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed) >> 8) as f32)
+            .map(|u| u / (1 << 24) as f32 * 2.0 - 1.0)
+            .collect()
+    }
+
+    /// 300 rows of C values (several chunks of partials), γ, β, two gradients and a [C, C]
+    /// weight.
+    pub fn inputs(be: &mut GpuBackend) -> Inputs {
+        let n = 300;
+        Inputs {
+            x: be.upload(&vals(1, n * C), &[n, C]),
+            gm: be.upload(&vals(2, C), &[C]),
+            bt: be.upload(&vals(3, C), &[C]),
+            dy: be.upload(&vals(4, n * C), &[n, C]),
+            w: be.upload(&vals(5, n * C), &[n, C]),
+            wt: be.upload(&vals(6, C * C), &[C, C]),
+        }
+    }
+}
+
+#[test]
+fn pending_parameter_gradient_sums_are_finished_before_use() {
+    let mut on = gpu();
+    let a = pending_cases(&mut on);
+    let mut off = gpu();
+    off.set_deferred_reductions(false);
+    let b = pending_cases(&mut off);
+    assert_eq!(a.len(), b.len());
+    for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+        assert_eq!(x, y, "case {i}: deferred and immediate sums differ");
+    }
+    // The deferred backend queued them: fewer dispatches for the same work.
+    let (d_on, d_off) = (on.counters().dispatches, off.counters().dispatches);
+    assert!(
+        d_on < d_off,
+        "{d_on} dispatches deferred, {d_off} immediate"
+    );
+}

@@ -314,3 +314,67 @@ fn gpu_resume_is_bit_identical() {
     let _ = std::fs::remove_dir_all(full_dir);
     let _ = std::fs::remove_dir_all(dir);
 }
+
+/// The step as `train` runs it (gradients written into the gradient arena, the guard and
+/// Adam proposed over the arenas): loss terms, gradients, parameters and moments as bits.
+fn arena_step(
+    g: &mut lanegcn::backend::gpu::GpuBackend,
+    cfg: &ModelConfig,
+    ps: &ParamSet,
+    b: &Batch,
+) -> Vec<Vec<u32>> {
+    use lanegcn::backend::prelude::*;
+    use lanegcn::model::adam_moments;
+    let bt = DevBatch::upload(g, b, cfg);
+    let model = LaneGcn::new(g, cfg, ps);
+    let shapes: Vec<Vec<usize>> = model.params.iter().map(|p| g.shape(p).to_vec()).collect();
+    let (m, v) = adam_moments(g, &model, &shapes, None);
+    let dests = g.grad_arena(&model.params);
+    assert!(dests.is_some(), "the GPU writes gradients into an arena");
+    let (t, grads, fw) =
+        model.loss_and_grads_into(g, &bt, &LossConfig::default(), dests.as_deref());
+    drop(fw);
+    let ap = AdamParams {
+        lr: LR,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        step: 1,
+    };
+    let prop = g.adam_propose(&model.params, &grads, &m, &v, &ap, Some(&t));
+    let bits = |x: &[f32]| x.iter().map(|f| f.to_bits()).collect::<Vec<u32>>();
+    let mut out = vec![bits(prop.terms.as_ref().expect("terms"))];
+    for ts in [&grads, &prop.params, &prop.m, &prop.v] {
+        for x in ts.iter() {
+            out.push(bits(&g.download(x)));
+        }
+    }
+    out
+}
+
+/// Deferring the parameter-gradient sums (one dispatch for all of a step's dγ/dβ and bias
+/// gradients) changes no bit of the step, and removes dispatches.
+#[test]
+fn deferred_gradient_sums_leave_the_training_step_bit_identical() {
+    let cfg = ModelConfig::default();
+    let ps = ParamSet::init(&cfg, 9);
+    let b = batch(&cfg, &[31, 32], 6, 6, 10);
+    let mut on = gpu();
+    let a = arena_step(&mut on, &cfg, &ps, &b);
+    let mut off = gpu();
+    off.set_deferred_reductions(false);
+    let c = arena_step(&mut off, &cfg, &ps, &b);
+    assert_eq!(a.len(), c.len());
+    for (i, (x, y)) in a.iter().zip(&c).enumerate() {
+        assert!(
+            x == y,
+            "tensor {i} of the step differs with deferral on and off"
+        );
+    }
+    let (d_on, d_off) = (on.counters().dispatches, off.counters().dispatches);
+    eprintln!("dispatches: {d_on} deferred, {d_off} immediate");
+    assert!(
+        d_on + 50 < d_off,
+        "{d_on} dispatches deferred, {d_off} immediate"
+    );
+}

@@ -263,21 +263,42 @@ fn gn_case<B: Backend>(be: &mut B, n: usize, l: usize, c: usize, relu: bool) -> 
         dx,
         dgamma: dg,
         dbeta: db,
-    } = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, None);
+        ..
+    } = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, None, false);
     let mut v = Vec::new();
-    // The fused residual epilogue, and its backward as the tape runs it.
+    // The fused residual epilogue, and its backward as the tape runs it: the norm's backward
+    // also writes the residual's gradient (the masked dy).
     let r = be.upload(&rnd(s + 4, n * l * c, -1.5, 1.5), &[n, l * c]);
     let (yr, str_) = be.group_norm_forward(&x, &gm, &bt, Some(&r), relu);
-    let dr = if relu {
-        be.relu_backward(&yr, &dy)
-    } else {
-        dy.clone()
-    };
     let GroupNormGrads {
         dx: dxr,
         dgamma: dgr,
         dbeta: dbr,
-    } = be.group_norm_backward(&x, &gm, &str_, &yr, &dr, false, None);
+        dres,
+    } = be.group_norm_backward(&x, &gm, &str_, &yr, &dy, relu, None, true);
+    let dr = dres.expect("dres asked for");
+    // Bit for bit the unfused form: relu_backward, then the norm's backward unmasked.
+    let masked = if relu {
+        be.relu_backward(&yr, &dy)
+    } else {
+        dy.clone()
+    };
+    let unfused = be.group_norm_backward(&x, &gm, &str_, &yr, &masked, false, None, false);
+    assert!(unfused.dres.is_none(), "dres only when asked for");
+    let bits =
+        |be: &mut B, t: &B::T| -> Vec<u32> { be.download(t).iter().map(|f| f.to_bits()).collect() };
+    for (what, a, b) in [
+        ("dres", &dr, &masked),
+        ("dx", &dxr, &unfused.dx),
+        ("dgamma", &dgr, &unfused.dgamma),
+        ("dbeta", &dbr, &unfused.dbeta),
+    ] {
+        assert_eq!(
+            bits(be, a),
+            bits(be, b),
+            "fused {what} differs from the unfused"
+        );
+    }
     out(be, &mut v, "y+res", &yr, Tol::Elem(2e-5));
     out(be, &mut v, "dres", &dr, Tol::Elem(2e-5));
     out(be, &mut v, "dx (res)", &dxr, Tol::Rel(5e-5));

@@ -150,8 +150,8 @@ fn cases<B: Backend>(be: &mut B) -> Case {
             &[n, l * c],
             s + 4,
             &|be, acc| {
-                let g = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, Some(acc));
-                let g2 = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, None);
+                let g = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, Some(acc), false);
+                let g2 = be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, None, false);
                 assert_eq!(
                     be.download(&g.dgamma),
                     be.download(&g2.dgamma),
@@ -164,7 +164,10 @@ fn cases<B: Backend>(be: &mut B) -> Case {
                 );
                 g.dx
             },
-            &|be| be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, None).dx,
+            &|be| {
+                be.group_norm_backward(&x, &gm, &st, &y, &dy, relu, None, false)
+                    .dx
+            },
         ));
     }
     // The gather-sum's backward (transposed CSR).

@@ -4,7 +4,7 @@
 //! Design rule: row sums in 8 interleaved partials (vectorised, fixed order) and dγ/dβ
 //! partials per fixed block of rows reduced in block order: deterministic on any machine.
 
-use super::elementwise::add_to_acc;
+use super::elementwise::{add_to_acc, relu_backward};
 use super::tensor::{row_chunk, vec_filled, vec_written};
 use super::CpuBackend;
 use super::{Real, Tensor};
@@ -135,7 +135,7 @@ fn gn_backward_chunk<R: Real>(
     while i < full {
         let mut d = [R::zero(); W];
         for k in 0..W {
-            d[k] = if relu && yc[i + k] <= R::zero() {
+            d[k] = if relu && !(yc[i + k] > R::zero()) {
                 R::zero()
             } else {
                 dyc[i + k]
@@ -152,7 +152,7 @@ fn gn_backward_chunk<R: Real>(
         i += W;
     }
     for i in full..n {
-        let d = if relu && yc[i] <= R::zero() {
+        let d = if relu && !(yc[i] > R::zero()) {
             R::zero()
         } else {
             dyc[i]
@@ -164,8 +164,9 @@ fn gn_backward_chunk<R: Real>(
     }
 }
 
-/// Backward of `group_norm_forward`: (dx, dγ, dβ), dx added into `acc` if given. x̂ = (x − μ)·rstd,
-/// g = dy·γ (after the ReLU mask), dx = rstd·(g − mean(g) − x̂·mean(g·x̂)).
+/// Backward of `group_norm_forward`: (dx, dγ, dβ), dx added into `acc` if given, and with
+/// `want_dres` the masked dy (the residual's gradient). x̂ = (x − μ)·rstd, g = dy·γ (after the
+/// ReLU mask: dy where y > 0), dx = rstd·(g − mean(g) − x̂·mean(g·x̂)).
 #[allow(clippy::too_many_arguments)]
 pub fn group_norm_backward<R: Real>(
     x: &Tensor<R>,
@@ -175,6 +176,7 @@ pub fn group_norm_backward<R: Real>(
     dy: &Tensor<R>,
     relu: bool,
     acc: Option<Tensor<R>>,
+    want_dres: bool,
 ) -> GroupNormGrads<Tensor<R>> {
     let (n, f) = (x.rows(), x.cols());
     let c = gamma.len();
@@ -227,6 +229,17 @@ pub fn group_norm_backward<R: Real>(
         dx: add_to_acc(acc, Tensor::new(dx, &x.shape)),
         dgamma: Tensor::new(dg, &gamma.shape),
         dbeta: Tensor::new(db, &gamma.shape),
+        dres: want_dres.then(|| masked_dy(y, dy, relu)),
+    }
+}
+
+/// dy where y > 0 (`relu`), else dy: the mask `group_norm_backward` applies, as
+/// `relu_backward`.
+fn masked_dy<R: Real>(y: &Tensor<R>, dy: &Tensor<R>, relu: bool) -> Tensor<R> {
+    if relu {
+        relu_backward(y, dy)
+    } else {
+        dy.clone()
     }
 }
 
@@ -250,7 +263,8 @@ impl<R: Real> NormOps for CpuBackend<R> {
         dy: &Tensor<R>,
         relu: bool,
         acc: Option<Tensor<R>>,
+        want_dres: bool,
     ) -> GroupNormGrads<Tensor<R>> {
-        group_norm_backward(x, gamma, stats, y, dy, relu, acc)
+        group_norm_backward(x, gamma, stats, y, dy, relu, acc, want_dres)
     }
 }

@@ -180,6 +180,8 @@ impl AdamOps for GpuBackend {
         p: &AdamParams,
         terms: Option<&GpuTensor>,
     ) -> AdamProposal<GpuTensor> {
+        // The queued parameter-gradient sums first (launches would also see them pending).
+        self.flush_deferred();
         self.adam_propose_arenas(params, grads, m, v, p, terms)
     }
     fn adam_step(

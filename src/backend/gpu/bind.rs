@@ -59,6 +59,12 @@ impl GpuBackend {
             return;
         }
         self.check_poisoned();
+        // A queued parameter-gradient sum writes a range this dispatch binds: record it first.
+        for a in args {
+            if let Arg::T(t) = a {
+                self.touch(&t.buf, t.off, t.len() as u64 * 4);
+            }
+        }
         if self.pending_dispatches >= self.flush_at() {
             self.flush();
         }

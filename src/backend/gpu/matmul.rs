@@ -239,7 +239,7 @@ impl GpuBackend {
         let db = self.alloc(&[c], "bias gradient");
         let rpc = n.div_ceil(1024).max(64);
         let chunks = n.div_ceil(rpc);
-        let part = self.alloc(&[chunks.max(1), c], "column-sum partials");
+        let part = self.partials(chunks.max(1), c, "column-sum partials");
         let p = MatmulParams {
             m: n as u32,
             n: c as u32,
@@ -250,9 +250,14 @@ impl GpuBackend {
         let cg = c.div_ceil(WG_ROW as usize) as u32;
         let grid = [cg, chunks as u32, 1];
         self.launch(&COL_SUMS_PARTIAL, &p, &[dy.into(), (&part).into()], grid);
-        let args = [(&db).into(), (&part).into()];
-        let rg = c.div_ceil(RED_COLS) as u32;
-        self.launch(&COL_SUMS_REDUCE, &p, &args, [rg, 1, 1]);
+        if self.tuning.defer_reductions {
+            // Stage 2 only feeds a parameter gradient: queued with the step's others.
+            self.defer_reduce(&part, chunks, c, &db, None);
+        } else {
+            let args = [(&db).into(), (&part).into()];
+            let rg = c.div_ceil(RED_COLS) as u32;
+            self.launch(&COL_SUMS_REDUCE, &p, &args, [rg, 1, 1]);
+        }
         db
     }
 

@@ -20,6 +20,7 @@ mod cmd;
 mod context;
 mod conv1d;
 mod counters;
+mod deferred;
 mod elementwise;
 mod lane_plan;
 mod laneconv;

@@ -4,7 +4,9 @@
 //! Design rule: rows of at most `GN_ROW_MAX` values on a software adapter get one invocation
 //! each (no barriers, which lavapipe executes slowly); longer rows, or any row on a hardware
 //! adapter, one `WG_ROW`-invocation workgroup with a fixed tree sum (coalesced reads). dγ/dβ
-//! are chunk partials over rows, then a fixed-order workgroup tree over the chunks.
+//! are chunk partials over rows, then a fixed-order workgroup tree over the chunks (queued
+//! with the step's other parameter-gradient sums when deferring, see deferred.rs). The
+//! backward writes the residual's gradient (the masked dy) in its dx pass when asked.
 
 use super::runtime::{GpuBackend, GpuTensor};
 use super::shader::{kernel, params, Kernel, WG, WG_ROW};
@@ -28,6 +30,9 @@ params!(NormParams for Norm {
     chunks: u32,
     has_res: u32,
     acc_dx: u32,
+    want_dres: u32,
+    jobs: u32,
+    groups: u32,
 });
 
 const FORWARD: Kernel = kernel!(Norm, group_norm_forward, [
@@ -38,13 +43,17 @@ const FORWARD_ROWS: Kernel = kernel!(Norm, group_norm_forward_rows, [
 ]);
 // dx and the first stage of dγ/dβ in one dispatch (see norm.wgsl).
 const BACKWARD: Kernel = kernel!(Norm, group_norm_backward, [
-    x: 1 r, gamma: 2 r, stats: 6 r, y: 7 r, dy: 8 r, dx: 9 rw, part_out: 10 rw,
+    x: 1 r, gamma: 2 r, stats: 6 r, y: 7 r, dy: 8 r, dx: 9 rw, part_out: 10 rw, dres: 15 rw,
 ]);
 const BACKWARD_ROWS: Kernel = kernel!(Norm, group_norm_backward_rows, [
-    x: 1 r, gamma: 2 r, stats: 6 r, y: 7 r, dy: 8 r, dx: 9 rw, part_out: 10 rw,
+    x: 1 r, gamma: 2 r, stats: 6 r, y: 7 r, dy: 8 r, dx: 9 rw, part_out: 10 rw, dres: 15 rw,
 ]);
 const BACKWARD_REDUCE: Kernel = kernel!(Norm, group_norm_backward_reduce, [
     part: 11 r, dgamma: 12 rw, dbeta: 13 rw,
+]);
+// All queued parameter-gradient sums of a step (deferred.rs).
+pub(super) const REDUCE_DEFERRED: Kernel = kernel!(Norm, reduce_deferred, [
+    part: 11 r, jobs: 16 r, dst0: 17 rw, dst1: 18 rw, dst2: 19 rw, dst3: 20 rw,
 ]);
 
 pub(super) const KERNELS: &[&Kernel] = &[
@@ -53,6 +62,7 @@ pub(super) const KERNELS: &[&Kernel] = &[
     &BACKWARD,
     &BACKWARD_ROWS,
     &BACKWARD_REDUCE,
+    &REDUCE_DEFERRED,
 ];
 
 impl GpuBackend {
@@ -92,7 +102,8 @@ impl GpuBackend {
         }
     }
 
-    /// The GroupNorm backward: dx (or dx added into `acc` when given), dγ and dβ.
+    /// The GroupNorm backward: dx (or dx added into `acc` when given), dγ and dβ, and the
+    /// masked dy if `want_dres`.
     #[allow(clippy::too_many_arguments)]
     pub(super) fn group_norm_bwd(
         &mut self,
@@ -103,7 +114,8 @@ impl GpuBackend {
         dy: &GpuTensor,
         relu: bool,
         acc: Option<GpuTensor>,
-    ) -> (GpuTensor, GpuTensor, GpuTensor) {
+        want_dres: bool,
+    ) -> GroupNormGrads<GpuTensor> {
         let add = acc.is_some();
         let dx = self
             .dx_target(x, true, acc, "group_norm dx")
@@ -124,8 +136,11 @@ impl GpuBackend {
             chunks: chunks as u32,
             has_res: 0,
             acc_dx: add as u32,
+            want_dres: want_dres as u32,
+            ..Default::default()
         };
-        let part = self.alloc(&[chunks.max(1), 2 * c], "group_norm dγ/dβ partials");
+        let dres = want_dres.then(|| self.alloc(&x.shape, "group_norm residual gradient"));
+        let part = self.partials(chunks.max(1), 2 * c, "group_norm dγ/dβ partials");
         let args = [
             x.into(),
             gamma.into(),
@@ -134,6 +149,7 @@ impl GpuBackend {
             dy.into(),
             (&dx).into(),
             (&part).into(),
+            dres.as_ref().into(),
         ];
         // One dispatch: the dx workgroups first, then the partials' (channel groups × chunks).
         let per_row = self.gn_per_row(fw);
@@ -145,12 +161,21 @@ impl GpuBackend {
         let groups = dx_groups + c.div_ceil(width) * chunks;
         let grid = self.grid_rows(groups);
         self.launch(k, &p, &args, grid);
-        let dg = self.alloc(&gamma.shape, "group_norm dγ");
-        let db = self.alloc(&gamma.shape, "group_norm dβ");
-        let args = [(&part).into(), (&dg).into(), (&db).into()];
-        let g2 = (2 * c).div_ceil(RED_VALS) as u32;
-        self.launch(&BACKWARD_REDUCE, &p, &args, [g2, 1, 1]);
-        (dx, dg, db)
+        let dgamma = self.alloc(&gamma.shape, "group_norm dγ");
+        let dbeta = self.alloc(&gamma.shape, "group_norm dβ");
+        if self.tuning.defer_reductions {
+            self.defer_reduce(&part, chunks, 2 * c, &dgamma, Some(&dbeta));
+        } else {
+            let args = [(&part).into(), (&dgamma).into(), (&dbeta).into()];
+            let g2 = (2 * c).div_ceil(RED_VALS) as u32;
+            self.launch(&BACKWARD_REDUCE, &p, &args, [g2, 1, 1]);
+        }
+        GroupNormGrads {
+            dx,
+            dgamma,
+            dbeta,
+            dres,
+        }
     }
 }
 
@@ -201,12 +226,12 @@ impl NormOps for GpuBackend {
         dy: &GpuTensor,
         relu: bool,
         acc: Option<GpuTensor>,
+        want_dres: bool,
     ) -> GroupNormGrads<GpuTensor> {
-        let (dx, dgamma, dbeta) = self.with_dests(
+        self.with_dests(
             &["group_norm dγ", "group_norm dβ"],
-            |be| be.group_norm_bwd(x, gamma, stats, y, dy, relu, acc),
-            |r| vec![&mut r.1, &mut r.2],
-        );
-        GroupNormGrads { dx, dgamma, dbeta }
+            |be| be.group_norm_bwd(x, gamma, stats, y, dy, relu, acc, want_dres),
+            |r| vec![&mut r.dgamma, &mut r.dbeta],
+        )
     }
 }

@@ -92,6 +92,8 @@ pub struct GpuBackend {
     pub(super) poisoned: Option<String>,
     /// Kernel choices (tuning.rs).
     pub(super) tuning: Tuning,
+    /// Queued parameter-gradient sums (deferred.rs).
+    pub(super) deferred: super::deferred::Deferred,
 }
 
 impl GpuBackend {
@@ -149,6 +151,7 @@ impl GpuBackend {
             grad_home: None,
             poisoned: None,
             tuning: Tuning::default(),
+            deferred: Default::default(),
         }
     }
 
@@ -168,6 +171,7 @@ impl GpuBackend {
 
     /// Submit everything pending and wait for the device to finish.
     pub fn sync(&mut self) {
+        self.flush_deferred();
         self.flush();
         let t0 = std::time::Instant::now();
         let r = self.ctx.device.poll(wgpu::PollType::wait_indefinitely());
@@ -193,6 +197,7 @@ impl GpuBackend {
     /// later call on this backend returns the same error (as a panic, which `guard::guarded`
     /// turns into the error the caller sees).
     pub(super) fn fail(&mut self, msg: String) -> ! {
+        self.deferred.clear();
         self.cmds.clear();
         self.pending_dispatches = 0;
         self.poisoned = Some(msg.clone());
@@ -204,6 +209,7 @@ impl GpuBackend {
         if self.poisoned.is_none() {
             self.poisoned = Some(why.to_string());
         }
+        self.deferred.clear();
         self.cmds.clear();
         self.pending_dispatches = 0;
     }
@@ -348,6 +354,7 @@ impl GpuBackend {
     /// Record zeroing `t` (its range of its buffer).
     pub(super) fn clear(&mut self, t: &GpuTensor) {
         let bytes = t.len() as u64 * 4;
+        self.touch(&t.buf, t.off, bytes);
         if bytes > 0 {
             self.counters.clears += 1;
             self.counters.clear_bytes += bytes;
@@ -364,6 +371,8 @@ impl GpuBackend {
         dst_off: u64,
         bytes: u64,
     ) {
+        self.touch(src, src_off, bytes);
+        self.touch(dst, dst_off, bytes);
         if bytes > 0 {
             self.counters.copies += 1;
             self.counters.copy_bytes += bytes;
@@ -526,6 +535,7 @@ impl GpuBackend {
         if data.is_empty() {
             return;
         }
+        self.touch(dst, off, data.len() as u64);
         // Queue writes land before the pending commands, which may still read this (recycled)
         // buffer: submit those first so the order is the program order.
         self.flush();
@@ -543,6 +553,8 @@ impl GpuBackend {
 
     /// Copy on write for in-place updates, as the CPU's `Arc::make_mut`.
     pub(super) fn make_unique(&mut self, t: &mut GpuTensor) {
+        // A queued sum holds its destination: record it first, so the count is the callers'.
+        self.touch(&t.buf, t.off, t.len() as u64 * 4);
         if Arc::strong_count(&t.buf) > 1 {
             *t = self.copy_of(t);
         }
@@ -616,6 +628,9 @@ impl GpuBackend {
 impl Drop for GpuBackend {
     fn drop(&mut self) {
         // Pending work still runs; nothing else to release (buffers return to the pool).
+        if self.poisoned.is_none() {
+            self.flush_deferred();
+        }
         self.flush();
     }
 }

@@ -45,6 +45,8 @@ pub(super) struct Tuning {
     pub norm: NormChoice,
     /// Grid y of the grouped GEMM's row tiles, if lower than the device's limit.
     pub grid_y_limit: Option<usize>,
+    /// Queue the parameter-gradient sums and run them in one dispatch (deferred.rs).
+    pub defer_reductions: bool,
 }
 
 impl Default for Tuning {
@@ -53,6 +55,7 @@ impl Default for Tuning {
             gemm: GemmChoice::Auto,
             norm: NormChoice::Auto,
             grid_y_limit: None,
+            defer_reductions: true,
         }
     }
 }

@@ -1,0 +1,231 @@
+//! Deferred parameter-gradient reductions: the second stage of GroupNorm's dγ/dβ and of the
+//! bias gradient's column sums, queued instead of dispatched and run all together in one
+//! dispatch (norm.wgsl `reduce_deferred`) before anything reads or writes a destination.
+//!
+//! Design rule: those sums only feed parameter gradients, which nothing reads before the
+//! optimizer, so a step needs one dispatch for all of them instead of one each. Their
+//! partials are views of one scratch arena that the queue owns (nothing else writes it), the
+//! destinations are held (their buffers cannot go back to the pool) and their byte ranges are
+//! recorded. Any dispatch, copy, clear or upload touching a pending range first records the
+//! queued dispatch (`touch`), so every reader and writer sees the finished sums in program
+//! order; so do `sync` and drop, and a fault drops the queue. Each workgroup of the one
+//! dispatch does the arithmetic of one workgroup of the kernel it replaces, so the results
+//! are bit-identical with deferral on or off (`GpuBackend::set_deferred_reductions`). The job
+//! table is uploaded only when it differs from the last one (a step queues the same jobs on
+//! the same pooled buffers every time, so after the first step there is no upload).
+
+use super::cmd::Arg;
+use super::norm::{NormParams, REDUCE_DEFERRED};
+use super::pool::PoolBuf;
+use super::runtime::{GpuBackend, GpuIdx, GpuTensor};
+use std::collections::{BTreeMap, HashMap};
+use std::sync::Arc;
+
+/// Destination buffers one reduction dispatch binds (norm.wgsl `dst0`..`dst3`).
+const DEST_SLOTS: usize = 4;
+/// Values of a job's row per workgroup (norm.wgsl `RED_VALS`).
+const RED_VALS: usize = 8;
+/// The first partials arena; it doubles when a step needs more, up to `ARENA_CAP`.
+const ARENA_MIN: u64 = 1 << 20;
+/// Past this, a full arena is reduced and reused within the step.
+const ARENA_CAP: u64 = 64 << 20;
+
+/// The queue (`GpuBackend::deferred`).
+#[derive(Default)]
+pub(super) struct Deferred {
+    /// The partials arena and the bytes of it in use.
+    arena: Option<Arc<PoolBuf>>,
+    used: u64,
+    /// The end of the partials handed out but not yet queued (kept over a flush).
+    open_end: u64,
+    /// The job table: `JOB_WORDS` words per job (see norm.wgsl), and the workgroups of all.
+    words: Vec<u32>,
+    groups: u32,
+    /// The destination buffers, in slot order.
+    bufs: Vec<Arc<PoolBuf>>,
+    /// Pending destination byte ranges per buffer: start → end, disjoint.
+    ranges: HashMap<usize, BTreeMap<u64, u64>>,
+    /// The destinations, held until their sums are recorded.
+    held: Vec<GpuTensor>,
+    /// The table on the device and the words it holds.
+    table: Option<(GpuIdx, Vec<u32>)>,
+}
+
+impl Deferred {
+    fn overlaps(&self, buf: &Arc<PoolBuf>, off: u64, bytes: u64) -> bool {
+        let Some(m) = self.ranges.get(&(Arc::as_ptr(buf) as usize)) else {
+            return false;
+        };
+        m.range(..off + bytes.max(1))
+            .next_back()
+            .is_some_and(|(_, &end)| end > off)
+    }
+
+    /// Drop the queued jobs (after a fault: nothing pending will run).
+    pub(super) fn clear(&mut self) {
+        self.words.clear();
+        self.groups = 0;
+        self.bufs.clear();
+        self.ranges.clear();
+        self.held.clear();
+        self.used = 0;
+        self.open_end = 0;
+    }
+}
+
+impl GpuBackend {
+    /// Queue the parameter-gradient sums and run them in one dispatch per step (default), or
+    /// dispatch each where it is made. The results are bit-identical either way.
+    pub fn set_deferred_reductions(&mut self, on: bool) {
+        self.flush_deferred();
+        self.tuning.defer_reductions = on;
+    }
+
+    /// Record the queued sums now if `bytes` bytes of `buf` from `off` hold a pending one.
+    pub(super) fn touch(&mut self, buf: &Arc<PoolBuf>, off: u64, bytes: u64) {
+        if !self.deferred.ranges.is_empty() && self.deferred.overlaps(buf, off, bytes) {
+            self.flush_deferred();
+        }
+    }
+
+    /// A [rows, width] tensor of stage-1 partials: a view of the arena when deferring, else
+    /// a fresh tensor.
+    pub(super) fn partials(&mut self, rows: usize, width: usize, what: &str) -> GpuTensor {
+        if !self.tuning.defer_reductions {
+            return self.alloc(&[rows, width], what);
+        }
+        let bytes = (rows * width) as u64 * 4;
+        self.check_size(bytes, what, &[rows, width]);
+        let align = (self.limits.min_storage_buffer_offset_alignment as u64).max(4);
+        let need = bytes.max(4).next_multiple_of(align);
+        let cap = self.deferred.arena.as_ref().map_or(0, |a| a.raw().size());
+        if self.deferred.used + need > cap {
+            // Reduce what the arena holds, then start it over (larger if this does not fit).
+            self.flush_deferred();
+            self.deferred.used = 0;
+            if need > cap {
+                let limit = ARENA_CAP.min(self.max_binding());
+                let size = need.max((2 * cap).clamp(ARENA_MIN, limit));
+                self.deferred.arena = None;
+                self.deferred.arena = Some(self.pool_get(size, false));
+            }
+        }
+        let off = self.deferred.used;
+        self.deferred.used += need;
+        self.deferred.open_end = self.deferred.used;
+        GpuTensor {
+            buf: self.deferred.arena.clone().expect("arena made above"),
+            off,
+            shape: vec![rows, width],
+        }
+    }
+
+    /// Queue a = values [0, a.len()) and b = the rest of Σ over the `chunks` rows of `part`
+    /// [chunks, width] (a view from `partials`).
+    pub(super) fn defer_reduce(
+        &mut self,
+        part: &GpuTensor,
+        chunks: usize,
+        width: usize,
+        a: &GpuTensor,
+        b: Option<&GpuTensor>,
+    ) {
+        let dests: Vec<&GpuTensor> = std::iter::once(a).chain(b).collect();
+        assert_eq!(
+            dests.iter().map(|d| d.len()).sum::<usize>(),
+            width,
+            "deferred reduction: destinations of another size"
+        );
+        let d = &self.deferred;
+        let mut new_bufs: Vec<&Arc<PoolBuf>> = Vec::new();
+        for t in &dests {
+            if !d
+                .bufs
+                .iter()
+                .chain(new_bufs.iter().copied())
+                .any(|x| Arc::ptr_eq(x, &t.buf))
+            {
+                new_bufs.push(&t.buf);
+            }
+        }
+        let clash = dests
+            .iter()
+            .any(|t| d.overlaps(&t.buf, t.off, t.len() as u64 * 4));
+        if clash || d.bufs.len() + new_bufs.len() > DEST_SLOTS {
+            self.flush_deferred();
+        }
+        let mut slot = |t: &GpuTensor| -> u32 {
+            let bufs = &mut self.deferred.bufs;
+            match bufs.iter().position(|x| Arc::ptr_eq(x, &t.buf)) {
+                Some(i) => i as u32,
+                None => {
+                    bufs.push(t.buf.clone());
+                    bufs.len() as u32 - 1
+                }
+            }
+        };
+        let sa = slot(a);
+        let sb = b.map_or(sa, &mut slot);
+        let elem = |t: &GpuTensor| (t.off / 4) as u32;
+        let d = &mut self.deferred;
+        d.words.extend_from_slice(&[
+            d.groups,
+            elem(part),
+            chunks as u32,
+            width as u32,
+            a.len() as u32,
+            sa | (sb << 8),
+            elem(a),
+            b.map_or(0, elem),
+        ]);
+        d.groups += width.div_ceil(RED_VALS) as u32;
+        for t in dests {
+            let r = d.ranges.entry(Arc::as_ptr(&t.buf) as usize).or_default();
+            r.insert(t.off, t.off + t.len() as u64 * 4);
+            d.held.push(t.clone());
+        }
+        d.open_end = 0;
+    }
+
+    /// Record the queued sums as one dispatch (nothing if none are queued).
+    pub(super) fn flush_deferred(&mut self) {
+        if self.deferred.words.is_empty() {
+            return;
+        }
+        let d = &mut self.deferred;
+        let words = std::mem::take(&mut d.words);
+        let groups = std::mem::take(&mut d.groups);
+        let bufs = std::mem::take(&mut d.bufs);
+        d.ranges.clear();
+        let held = std::mem::take(&mut d.held);
+        // Later partials go after those still to be queued; the rest of the arena is free.
+        d.used = d.open_end;
+        let arena = d.arena.clone().expect("queued partials live in the arena");
+        let table = match d.table.take() {
+            Some((t, w)) if w == words => t,
+            Some((t, _)) if t.len() >= words.len() => {
+                self.write_bytes(&t.buf, t.off, bytemuck::cast_slice(&words));
+                t
+            }
+            _ => self.upload_u32(&words),
+        };
+        let whole = |b: &Arc<PoolBuf>| GpuTensor {
+            buf: b.clone(),
+            off: 0,
+            shape: vec![(b.raw().size() / 4) as usize],
+        };
+        let part = whole(&arena);
+        let dst: Vec<GpuTensor> = bufs.iter().map(whole).collect();
+        let mut args = vec![(&part).into(), (&table).into()];
+        args.extend((0..DEST_SLOTS).map(|i| Arg::from(dst.get(i))));
+        let p = NormParams {
+            jobs: (words.len() / 8) as u32,
+            groups,
+            ..Default::default()
+        };
+        let grid = self.grid_rows(groups as usize);
+        self.launch(&REDUCE_DEFERRED, &p, &args, grid);
+        self.deferred.table = Some((table, words));
+        drop(held);
+    }
+}
