@@ -46,15 +46,26 @@ struct Params {
     // GEMM_A_ROWS: A's rows through `ridx` (A(m, k) = A[ridx[m]·rsa + k·csa]);
     // GEMM_K_RANGES: K ranges from `table` (per z: begin, end) instead of split z of
     //        `kchunk`, and B's rows through `ridx` (B(k, n) = B[ridx[k]·rsb + n·csb]).
+    // Epilogue (last, after accumulate and bias): GEMM_RELU: out = max(out, 0), a fused ReLU;
+    // GEMM_RELU_MASK: out = 0 where mask(m, n) ≤ 0, with the mask [M, N] bound at `bias`
+    //        (the fused ReLU's backward: the dx of a product whose input is a ReLU's output).
     flags: u32,
     kchunk: u32,
     splits: u32,
+    // Element offsets of A, B and C in their bindings and C's row stride (n for a whole C):
+    // a product on a column block of a matrix (the Att's 384-wide weight, the header's
+    // offsets) reads or writes it in place. Split-K partials are always whole [split, M, N].
+    aoff: u32,
+    boff: u32,
+    coff: u32,
+    ldc: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> A: array<f32>;
 @group(0) @binding(2) var<storage, read> B: array<f32>;
 @group(0) @binding(3) var<storage, read_write> C: array<f32>;
+// The bias [N], or with GEMM_RELU_MASK the mask [M, N] (never both).
 @group(0) @binding(4) var<storage, read> bias: array<f32>;
 @group(0) @binding(5) var<storage, read> part: array<f32>;
 @group(0) @binding(6) var<storage, read> ridx: array<u32>;
@@ -84,7 +95,7 @@ struct Tile {
 }
 
 fn tile_of(wid: vec3<u32>, nwg: vec3<u32>) -> Tile {
-    var t = Tile(wid.y * GEMM_TM, P.m, wid.x * GEMM_TN, wid.z * P.kchunk, 0u, 0u, wid.z, true);
+    var t = Tile(wid.y * GEMM_TM, P.m, wid.x * GEMM_TN, wid.z * P.kchunk, 0u, P.boff, wid.z, true);
     t.kend = min(P.k, t.kbeg + P.kchunk);
     if (P.flags & GEMM_ROW_TILES) != 0u {
         // Row tile number wid.z·(grid y) + wid.y (more tiles than the grid limit use grid z),
@@ -96,7 +107,7 @@ fn tile_of(wid: vec3<u32>, nwg: vec3<u32>) -> Tile {
         }
         t.m0 = table[3u * i];
         t.mend = table[3u * i + 1u];
-        t.boff = table[3u * i + 2u];
+        t.boff = P.boff + table[3u * i + 2u];
         t.kbeg = 0u;
         t.kend = P.k;
         t.split = 0u;
@@ -136,7 +147,7 @@ fn a_at(t: Tile, m: u32, k: u32) -> f32 {
     if m >= t.mend || k >= t.kend {
         return 0.0;
     }
-    return A[a_row(m) * P.rsa + k * P.csa];
+    return A[P.aoff + a_row(m) * P.rsa + k * P.csa];
 }
 
 fn b_at(t: Tile, k: u32, n: u32) -> f32 {
@@ -214,7 +225,7 @@ fn a4_k(t: Tile, m: u32, k: u32) -> vec4<f32> {
     if m >= t.mend || k >= t.kend {
         return vec4<f32>(0.0);
     }
-    return a4_read(a_row(m) * P.rsa + k, in4(k, t.kend));
+    return a4_read(P.aoff + a_row(m) * P.rsa + k, in4(k, t.kend));
 }
 
 // A(m .. + 4, k), m the unit stride (rsa = 1); rows through `ridx` are not consecutive.
@@ -225,14 +236,14 @@ fn a4_m(t: Tile, m: u32, k: u32) -> vec4<f32> {
     if (P.flags & GEMM_A_ROWS) != 0u {
         return vec4<f32>(a_at4(t, m, k), a_at4(t, m + 1u, k), a_at4(t, m + 2u, k), a_at4(t, m + 3u, k));
     }
-    return a4_read(m + k * P.csa, in4(m, t.mend));
+    return a4_read(P.aoff + m + k * P.csa, in4(m, t.mend));
 }
 
 fn a_at4(t: Tile, m: u32, k: u32) -> f32 {
     if m >= t.mend {
         return 0.0;
     }
-    let i = a_row(m) * P.rsa + k * P.csa;
+    let i = P.aoff + a_row(m) * P.rsa + k * P.csa;
     return A4[i / 4u][i % 4u];
 }
 
@@ -332,30 +343,43 @@ fn acc_col(t: Tile, tx: u32, u: u32) -> u32 {
     return t.n0 + ((u / 4u) % 2u) * 32u + tx * 4u;
 }
 
+// The epilogue's last steps on output (gm, gn): the fused ReLU or the ReLU mask.
+fn act(gm: u32, gn: u32, o: f32) -> f32 {
+    if (P.flags & GEMM_RELU) != 0u {
+        return max(o, 0.0);
+    }
+    if (P.flags & GEMM_RELU_MASK) != 0u {
+        return select(0.0, o, bias[gm * P.n + gn] > 0.0);
+    }
+    return o;
+}
+
 // Epilogue for output (gm, gn) of split `split`: a split-K partial (GEMM_PARTIALS), or
-// C (+)= v (+ bias).
+// C (+)= v (+ bias), then the ReLU or its mask.
 fn store(gm: u32, gn: u32, split: u32, v: f32) {
     if (P.flags & GEMM_PARTIALS) != 0u {
         C[(split * P.m + gm) * P.n + gn] = v;
         return;
     }
+    let i = P.coff + gm * P.ldc + gn;
     var o = v;
     if (P.flags & GEMM_ACCUMULATE) != 0u {
-        o = C[gm * P.n + gn] + o;
+        o = C[i] + o;
     }
     if (P.flags & GEMM_BIAS) != 0u {
         o = o + bias[gn];
     }
-    C[gm * P.n + gn] = o;
+    C[i] = act(gm, gn, o);
 }
 
-// The same for 4 consecutive outputs gn .. + 4 (N % 4 = 0, gn % 4 = 0), one vec4 store.
+// The same for 4 consecutive outputs gn .. + 4 (N % 4 = 0, gn % 4 = 0, and coff and ldc
+// multiples of 4), one vec4 store.
 fn store4(gm: u32, gn: u32, split: u32, v: vec4<f32>) {
     if (P.flags & GEMM_PARTIALS) != 0u {
         C4[((split * P.m + gm) * P.n + gn) / 4u] = v;
         return;
     }
-    let i = (gm * P.n + gn) / 4u;
+    let i = (P.coff + gm * P.ldc + gn) / 4u;
     var o = v;
     if (P.flags & GEMM_ACCUMULATE) != 0u {
         o = C4[i] + o;
@@ -363,7 +387,7 @@ fn store4(gm: u32, gn: u32, split: u32, v: vec4<f32>) {
     if (P.flags & GEMM_BIAS) != 0u {
         o = o + vec4<f32>(bias[gn], bias[gn + 1u], bias[gn + 2u], bias[gn + 3u]);
     }
-    C4[i] = o;
+    C4[i] = vec4<f32>(act(gm, gn, o.x), act(gm, gn + 1u, o.y), act(gm, gn + 2u, o.z), act(gm, gn + 3u, o.w));
 }
 
 // The tiled kernel with scalar global accesses (any strides and shapes).
@@ -478,8 +502,8 @@ fn gemm_small(
     let gm0 = (i / nb) * 4u;
     let gn0 = (i % nb) * 4u;
     // Rows/columns past the edge read row M−1 / column N−1 (valid memory) and are not stored.
-    let ra = vec4<u32>(gm0, min(gm0 + 1u, P.m - 1u), min(gm0 + 2u, P.m - 1u), min(gm0 + 3u, P.m - 1u)) * P.rsa;
-    let cb = vec4<u32>(gn0, min(gn0 + 1u, P.n - 1u), min(gn0 + 2u, P.n - 1u), min(gn0 + 3u, P.n - 1u)) * P.csb;
+    let ra = P.aoff + vec4<u32>(gm0, min(gm0 + 1u, P.m - 1u), min(gm0 + 2u, P.m - 1u), min(gm0 + 3u, P.m - 1u)) * P.rsa;
+    let cb = P.boff + vec4<u32>(gn0, min(gn0 + 1u, P.n - 1u), min(gn0 + 2u, P.n - 1u), min(gn0 + 3u, P.n - 1u)) * P.csb;
     let kbeg = wid.z * P.kchunk;
     let kend = min(P.k, kbeg + P.kchunk);
     var c0 = vec4<f32>(0.0);
@@ -509,7 +533,8 @@ fn gemm_small(
     }
 }
 
-// Second stage of split-K: C = (C +) Σ_split part[split] (+ bias), splits in order.
+// Second stage of split-K: C = (C +) Σ_split part[split] (+ bias), splits in order, then the
+// ReLU or its mask; C at coff with row stride ldc.
 @compute @workgroup_size(WG, 1, 1)
 fn gemm_reduce(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -525,13 +550,16 @@ fn gemm_reduce(
     for (var s = 0u; s < P.splits; s++) {
         v = v + part[s * mn + i];
     }
+    let gm = i / P.n;
+    let gn = i % P.n;
+    let o = P.coff + gm * P.ldc + gn;
     if (P.flags & GEMM_ACCUMULATE) != 0u {
-        v = C[i] + v;
+        v = C[o] + v;
     }
     if (P.flags & GEMM_BIAS) != 0u {
-        v = v + bias[i % P.n];
+        v = v + bias[gn];
     }
-    C[i] = v;
+    C[o] = act(gm, gn, v);
 }
 
 // Second stage of the grouped weight gradient: C[g·M, N] with block j = row / M summing the

@@ -99,7 +99,9 @@ pub trait TensorOps {
     }
 }
 
-/// Linear layers (matmul.rs, matmul.wgsl).
+/// Linear layers (matmul.rs, matmul.wgsl). Every tensor an op takes or returns is whole
+/// and contiguous: the ops on column blocks (`linear_blocks_*`, `linear_heads_*`) place the
+/// blocks inside the kernels, so no strided view exists outside them.
 pub trait MatmulOps: TensorOps {
     /// y[N, O] = x[N, I] · w[O, I]ᵀ (+ b[O]).
     fn linear_forward(&mut self, x: &Self::T, w: &Self::T, b: Option<&Self::T>) -> Self::T;
@@ -112,6 +114,50 @@ pub trait MatmulOps: TensorOps {
         dx: DxInto<Self::T>,
         bias: bool,
     ) -> LinearGrads<Self::T>;
+    /// max(x · wᵀ (+ b), 0): a linear with its ReLU (on the GPU in the product's epilogue).
+    /// The backward: the consumer of y masks its dx (`linear_backward_relu_input`), or
+    /// `relu_backward(y, dy)`, then `linear_backward`.
+    fn linear_relu_forward(&mut self, x: &Self::T, w: &Self::T, b: Option<&Self::T>) -> Self::T;
+    /// `linear_backward` with a new dx, zeroed where x ≤ 0: for an x that is a ReLU's
+    /// output used by this linear alone, dx is then the gradient of the ReLU's input
+    /// (bit for bit `relu_backward(x, dx)`; on the GPU in the dx product's epilogue).
+    fn linear_backward_relu_input(
+        &mut self,
+        x: &Self::T,
+        w: &Self::T,
+        dy: &Self::T,
+        bias: bool,
+    ) -> LinearGrads<Self::T>;
+    /// y_j[N_j, O] = x_j[N_j, I_j] · w[:, c_j .. c_j + I_j]ᵀ for the column blocks of
+    /// w[O, ΣI_j] side by side (c_j = Σ_{i<j} I_i; the Att's 384-wide weight on [d; q; z]
+    /// with its parts applied to rows of different sets), without splitting w.
+    fn linear_blocks_forward(&mut self, xs: &[&Self::T], w: &Self::T) -> Vec<Self::T>;
+    /// dx_j as `dxs[j]` asks, and dw[O, ΣI_j] whose column block j is dy_jᵀ · x_j: one
+    /// weight gradient, written block by block (a `write_grads_into` destination takes it).
+    fn linear_blocks_backward(
+        &mut self,
+        xs: &[&Self::T],
+        w: &Self::T,
+        dys: &[&Self::T],
+        dxs: Vec<DxInto<Self::T>>,
+    ) -> (Vec<Option<Self::T>>, Self::T);
+    /// y[N, ΣO_j] with column block j = x_j · w_jᵀ + b_j: heads written side by side into
+    /// one output (the header's K regression heads), no concatenation.
+    fn linear_heads_forward(
+        &mut self,
+        xs: &[&Self::T],
+        ws: &[&Self::T],
+        bs: &[&Self::T],
+    ) -> Self::T;
+    /// Per head (dx_j as `dxs[j]` asks, dw_j, db_j) from column block j of dy, read in
+    /// place. `write_grads_into` takes (dw_0, db_0, dw_1, db_1, …).
+    fn linear_heads_backward(
+        &mut self,
+        xs: &[&Self::T],
+        ws: &[&Self::T],
+        dy: &Self::T,
+        dxs: Vec<DxInto<Self::T>>,
+    ) -> Vec<LinearGrads<Self::T>>;
 }
 
 /// 1-D convolutions as im2col GEMMs (conv1d.rs, conv1d.wgsl).

@@ -382,6 +382,71 @@ impl MatmulOps for Meta {
         let db = bias.then(|| self.t(&[w.shape[0]]));
         LinearGrads { dx, dw, db }
     }
+    fn linear_relu_forward(&mut self, x: &MT, w: &MT, b: Option<&MT>) -> MT {
+        self.linear_forward(x, w, b)
+    }
+    fn linear_backward_relu_input(
+        &mut self,
+        x: &MT,
+        w: &MT,
+        dy: &MT,
+        bias: bool,
+    ) -> LinearGrads<MT> {
+        self.linear_backward(x, w, dy, DxInto::New, bias)
+    }
+    fn linear_blocks_forward(&mut self, xs: &[&MT], w: &MT) -> Vec<MT> {
+        let o = w.shape[0];
+        xs.iter()
+            .map(|x| {
+                let rows = x.shape[0];
+                self.sim.borrow_mut().flops += 2.0 * (numel(&x.shape) * o) as f64;
+                self.t(&[rows, o])
+            })
+            .collect()
+    }
+    fn linear_blocks_backward(
+        &mut self,
+        xs: &[&MT],
+        w: &MT,
+        _dys: &[&MT],
+        dxs: Vec<DxInto<MT>>,
+    ) -> (Vec<Option<MT>>, MT) {
+        let dw = self.like(w);
+        let dx = xs.iter().zip(dxs).map(|(x, d)| self.dx(x, d)).collect();
+        (dx, dw)
+    }
+    fn linear_heads_forward(&mut self, xs: &[&MT], ws: &[&MT], _bs: &[&MT]) -> MT {
+        let rows = xs[0].shape[0];
+        let mut total = 0;
+        for (x, w) in xs.iter().zip(ws) {
+            self.sim.borrow_mut().flops += 2.0 * (numel(&x.shape) * w.shape[0]) as f64;
+            total += w.shape[0];
+        }
+        self.t(&[rows, total])
+    }
+    fn linear_heads_backward(
+        &mut self,
+        xs: &[&MT],
+        ws: &[&MT],
+        dy: &MT,
+        dxs: Vec<DxInto<MT>>,
+    ) -> Vec<LinearGrads<MT>> {
+        // The bias gradients' one column sum over all of dy, as the GPU does.
+        let db_all = self.t(&[numel(&dy.shape) / dy.shape[0]]);
+        let g = xs
+            .iter()
+            .zip(ws)
+            .zip(dxs)
+            .map(|((x, w), d)| {
+                let dx = self.dx(x, d);
+                let dw = self.like(w);
+                let db = Some(self.t(&[w.shape[0]]));
+                LinearGrads { dx, dw, db }
+            })
+            .collect();
+        drop(db_all);
+        g
+    }
 }
 
 impl Conv1dOps for Meta {

@@ -108,6 +108,8 @@ fn op_inputs<B: Backend>(op: &Op<B>) -> Vec<usize> {
         Op::Add { a, b, .. } => vec![*a, *b],
         Op::PairAdd { a, b, c, .. } => vec![*a, *b, *c],
         Op::Concat { xs } => xs.clone(),
+        Op::LinearBlock { xs, part, .. } => vec![xs[*part]],
+        Op::LinearHeads { xs, .. } => xs.clone(),
     }
 }
 
@@ -115,7 +117,10 @@ fn op_kind<B: Backend>(op: &Op<B>) -> &'static str {
     match op {
         Op::Input => "input",
         Op::Param(_) => "param",
+        Op::Linear { relu: true, .. } => "linear+relu",
         Op::Linear { .. } => "linear",
+        Op::LinearBlock { .. } => "linear_block",
+        Op::LinearHeads { .. } => "linear_heads",
         Op::Conv1d { .. } => "conv1d",
         Op::GroupNorm { relu: true, .. } => "group_norm+relu",
         Op::GroupNorm { .. } => "group_norm",

@@ -270,6 +270,12 @@ impl<B: Backend> LaneGcn<B> {
         let b = bias.then(|| self.p(t, &format!("{p}.bias")));
         t.linear(be, x, w, b)
     }
+    /// Linear with bias, then ReLU, in one op (the ReLU in the product's epilogue).
+    fn linear_relu(&self, be: &mut B, t: &mut Tape<B>, p: &str, x: Var) -> Var {
+        let w = self.p(t, &format!("{p}.weight"));
+        let b = self.p(t, &format!("{p}.bias"));
+        t.linear_relu(be, x, w, Some(b))
+    }
     /// GroupNorm(1) with affine `{p}.weight`/`{p}.bias`, optional ReLU.
     fn gn(&self, be: &mut B, t: &mut Tape<B>, p: &str, x: Var, relu: bool) -> Var {
         self.gn_add(be, t, p, x, None, relu)
@@ -384,21 +390,20 @@ impl<B: Backend> LaneGcn<B> {
 
     /// The Att block: targets x[T, C], context z[Cn, C], pairs within the radius.
     fn att(&self, be: &mut B, t: &mut Tape<B>, p: &str, x: Var, z: Var, pr: &DevPairs<B>) -> Var {
-        let c = self.cfg.channels;
         let dist = t.input(pr.dist.clone());
-        let d = self.linear(be, t, &format!("{p}.dist.0"), dist, true);
-        let d = t.relu(be, d);
+        let d = self.linear_relu(be, t, &format!("{p}.dist.0"), dist);
         let d = self.lin(be, t, &format!("{p}.dist.2"), d, true);
         // Query and the q/z parts for the active targets / contexts only (see DevPairs).
         let xa = t.gather(be, x, &pr.sel_tgt, &pr.sel_tgt_t);
         let za = t.gather(be, z, &pr.sel_ctx, &pr.sel_ctx_t);
         let q = self.lin(be, t, &format!("{p}.query"), xa, true);
-        // The 384-wide linear on [d; q; z], with its q and z parts applied per node.
+        // The 384-wide linear on [d; q; z], with its q and z parts applied per node: each
+        // part's product reads its column block of the weight in place.
         let w = self.p(t, &format!("{p}.ctx.0.linear.weight"));
-        let ws = t.split(be, w, &[c, c, c]);
-        let dd = t.linear(be, d, ws[0], None);
-        let qq = t.linear(be, q, ws[1], None);
-        let zz = t.linear(be, za, ws[2], None);
+        let [dd, qq, zz]: [Var; 3] = t
+            .linear_blocks(be, &[d, q, za], w)
+            .try_into()
+            .unwrap_or_else(|_| unreachable!("three blocks"));
         let h = t.pair_add(
             be,
             dd,
@@ -482,11 +487,9 @@ impl<B: Backend> LaneGcn<B> {
         // MapNet.
         let ctrs = tt.input(bt.node_ctrs.clone());
         let segs = tt.input(bt.node_feats.clone());
-        let a = self.linear(be, tt, "map_net.input.0", ctrs, true);
-        let a = tt.relu(be, a);
+        let a = self.linear_relu(be, tt, "map_net.input.0", ctrs);
         let a = self.lin(be, tt, "map_net.input.2", a, false);
-        let s = self.linear(be, tt, "map_net.seg.0", segs, true);
-        let s = tt.relu(be, s);
+        let s = self.linear_relu(be, tt, "map_net.seg.0", segs);
         let x = self.lin_add(be, tt, "map_net.seg.2", s, Some(a), true);
         let nodes = self.lane_blocks(be, tt, "map_net.fuse", x, bt);
         stages.push(("map_net.out", nodes));
@@ -521,19 +524,20 @@ impl<B: Backend> LaneGcn<B> {
 
         // PredNet: K regression heads, then AttDest scores on the detached endpoints.
         let k = cfg.num_modes;
-        let mut heads = Vec::new();
+        let (mut hs, mut ws, mut bs) = (Vec::new(), Vec::new(), Vec::new());
         for m in 0..k {
-            let h = self.linear_res(be, tt, &format!("pred_net.pred.{m}.0"), actors);
-            heads.push(self.linear(be, tt, &format!("pred_net.pred.{m}.1"), h, true));
+            hs.push(self.linear_res(be, tt, &format!("pred_net.pred.{m}.0"), actors));
+            ws.push(self.p(tt, &format!("pred_net.pred.{m}.1.weight")));
+            bs.push(self.p(tt, &format!("pred_net.pred.{m}.1.bias")));
         }
-        let off = tt.concat(be, &heads);
+        // Each head's product writes its column block of `off`.
+        let off = tt.linear_heads(be, &hs, &ws, &bs);
         let e = match dest {
             Some(e) => e.clone(),
             None => be.dest_offsets(tt.val(off), &bt.actor_ctrs, k),
         };
         let e = tt.input(e);
-        let d = self.linear(be, tt, "pred_net.att_dest.dist.0", e, true);
-        let d = tt.relu(be, d);
+        let d = self.linear_relu(be, tt, "pred_net.att_dest.dist.0", e);
         let d = self.lin(be, tt, "pred_net.att_dest.dist.2", d, true);
         let rep = tt.repeat_rows(be, actors, k);
         let f = tt.concat(be, &[d, rep]);

@@ -15,10 +15,25 @@ pub enum Op<B: Backend> {
     Input,
     /// Parameter number `usize` of the parameter set.
     Param(usize),
+    /// y = x·wᵀ (+ b), then ReLU if `relu` (in the product's epilogue).
     Linear {
         x: Var,
         w: Var,
         b: Option<Var>,
+        relu: bool,
+    },
+    /// Output `part` of `linear_blocks_forward(xs, w)`: x_part times the column block
+    /// `part` of w (the blocks' ops are consecutive on the tape, part 0 first).
+    LinearBlock {
+        xs: Vec<Var>,
+        w: Var,
+        part: usize,
+    },
+    /// Heads x_j·w_jᵀ + b_j side by side in one output.
+    LinearHeads {
+        xs: Vec<Var>,
+        ws: Vec<Var>,
+        bs: Vec<Var>,
     },
     Conv1d {
         x: Var,
@@ -128,7 +143,45 @@ impl<B: Backend> Tape<B> {
     pub fn linear(&mut self, be: &mut B, x: Var, w: Var, b: Option<Var>) -> Var {
         let y = be.linear_forward(&self.vals[x], &self.vals[w], b.map(|b| &self.vals[b]));
         let ng = self.ng(&[x, w]) || b.is_some_and(|b| self.needs_grad[b]);
-        self.push(Op::Linear { x, w, b }, y, ng)
+        let relu = false;
+        self.push(Op::Linear { x, w, b, relu }, y, ng)
+    }
+    /// max(linear, 0) in one op: the ReLU in the product's epilogue. Its backward mask goes
+    /// into the dx product of its consumer when that is a linear and y's only use.
+    pub fn linear_relu(&mut self, be: &mut B, x: Var, w: Var, b: Option<Var>) -> Var {
+        let y = be.linear_relu_forward(&self.vals[x], &self.vals[w], b.map(|b| &self.vals[b]));
+        let ng = self.ng(&[x, w]) || b.is_some_and(|b| self.needs_grad[b]);
+        let relu = true;
+        self.push(Op::Linear { x, w, b, relu }, y, ng)
+    }
+    /// x_j times the column block j of w (w's columns = Σ the x_j's), w never split.
+    pub fn linear_blocks(&mut self, be: &mut B, xs: &[Var], w: Var) -> Vec<Var> {
+        let xt: Vec<&B::T> = xs.iter().map(|&v| &self.vals[v]).collect();
+        let ys = be.linear_blocks_forward(&xt, &self.vals[w]);
+        ys.into_iter()
+            .enumerate()
+            .map(|(part, y)| {
+                let ng = self.ng(&[xs[part], w]);
+                let op = Op::LinearBlock {
+                    xs: xs.to_vec(),
+                    w,
+                    part,
+                };
+                self.push(op, y, ng)
+            })
+            .collect()
+    }
+    /// [x_0·w_0ᵀ + b_0, x_1·w_1ᵀ + b_1, …] side by side, no concatenation.
+    pub fn linear_heads(&mut self, be: &mut B, xs: &[Var], ws: &[Var], bs: &[Var]) -> Var {
+        let t = |v: &[Var]| -> Vec<&B::T> { v.iter().map(|&v| &self.vals[v]).collect() };
+        let y = be.linear_heads_forward(&t(xs), &t(ws), &t(bs));
+        let ng = self.ng(xs) || self.ng(ws) || self.ng(bs);
+        let op = Op::LinearHeads {
+            xs: xs.to_vec(),
+            ws: ws.to_vec(),
+            bs: bs.to_vec(),
+        };
+        self.push(op, y, ng)
     }
     pub fn conv1d(&mut self, be: &mut B, x: Var, w: Var, stride: usize) -> Var {
         let y = be.conv1d_forward(&self.vals[x], &self.vals[w], stride);
@@ -286,19 +339,43 @@ impl<B: Backend> Tape<B> {
     /// directly, when it is a parameter's only use (one `Param` of that index on the tape,
     /// read by exactly one op). Other parameters' gradients are summed on the tape and
     /// placed afterwards.
-    fn direct_dests(&self, dests: &[Option<B::T>]) -> Vec<Option<B::T>> {
+    fn direct_dests(&self, dests: &[Option<B::T>], uses: &[u32]) -> Vec<Option<B::T>> {
         let n = self.vals.len();
-        let mut uses = vec![0u32; n];
         let mut per_param = vec![0u32; dests.len()];
+        for op in &self.ops {
+            if let Op::Param(p) = op {
+                per_param[*p] += 1;
+            }
+        }
+        (0..n)
+            .map(|v| match &self.ops[v] {
+                Op::Param(p) if uses[v] == 1 && per_param[*p] == 1 => dests[*p].clone(),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// How many ops read each value (the parts of a split, and the blocks of one
+    /// `linear_blocks`, read their shared input once).
+    fn uses(&self) -> Vec<u32> {
+        let mut uses = vec![0u32; self.vals.len()];
         for op in &self.ops {
             let mut used = |v: Var| uses[v] += 1;
             match op {
-                Op::Input => {}
-                Op::Param(p) => per_param[*p] += 1,
-                Op::Linear { x, w, b } => {
+                Op::Input | Op::Param(_) => {}
+                Op::Linear { x, w, b, .. } => {
                     used(*x);
                     used(*w);
                     b.map(&mut used);
+                }
+                Op::LinearBlock { xs, w, part } => {
+                    used(xs[*part]);
+                    if *part == 0 {
+                        used(*w)
+                    }
+                }
+                Op::LinearHeads { xs, ws, bs } => {
+                    xs.iter().chain(ws).chain(bs).for_each(|&v| used(v));
                 }
                 Op::Conv1d { x, w, .. } => {
                     used(*x);
@@ -338,12 +415,7 @@ impl<B: Backend> Tape<B> {
                 }
             }
         }
-        (0..n)
-            .map(|v| match &self.ops[v] {
-                Op::Param(p) if uses[v] == 1 && per_param[*p] == 1 => dests[*p].clone(),
-                _ => None,
-            })
-            .collect()
+        uses
     }
 
     /// `backward`, with each parameter's gradient written straight into `dests[p]` where
@@ -355,8 +427,9 @@ impl<B: Backend> Tape<B> {
         dests: &[Option<B::T>],
     ) -> Vec<Option<B::T>> {
         let num_params = dests.len();
+        let uses = self.uses();
         let direct = if dests.iter().any(Option::is_some) {
-            self.direct_dests(dests)
+            self.direct_dests(dests, &uses)
         } else {
             (0..self.vals.len()).map(|_| None).collect()
         };
@@ -414,11 +487,57 @@ impl<B: Backend> Tape<B> {
         for (v, d) in seeds {
             acc(be, &mut grads, v, d);
         }
+        let ng_of = |v: Var| self.needs_grad[v];
         let mut pgrads: Vec<Option<B::T>> = (0..num_params).map(|_| None).collect();
         // Gradients of the parts of a split, collected until its first part is reached (the
         // parts are consecutive on the tape), then joined into one concatenation.
         let mut split_grads: std::collections::HashMap<Var, Vec<Option<B::T>>> = Default::default();
+        // The same for the blocks of one `linear_blocks`, by the tape index of part 0.
+        let mut block_grads: std::collections::HashMap<Var, Vec<Option<B::T>>> = Default::default();
+        // Gradients that a consumer's dx product already masked by the ReLU of their value
+        // (`linear_backward_relu_input`): the gradient of the fused ReLU's input.
+        let mut premasked = vec![false; n];
         for i in (0..n).rev() {
+            if let Op::LinearBlock { xs, w, part } = &self.ops[i] {
+                let parts = block_grads
+                    .entry(i - part)
+                    .or_insert_with(|| (0..xs.len()).map(|_| None).collect());
+                parts[*part] = grads[i].take();
+                if *part == 0 {
+                    let parts = block_grads.remove(&i).expect("collected above");
+                    if parts.iter().any(Option::is_some) {
+                        let o = be.shape(&self.vals[*w])[0];
+                        // A block without a gradient contributes zeros to dw.
+                        let zs: Vec<Option<B::T>> = parts
+                            .iter()
+                            .zip(xs)
+                            .map(|(p, &x)| {
+                                p.is_none()
+                                    .then(|| be.zeros(&[be.shape(&self.vals[x])[0], o]))
+                            })
+                            .collect();
+                        let dys: Vec<&B::T> = parts
+                            .iter()
+                            .zip(&zs)
+                            .map(|(p, z)| p.as_ref().or(z.as_ref()).expect("a part or zeros"))
+                            .collect();
+                        let intos: Vec<DxInto<B::T>> = xs
+                            .iter()
+                            .map(|&x| dx_into(&mut grads, x, ng_of(x)))
+                            .collect();
+                        let xt: Vec<&B::T> = xs.iter().map(|&x| &self.vals[x]).collect();
+                        be.write_grads_into(vec![dest(*w)]);
+                        let (dxs, dw) = be.linear_blocks_backward(&xt, &self.vals[*w], &dys, intos);
+                        for (&x, dx) in xs.iter().zip(dxs) {
+                            if let Some(dx) = dx {
+                                acc(be, &mut grads, x, dx);
+                            }
+                        }
+                        acc(be, &mut grads, *w, dw);
+                    }
+                }
+                continue;
+            }
             if let Op::SplitPart { x, part, widths } = &self.ops[i] {
                 if self.needs_grad[i] {
                     let parts = split_grads
@@ -449,11 +568,28 @@ impl<B: Backend> Tape<B> {
                         Some(old) => be.add_n(&[&old, &dy]),
                     })
                 }
-                Op::Linear { x, w, b } => {
-                    let into = dx_into(&mut grads, *x, ng(*x));
+                Op::Linear { x, w, b, relu } => {
+                    let dy = if *relu && !premasked[i] {
+                        be.relu_backward(&self.vals[i], &dy)
+                    } else {
+                        dy
+                    };
+                    // x the output of a fused ReLU and read here alone: its mask goes into
+                    // this dx product.
+                    let fuse = ng(*x)
+                        && uses[*x] == 1
+                        && grads[*x].is_none()
+                        && matches!(self.ops[*x], Op::Linear { relu: true, .. });
                     let (xv, wv) = (&self.vals[*x], &self.vals[*w]);
-                    be.write_grads_into(vec![dest(*w), b.and_then(dest)]);
-                    let g = be.linear_backward(xv, wv, &dy, into, b.is_some());
+                    let g = if fuse {
+                        premasked[*x] = true;
+                        be.write_grads_into(vec![dest(*w), b.and_then(dest)]);
+                        be.linear_backward_relu_input(xv, wv, &dy, b.is_some())
+                    } else {
+                        let into = dx_into(&mut grads, *x, ng(*x));
+                        be.write_grads_into(vec![dest(*w), b.and_then(dest)]);
+                        be.linear_backward(xv, wv, &dy, into, b.is_some())
+                    };
                     grads[*x] = g.dx;
                     acc(be, &mut grads, *w, g.dw);
                     if let (Some(b), Some(db)) = (b, g.db) {
@@ -552,6 +688,25 @@ impl<B: Backend> Tape<B> {
                     }
                 }
                 Op::SplitPart { .. } => unreachable!("split parts are handled above"),
+                Op::LinearBlock { .. } => unreachable!("linear blocks are handled above"),
+                Op::LinearHeads { xs, ws, bs } => {
+                    let intos: Vec<DxInto<B::T>> =
+                        xs.iter().map(|&x| dx_into(&mut grads, x, ng(x))).collect();
+                    let t =
+                        |v: &[Var]| -> Vec<&B::T> { v.iter().map(|&v| &self.vals[v]).collect() };
+                    let dests = ws.iter().zip(bs).flat_map(|(&w, &b)| [dest(w), dest(b)]);
+                    be.write_grads_into(dests.collect());
+                    let g = be.linear_heads_backward(&t(xs), &t(ws), &dy, intos);
+                    for (j, gj) in g.into_iter().enumerate() {
+                        if let Some(dx) = gj.dx {
+                            acc(be, &mut grads, xs[j], dx);
+                        }
+                        acc(be, &mut grads, ws[j], gj.dw);
+                        if let Some(db) = gj.db {
+                            acc(be, &mut grads, bs[j], db);
+                        }
+                    }
+                }
                 Op::RepeatRows { x, k } => {
                     let dx = be.sum_row_groups(&dy, *k);
                     acc(be, &mut grads, *x, dx);

@@ -819,3 +819,6 @@ fn upload_batch_views_hold_each_part() {
     let want = c.csr_gather_sum(&co, &ci, 3, &ca, None);
     assert_eq!(g.download(&y), c.download(&want));
 }
+
+// The column-block products and the fused ReLU (a submodule: this file is at its size limit).
+mod fused;

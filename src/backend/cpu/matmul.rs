@@ -5,7 +5,7 @@
 //! Design rule: a product's thread split depends on its shape only, so results do not depend
 //! on the thread count.
 
-use super::elementwise::dx_as_asked;
+use super::elementwise::{concat_cols, dx_as_asked, relu_backward, relu_forward, split_cols};
 use super::tensor::vec_written;
 use super::CpuBackend;
 use super::{Real, Tensor};
@@ -319,9 +319,161 @@ fn col_sums<R: Real>(d: &[R], c: usize) -> Vec<R> {
     s
 }
 
+/// max(x·wᵀ (+ b), 0).
+pub fn linear_relu_forward<R: Real>(
+    x: &Tensor<R>,
+    w: &Tensor<R>,
+    b: Option<&Tensor<R>>,
+) -> Tensor<R> {
+    relu_forward(&linear_forward(x, w, b))
+}
+
+/// `linear_backward` with a new dx masked where x ≤ 0 (x a ReLU's output).
+pub fn linear_backward_relu_input<R: Real>(
+    x: &Tensor<R>,
+    w: &Tensor<R>,
+    dy: &Tensor<R>,
+    bias: bool,
+) -> LinearGrads<Tensor<R>> {
+    let g = linear_backward(x, w, dy, DxInto::New, bias);
+    LinearGrads {
+        dx: g.dx.map(|dx| relu_backward(x, &dx)),
+        ..g
+    }
+}
+
+/// The column blocks of w[O, ΣI_j], block j as wide as x_j.
+fn blocks_of<R: Real>(xs: &[&Tensor<R>], w: &Tensor<R>) -> Vec<Tensor<R>> {
+    let widths: Vec<usize> = xs.iter().map(|x| x.cols()).collect();
+    assert_eq!(
+        widths.iter().sum::<usize>(),
+        w.cols(),
+        "linear_blocks: inputs of {widths:?} columns for w {:?}",
+        w.shape
+    );
+    split_cols(w, &widths)
+}
+
+/// y_j = x_j · (column block j of w)ᵀ (the blocks taken out of w on the host: the same
+/// products as one linear per block).
+pub fn linear_blocks_forward<R: Real>(xs: &[&Tensor<R>], w: &Tensor<R>) -> Vec<Tensor<R>> {
+    let ws = blocks_of(xs, w);
+    xs.iter()
+        .zip(&ws)
+        .map(|(x, wj)| linear_forward(x, wj, None))
+        .collect()
+}
+
+/// dx_j as asked, and dw with column block j = dy_jᵀ · x_j.
+pub fn linear_blocks_backward<R: Real>(
+    xs: &[&Tensor<R>],
+    w: &Tensor<R>,
+    dys: &[&Tensor<R>],
+    dxs: Vec<DxInto<Tensor<R>>>,
+) -> (Vec<Option<Tensor<R>>>, Tensor<R>) {
+    assert!(
+        xs.len() == dys.len() && xs.len() == dxs.len(),
+        "linear_blocks_backward arity"
+    );
+    let ws = blocks_of(xs, w);
+    let mut dx = Vec::with_capacity(xs.len());
+    let mut dw = Vec::with_capacity(xs.len());
+    for (((x, wj), dy), into) in xs.iter().zip(&ws).zip(dys).zip(dxs) {
+        let g = linear_backward(x, wj, dy, into, false);
+        dx.push(g.dx);
+        dw.push(g.dw);
+    }
+    let refs: Vec<&Tensor<R>> = dw.iter().collect();
+    (dx, concat_cols(&refs))
+}
+
+/// y = [x_0·w_0ᵀ + b_0, x_1·w_1ᵀ + b_1, …] side by side.
+pub fn linear_heads_forward<R: Real>(
+    xs: &[&Tensor<R>],
+    ws: &[&Tensor<R>],
+    bs: &[&Tensor<R>],
+) -> Tensor<R> {
+    assert!(
+        xs.len() == ws.len() && xs.len() == bs.len(),
+        "linear_heads arity"
+    );
+    let ys: Vec<Tensor<R>> = (0..xs.len())
+        .map(|j| linear_forward(xs[j], ws[j], Some(bs[j])))
+        .collect();
+    let refs: Vec<&Tensor<R>> = ys.iter().collect();
+    concat_cols(&refs)
+}
+
+/// Per head the linear backward on its column block of dy.
+pub fn linear_heads_backward<R: Real>(
+    xs: &[&Tensor<R>],
+    ws: &[&Tensor<R>],
+    dy: &Tensor<R>,
+    dxs: Vec<DxInto<Tensor<R>>>,
+) -> Vec<LinearGrads<Tensor<R>>> {
+    assert!(
+        xs.len() == ws.len() && xs.len() == dxs.len(),
+        "linear_heads_backward arity"
+    );
+    let widths: Vec<usize> = ws.iter().map(|w| w.shape[0]).collect();
+    let dys = split_cols(dy, &widths);
+    xs.iter()
+        .zip(ws)
+        .zip(&dys)
+        .zip(dxs)
+        .map(|(((x, w), dyj), into)| linear_backward(x, w, dyj, into, true))
+        .collect()
+}
+
 impl<R: Real> MatmulOps for CpuBackend<R> {
     fn linear_forward(&mut self, x: &Tensor<R>, w: &Tensor<R>, b: Option<&Tensor<R>>) -> Tensor<R> {
         linear_forward(x, w, b)
+    }
+    fn linear_relu_forward(
+        &mut self,
+        x: &Tensor<R>,
+        w: &Tensor<R>,
+        b: Option<&Tensor<R>>,
+    ) -> Tensor<R> {
+        linear_relu_forward(x, w, b)
+    }
+    fn linear_backward_relu_input(
+        &mut self,
+        x: &Tensor<R>,
+        w: &Tensor<R>,
+        dy: &Tensor<R>,
+        bias: bool,
+    ) -> LinearGrads<Tensor<R>> {
+        linear_backward_relu_input(x, w, dy, bias)
+    }
+    fn linear_blocks_forward(&mut self, xs: &[&Tensor<R>], w: &Tensor<R>) -> Vec<Tensor<R>> {
+        linear_blocks_forward(xs, w)
+    }
+    fn linear_blocks_backward(
+        &mut self,
+        xs: &[&Tensor<R>],
+        w: &Tensor<R>,
+        dys: &[&Tensor<R>],
+        dxs: Vec<DxInto<Tensor<R>>>,
+    ) -> (Vec<Option<Tensor<R>>>, Tensor<R>) {
+        linear_blocks_backward(xs, w, dys, dxs)
+    }
+    fn linear_heads_forward(
+        &mut self,
+        xs: &[&Tensor<R>],
+        ws: &[&Tensor<R>],
+        bs: &[&Tensor<R>],
+    ) -> Tensor<R> {
+        linear_heads_forward(xs, ws, bs)
+    }
+    fn linear_heads_backward(
+        &mut self,
+        xs: &[&Tensor<R>],
+        ws: &[&Tensor<R>],
+        dy: &Tensor<R>,
+        dxs: Vec<DxInto<Tensor<R>>>,
+    ) -> Vec<LinearGrads<Tensor<R>>> {
+        linear_heads_backward(xs, ws, dy, dxs)
     }
     fn linear_backward(
         &mut self,

@@ -17,8 +17,8 @@
 use super::cmd::Arg;
 use super::runtime::{GpuBackend, GpuIdx, GpuTensor};
 use super::shader::{
-    kernel, params, Kernel, GEMM_ACCUMULATE, GEMM_BIAS, GEMM_PARTIALS, GEMM_ROW_TILES, GEMM_TM,
-    GEMM_TN, WG_ROW,
+    kernel, params, Kernel, GEMM_ACCUMULATE, GEMM_BIAS, GEMM_PARTIALS, GEMM_RELU, GEMM_RELU_MASK,
+    GEMM_ROW_TILES, GEMM_TM, GEMM_TN, WG_ROW,
 };
 use super::tuning::{plan_gemm, tiled_fits, vec4_ok, GemmChoice, GemmKernel};
 use crate::backend::prelude::*;
@@ -35,6 +35,10 @@ params!(MatmulParams for Matmul {
     flags: u32,
     kchunk: u32,
     splits: u32,
+    aoff: u32,
+    boff: u32,
+    coff: u32,
+    ldc: u32,
 });
 
 pub(super) const GEMM: Kernel = kernel!(Matmul, gemm, [
@@ -78,9 +82,37 @@ impl MatmulParams {
             csa: sa.1 as u32,
             rsb: sb.0 as u32,
             csb: sb.1 as u32,
+            ldc: n as u32,
             ..Default::default()
         }
     }
+}
+
+/// Where a product's operands and output lie past their views' starts: element offsets of
+/// A, B and C, and C's row stride (`None`: N, a whole C). A product on a column block of a
+/// matrix reads or writes it in place with these; binding offsets stay the views' own
+/// (storage-offset aligned), the element offsets travel in the parameters.
+#[derive(Clone, Copy, Debug, Default)]
+pub(super) struct Place {
+    pub a: usize,
+    pub b: usize,
+    pub c: usize,
+    pub ldc: Option<usize>,
+}
+
+/// A product's epilogue, in this order: accumulate into C, add the bias, then the fused
+/// ReLU or the ReLU mask (C zeroed where `mask` [M, N] is ≤ 0; never with a bias).
+#[derive(Clone, Copy, Default)]
+pub(super) struct Epilogue<'a> {
+    pub accumulate: bool,
+    pub bias: Option<&'a GpuTensor>,
+    pub relu: bool,
+    pub mask: Option<&'a GpuTensor>,
+}
+
+/// The last element a strided (m, k) operand at `off` reads, plus one.
+fn extent(off: usize, (r, c): (usize, usize), (rs, cs): (usize, usize)) -> usize {
+    off + (r - 1) * rs + (c - 1) * cs + 1
 }
 
 impl GpuBackend {
@@ -103,7 +135,7 @@ impl GpuBackend {
     #[allow(clippy::too_many_arguments)]
     pub(super) fn gemm(
         &mut self,
-        (m, n, k): (usize, usize, usize),
+        mnk: (usize, usize, usize),
         a: &GpuTensor,
         sa: (usize, usize),
         b: &GpuTensor,
@@ -112,9 +144,56 @@ impl GpuBackend {
         accumulate: bool,
         bias: Option<&GpuTensor>,
     ) {
+        let ep = Epilogue {
+            accumulate,
+            bias,
+            ..Default::default()
+        };
+        self.gemm_ex(mnk, (a, sa), (b, sb), c, Place::default(), ep)
+    }
+
+    /// `gemm` with the operands and C placed inside their tensors (`Place`: a column block
+    /// read or written in place) and the whole epilogue. Every element the product touches
+    /// is checked to lie inside its tensor.
+    pub(super) fn gemm_ex(
+        &mut self,
+        (m, n, k): (usize, usize, usize),
+        (a, sa): (&GpuTensor, (usize, usize)),
+        (b, sb): (&GpuTensor, (usize, usize)),
+        c: &GpuTensor,
+        at: Place,
+        ep: Epilogue,
+    ) {
         if m == 0 || n == 0 {
             return;
         }
+        let ldc = at.ldc.unwrap_or(n);
+        assert!(
+            ldc >= n,
+            "GPU gemm: C row stride {ldc} below its {n} columns"
+        );
+        assert!(
+            extent(at.c, (m, n), (ldc, 1)) <= c.len(),
+            "GPU gemm: a {m}×{n} output at {} (row stride {ldc}) passes C of shape {:?}",
+            at.c,
+            c.shape
+        );
+        if k > 0 {
+            assert!(
+                extent(at.a, (m, k), sa) <= a.len() && extent(at.b, (k, n), sb) <= b.len(),
+                "GPU gemm: a {m}×{n}×{k} product reads past A {:?} or B {:?}",
+                a.shape,
+                b.shape
+            );
+        }
+        assert!(
+            ep.bias.is_none() || ep.mask.is_none(),
+            "GPU gemm: a bias and a ReLU mask share one binding"
+        );
+        if let Some(mk) = ep.mask {
+            assert_eq!(mk.len(), m * n, "GPU gemm: the ReLU mask is not [M, N]");
+        }
+        let (accumulate, bias) = (ep.accumulate, ep.bias.or(ep.mask));
         let (tm, tn) = (m.div_ceil(GEMM_TM as usize), n.div_ceil(GEMM_TN as usize));
         let lim = self.grid_limit();
         assert!(
@@ -126,22 +205,32 @@ impl GpuBackend {
         // component path of unaligned strides (tested, not fast).
         let aligned = choice != GemmChoice::Tiled;
         let probe = |splits: usize| (a.len(), b.len(), splits * m * n);
-        let v4 = vec4_ok((sa, sb), probe(1), n, aligned);
+        // Element offsets keep the 16-byte loads when they are multiples of 4; the vec4
+        // epilogue needs C's offset and row stride to be (else the scalar kernel).
+        let offs_ok = !aligned || (at.a.is_multiple_of(4) && at.b.is_multiple_of(4));
+        let c_ok = at.c.is_multiple_of(4) && ldc.is_multiple_of(4);
+        let v4 = vec4_ok((sa, sb), probe(1), n, aligned) && offs_ok && c_ok;
         let plan = plan_gemm(choice, (m, n, k), v4, &self.limits);
         // The partials buffer must take vec4s as well.
         let kernel = match plan.kernel {
-            GemmKernel::TiledVec4 if !vec4_ok((sa, sb), probe(plan.splits), n, aligned) => {
+            GemmKernel::TiledVec4 if !vec4_ok((sa, sb), probe(plan.splits), n, aligned) || !v4 => {
                 GemmKernel::TiledScalar
             }
             kn => kn,
         };
         let splits = plan.splits;
-        let flags = if bias.is_some() { GEMM_BIAS } else { 0 }
-            | if accumulate { GEMM_ACCUMULATE } else { 0 };
+        let flags = if ep.bias.is_some() { GEMM_BIAS } else { 0 }
+            | if accumulate { GEMM_ACCUMULATE } else { 0 }
+            | if ep.relu { GEMM_RELU } else { 0 }
+            | if ep.mask.is_some() { GEMM_RELU_MASK } else { 0 };
         let p = |flags: u32| MatmulParams {
             flags,
             kchunk: plan.kchunk as u32,
             splits: splits as u32,
+            aoff: at.a as u32,
+            boff: at.b as u32,
+            coff: at.c as u32,
+            ldc: ldc as u32,
             ..MatmulParams::product((m, n, k), sa, sb)
         };
         let grid = if kernel == GemmKernel::Small {
@@ -281,14 +370,322 @@ impl GpuBackend {
     }
 }
 
-impl MatmulOps for GpuBackend {
-    fn linear_forward(&mut self, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>) -> GpuTensor {
+impl GpuBackend {
+    /// y = x·wᵀ (+ b), ReLU'd in the epilogue if `relu`.
+    fn linear_fwd(
+        &mut self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        b: Option<&GpuTensor>,
+        relu: bool,
+    ) -> GpuTensor {
         let (n, i) = (x.rows(), x.cols());
         let o = w.shape[0];
         assert_eq!(w.cols(), i, "linear: x has {i} columns, w is {:?}", w.shape);
         let y = self.alloc(&[n, o], "linear output");
-        self.gemm((n, o, i), x, (i, 1), w, (1, i), &y, false, b);
+        let ep = Epilogue {
+            bias: b,
+            relu,
+            ..Default::default()
+        };
+        self.gemm_ex(
+            (n, o, i),
+            (x, (i, 1)),
+            (w, (1, i)),
+            &y,
+            Place::default(),
+            ep,
+        );
         y
+    }
+
+    /// The linear backward with dx new and masked where x ≤ 0 (in the dx product's
+    /// epilogue), dw and db.
+    fn linear_bwd_relu_input(
+        &mut self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        dy: &GpuTensor,
+        bias: bool,
+    ) -> (Option<GpuTensor>, GpuTensor, Option<GpuTensor>) {
+        let (n, i) = (x.rows(), x.cols());
+        let o = w.shape[0];
+        assert_eq!(dy.len(), n * o, "linear_backward: dy shape {:?}", dy.shape);
+        let dx = self.alloc(&x.shape, "linear dx");
+        let ep = Epilogue {
+            mask: Some(x),
+            ..Default::default()
+        };
+        self.gemm_ex(
+            (n, i, o),
+            (dy, (o, 1)),
+            (w, (i, 1)),
+            &dx,
+            Place::default(),
+            ep,
+        );
+        let dw = self.alloc(&w.shape, "linear dw");
+        self.gemm((o, i, n), dy, (1, o), x, (i, 1), &dw, false, None);
+        let db = bias.then(|| self.col_sums(dy, n, o));
+        (Some(dx), dw, db)
+    }
+
+    /// The Att's blocks: y_j = x_j · (column block j of w)ᵀ, B read in place.
+    fn linear_blocks_fwd(&mut self, xs: &[&GpuTensor], w: &GpuTensor) -> Vec<GpuTensor> {
+        let (o, wc) = (w.rows(), w.cols());
+        let mut col = 0;
+        let ys = xs
+            .iter()
+            .map(|x| {
+                let (n, i) = (x.rows(), x.cols());
+                let y = self.alloc(&[n, o], "linear output");
+                let at = Place {
+                    b: col,
+                    ..Default::default()
+                };
+                let ep = Epilogue::default();
+                self.gemm_ex((n, o, i), (x, (i, 1)), (w, (1, wc)), &y, at, ep);
+                col += i;
+                y
+            })
+            .collect();
+        assert_eq!(
+            col, wc,
+            "linear_blocks: inputs of {col} columns for w {:?}",
+            w.shape
+        );
+        ys
+    }
+
+    /// Each block's dx from w's column block in place, and its dW into the same columns of
+    /// one dw.
+    fn linear_blocks_bwd(
+        &mut self,
+        xs: &[&GpuTensor],
+        w: &GpuTensor,
+        dys: &[&GpuTensor],
+        dxs: Vec<DxInto<GpuTensor>>,
+    ) -> (Vec<Option<GpuTensor>>, GpuTensor) {
+        let (o, wc) = (w.rows(), w.cols());
+        assert!(
+            xs.len() == dys.len() && xs.len() == dxs.len(),
+            "linear_blocks_backward arity"
+        );
+        let dw = self.alloc(&w.shape, "linear dw");
+        let mut col = 0;
+        let mut out = Vec::with_capacity(xs.len());
+        for ((x, dy), into) in xs.iter().zip(dys).zip(dxs) {
+            let (n, i) = (x.rows(), x.cols());
+            assert_eq!(
+                dy.len(),
+                n * o,
+                "linear_blocks_backward: dy shape {:?}",
+                dy.shape
+            );
+            let (need, acc) = into.split();
+            let add = acc.is_some();
+            let dx = self.dx_target(x, need, acc, "linear dx");
+            if let Some(dx) = dx.as_ref() {
+                let at = Place {
+                    b: col,
+                    ..Default::default()
+                };
+                let ep = Epilogue {
+                    accumulate: add,
+                    ..Default::default()
+                };
+                self.gemm_ex((n, i, o), (dy, (o, 1)), (w, (wc, 1)), dx, at, ep);
+            }
+            let at = Place {
+                c: col,
+                ldc: Some(wc),
+                ..Default::default()
+            };
+            self.gemm_ex(
+                (o, i, n),
+                (dy, (1, o)),
+                (x, (i, 1)),
+                &dw,
+                at,
+                Epilogue::default(),
+            );
+            out.push(dx);
+            col += i;
+        }
+        assert_eq!(
+            col, wc,
+            "linear_blocks: inputs of {col} columns for w {:?}",
+            w.shape
+        );
+        (out, dw)
+    }
+
+    /// The heads side by side: column block j of y = x_j · w_jᵀ + b_j, C written in place.
+    fn linear_heads_fwd(
+        &mut self,
+        xs: &[&GpuTensor],
+        ws: &[&GpuTensor],
+        bs: &[&GpuTensor],
+    ) -> GpuTensor {
+        assert!(
+            xs.len() == ws.len() && xs.len() == bs.len(),
+            "linear_heads arity"
+        );
+        let n = xs[0].rows();
+        let total: usize = ws.iter().map(|w| w.rows()).sum();
+        let y = self.alloc(&[n, total], "linear output");
+        let mut col = 0;
+        for ((x, w), b) in xs.iter().zip(ws).zip(bs) {
+            let (i, o) = (x.cols(), w.rows());
+            assert!(
+                x.rows() == n && w.cols() == i,
+                "linear_heads: x {:?}, w {:?}",
+                x.shape,
+                w.shape
+            );
+            let at = Place {
+                c: col,
+                ldc: Some(total),
+                ..Default::default()
+            };
+            let ep = Epilogue {
+                bias: Some(b),
+                ..Default::default()
+            };
+            self.gemm_ex((n, o, i), (x, (i, 1)), (w, (1, i)), &y, at, ep);
+            col += o;
+        }
+        y
+    }
+
+    /// Head j's gradients from column block j of dy in place; the bias gradients are one
+    /// column sum over all of dy (each column's sum does not depend on the others), each
+    /// head's columns then copied to its own tensor.
+    fn linear_heads_bwd(
+        &mut self,
+        xs: &[&GpuTensor],
+        ws: &[&GpuTensor],
+        dy: &GpuTensor,
+        dxs: Vec<DxInto<GpuTensor>>,
+    ) -> Vec<LinearGrads<GpuTensor>> {
+        assert!(
+            xs.len() == ws.len() && xs.len() == dxs.len(),
+            "linear_heads_backward arity"
+        );
+        let (n, total) = (dy.rows(), dy.cols());
+        assert_eq!(
+            ws.iter().map(|w| w.rows()).sum::<usize>(),
+            total,
+            "linear_heads: dy width"
+        );
+        let db_all = self.col_sums(dy, n, total);
+        let mut dests = std::mem::take(&mut self.grad_dests).into_iter();
+        let mut col = 0;
+        let mut out = Vec::with_capacity(xs.len());
+        for ((x, w), into) in xs.iter().zip(ws).zip(dxs) {
+            let (i, o) = (x.cols(), w.rows());
+            self.grad_dests = vec![dests.next().flatten(), dests.next().flatten()];
+            let (dx, dw, db) = self.with_dests(
+                &["linear dw", "bias gradient"],
+                |be| {
+                    let (need, acc) = into.split();
+                    let add = acc.is_some();
+                    let dx = be.dx_target(x, need, acc, "linear dx");
+                    if let Some(dx) = dx.as_ref() {
+                        let at = Place {
+                            a: col,
+                            ..Default::default()
+                        };
+                        let ep = Epilogue {
+                            accumulate: add,
+                            ..Default::default()
+                        };
+                        be.gemm_ex((n, i, o), (dy, (total, 1)), (w, (i, 1)), dx, at, ep);
+                    }
+                    let dw = be.alloc(&w.shape, "linear dw");
+                    let at = Place {
+                        a: col,
+                        ..Default::default()
+                    };
+                    let ep = Epilogue::default();
+                    be.gemm_ex((o, i, n), (dy, (1, total)), (x, (i, 1)), &dw, at, ep);
+                    let db = be.alloc(&[o], "bias gradient");
+                    let bytes = o as u64 * 4;
+                    let src = db_all.off + col as u64 * 4;
+                    be.copy_range(&db_all.buf, src, &db.buf, db.off, bytes);
+                    (dx, dw, db)
+                },
+                |r| vec![&mut r.1, &mut r.2],
+            );
+            out.push(LinearGrads {
+                dx,
+                dw,
+                db: Some(db),
+            });
+            col += o;
+        }
+        out
+    }
+}
+
+impl MatmulOps for GpuBackend {
+    fn linear_forward(&mut self, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>) -> GpuTensor {
+        self.linear_fwd(x, w, b, false)
+    }
+    fn linear_relu_forward(
+        &mut self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        b: Option<&GpuTensor>,
+    ) -> GpuTensor {
+        self.linear_fwd(x, w, b, true)
+    }
+    fn linear_backward_relu_input(
+        &mut self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        dy: &GpuTensor,
+        bias: bool,
+    ) -> LinearGrads<GpuTensor> {
+        let (dx, dw, db) = self.with_dests(
+            &["linear dw", "bias gradient"],
+            |be| be.linear_bwd_relu_input(x, w, dy, bias),
+            |r| std::iter::once(&mut r.1).chain(r.2.as_mut()).collect(),
+        );
+        LinearGrads { dx, dw, db }
+    }
+    fn linear_blocks_forward(&mut self, xs: &[&GpuTensor], w: &GpuTensor) -> Vec<GpuTensor> {
+        self.linear_blocks_fwd(xs, w)
+    }
+    fn linear_blocks_backward(
+        &mut self,
+        xs: &[&GpuTensor],
+        w: &GpuTensor,
+        dys: &[&GpuTensor],
+        dxs: Vec<DxInto<GpuTensor>>,
+    ) -> (Vec<Option<GpuTensor>>, GpuTensor) {
+        self.with_dests(
+            &["linear dw"],
+            |be| be.linear_blocks_bwd(xs, w, dys, dxs),
+            |r| vec![&mut r.1],
+        )
+    }
+    fn linear_heads_forward(
+        &mut self,
+        xs: &[&GpuTensor],
+        ws: &[&GpuTensor],
+        bs: &[&GpuTensor],
+    ) -> GpuTensor {
+        self.linear_heads_fwd(xs, ws, bs)
+    }
+    fn linear_heads_backward(
+        &mut self,
+        xs: &[&GpuTensor],
+        ws: &[&GpuTensor],
+        dy: &GpuTensor,
+        dxs: Vec<DxInto<GpuTensor>>,
+    ) -> Vec<LinearGrads<GpuTensor>> {
+        self.linear_heads_bwd(xs, ws, dy, dxs)
     }
     fn linear_backward(
         &mut self,

@@ -40,6 +40,10 @@ pub const GEMM_PARTIALS: u32 = 4;
 pub const GEMM_ROW_TILES: u32 = 8;
 pub const GEMM_A_ROWS: u32 = 16;
 pub const GEMM_K_RANGES: u32 = 32;
+/// Epilogue of the GEMM kernels: a fused ReLU, or the mask of a fused ReLU's backward (the
+/// output zeroed where the [M, N] mask bound at `bias` is ≤ 0).
+pub const GEMM_RELU: u32 = 64;
+pub const GEMM_RELU_MASK: u32 = 128;
 
 /// The constants the prelude declares, under the same names in WGSL.
 pub const SHARED_CONSTS: &[(&str, u32)] = &[
@@ -54,6 +58,8 @@ pub const SHARED_CONSTS: &[(&str, u32)] = &[
     ("GEMM_ROW_TILES", GEMM_ROW_TILES),
     ("GEMM_A_ROWS", GEMM_A_ROWS),
     ("GEMM_K_RANGES", GEMM_K_RANGES),
+    ("GEMM_RELU", GEMM_RELU),
+    ("GEMM_RELU_MASK", GEMM_RELU_MASK),
 ];
 
 /// The WGSL put before every shader: the shared constants and the flat-index helper.
