@@ -13,6 +13,7 @@
 pub mod cpu;
 pub mod gpu;
 mod ops;
+pub mod tables;
 
 pub use ops::{
     AdamOps, Backend, Conv1dOps, ElementwiseOps, LaneConvOps, LossOps, MatmulOps, NormOps,

@@ -6,6 +6,7 @@
 //! bound the model code takes. Code that calls ops on a concrete backend imports
 //! `crate::backend::prelude::*`.
 
+use super::tables::{LaneTables, TableLayout};
 use super::{
     AdamParams, AdamProposal, BackendCounters, Conv1dGrads, Csr, DxInto, GroupNormGrads,
     LaneConvGrads, LinearGrads, LossInputs, LossParams, UpdateCheck,
@@ -213,18 +214,32 @@ pub trait LaneConvOps: TensorOps {
         x: &Self::T,
         acc: Option<Self::T>,
     ) -> Self::T;
-    /// The relations of a batch for LaneConv, prepared once per batch: `rels[r]` is the CSR
-    /// of relation r (receiver rows, sender indices), `rels_t[r]` its transpose, over
-    /// `num_nodes` nodes, for LaneConvs `channels` wide. The CPU keeps the per-relation CSRs;
-    /// the GPU builds the sender-compacted stacked form (centre plus all relations in one CSR
+    /// What this backend's batch tables depend on besides the batch and the model config
+    /// (plain data, asked once and handed to the data workers, which build the tables with
+    /// the rest of each batch: `model::BatchTables`).
+    fn table_layout(&self) -> TableLayout;
+    /// The relations of a batch for LaneConv from their host form `tables` (built for this
+    /// backend's `table_layout`) and `views`, the uploaded views of `tables.lists(..)` in
+    /// that order (the batch's one upload holds them). The CPU keeps the per-relation CSRs;
+    /// the GPU's are the sender-compacted stacked form (centre plus all relations in one CSR
     /// over the rows each relation's senders need, see shaders/laneconv.wgsl).
+    fn lane_relations_from(&mut self, tables: &LaneTables, views: &[Self::I]) -> Self::R;
+    /// The relations of a batch for LaneConv, built here and uploaded in one write:
+    /// `rels[r]` is the CSR of relation r (receiver rows, sender indices), `rels_t[r]` its
+    /// transpose, over `num_nodes` nodes, for LaneConvs `channels` wide. A convenience for
+    /// tests and tools; training builds the tables on the data workers.
     fn lane_relations(
         &mut self,
         rels: &[Csr],
         rels_t: &[Csr],
         num_nodes: usize,
         channels: usize,
-    ) -> Self::R;
+    ) -> Self::R {
+        let layout = self.table_layout();
+        let tables = LaneTables::new(rels, rels_t, num_nodes, channels, &layout.lanes);
+        let (_, views) = self.upload_batch(&[], &tables.lists(rels, rels_t));
+        self.lane_relations_from(&tables, &views)
+    }
     /// LaneConv: y[M, C] = x·W₀ᵀ + Σ_r (A_r x)·W_rᵀ, with W₀ = ws[0] the centre weight and
     /// ws[r+1] the weight of relation r. Plain sums.
     fn lane_conv_forward(&mut self, x: &Self::T, ws: &[&Self::T], rels: &Self::R) -> Self::T;

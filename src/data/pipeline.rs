@@ -12,7 +12,9 @@ use super::augment::{rotate_scenario, rotation_angle};
 use super::batch::Batch;
 use super::cache::CacheSet;
 use super::Scenario;
+use crate::backend::tables::TableLayout;
 use crate::config::ModelConfig;
+use crate::model::BatchTables;
 use anyhow::Result;
 use std::borrow::Cow;
 use std::ops::Range;
@@ -109,19 +111,24 @@ pub struct Rotation {
     pub max_deg: f32,
 }
 
-/// A batch ready for the step, with the scenarios it was built from (inference needs them to
-/// map predictions to the world frame and for the ground truth).
+/// A batch ready for the step, with its device tables in host form (built here, on the
+/// worker, for the backend's `TableLayout`: the training thread only uploads them) and the
+/// scenarios it was built from (inference needs them to map predictions to the world frame
+/// and for the ground truth).
 pub struct Prepared<'a> {
     pub scenarios: Vec<Cow<'a, Scenario>>,
     pub batch: Batch,
+    pub tables: BatchTables,
 }
 
-/// The batch of scenarios `idx` of `set`, rotated by `rot` when given.
+/// The batch of scenarios `idx` of `set`, rotated by `rot` when given, with its tables for a
+/// backend of table layout `layout` (`LaneConvOps::table_layout`).
 pub fn prepare<'a, S: ScenarioSet + ?Sized>(
     set: &'a S,
     idx: &[usize],
     mc: &ModelConfig,
     rot: Option<Rotation>,
+    layout: &TableLayout,
 ) -> Result<Prepared<'a>> {
     let mut scenarios = idx
         .iter()
@@ -135,7 +142,12 @@ pub fn prepare<'a, S: ScenarioSet + ?Sized>(
     }
     let refs: Vec<&Scenario> = scenarios.iter().map(|s| s.as_ref()).collect();
     let batch = Batch::new(&refs, mc);
-    Ok(Prepared { scenarios, batch })
+    let tables = BatchTables::new(&batch, mc, layout);
+    Ok(Prepared {
+        scenarios,
+        batch,
+        tables,
+    })
 }
 
 /// Runs `produce(bi)` for every `bi` in `range` on `opts.workers` threads (worker k takes

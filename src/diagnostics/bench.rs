@@ -6,7 +6,7 @@ use crate::backend::{AdamParams, Backend, BackendCounters, FamilyCount};
 use crate::config::Config;
 use crate::data::batch::Batch;
 use crate::data::toy::toy_scenario;
-use crate::model::{loss_params, DevBatch, LaneGcn, ParamSet};
+use crate::model::{loss_params, BatchTables, DevBatch, LaneGcn, ParamSet};
 use anyhow::Result;
 use serde::Serialize;
 use std::path::PathBuf;
@@ -50,6 +50,9 @@ pub struct BenchReport {
     pub submissions_per_step: Option<f64>,
     pub blocking_readbacks_per_step: Option<f64>,
     pub upload_bytes_per_step: Option<f64>,
+    /// Host-to-device writes per step (the batch's one, and any dispatch parameters new
+    /// to the cache).
+    pub upload_writes_per_step: Option<f64>,
     pub bind_groups_created_per_step: Option<f64>,
     /// Host milliseconds per step inside the queue's submit calls and waiting for the device.
     pub host_submit_ms_per_step: Option<f64>,
@@ -113,6 +116,8 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
     let batch_size = scenarios.len();
     let refs: Vec<_> = scenarios.iter().collect();
     let b = Batch::new(&refs, &cfg.model);
+    // The batch's device tables, built as `train`'s data workers build them (off the step).
+    let tables = BatchTables::new(&b, &cfg.model, &be.table_layout());
     let mut model = LaneGcn::new(be, &cfg.model, &ps);
     let shapes: Vec<Vec<usize>> = model.params.iter().map(|p| be.shape(p).to_vec()).collect();
     let (mut m, mut v) = crate::model::adam_moments(be, &model, &shapes, None);
@@ -132,7 +137,7 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
     // the timed steps find the pool and the caches as a long run does.
     for _ in 0..3 {
         step += 1;
-        let bt = DevBatch::upload(be, &b, &cfg.model);
+        let bt = DevBatch::upload_tables(be, &b, &tables, &cfg.model);
         crate::model::train_step(
             be,
             &mut model,
@@ -153,8 +158,9 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
     for _ in 0..opt.steps.max(1) {
         step += 1;
         let t = Instant::now();
-        // As `train`: the batch's upload is part of the step.
-        let bt = DevBatch::upload(be, &b, &cfg.model);
+        // As `train`: the batch's upload is part of the step, its tables are not (the data
+        // workers built them).
+        let bt = DevBatch::upload_tables(be, &b, &tables, &cfg.model);
         let out = crate::model::train_step(
             be,
             &mut model,
@@ -177,7 +183,7 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
     let n_steps = opt.steps.max(1) as f64;
     let per: Option<BackendCounters> = before.zip(be.counters()).map(|(a, b)| b.delta(&a));
     let per_step = |f: &dyn Fn(&BackendCounters) -> f64| per.as_ref().map(|c| f(c) / n_steps);
-    let bt = DevBatch::upload(be, &b, &cfg.model);
+    let bt = DevBatch::upload_tables(be, &b, &tables, &cfg.model);
     // One profiled step: the same work, the backend synced at each stage boundary.
     let mut profiled = |be: &mut B, model: &mut LaneGcn<B>, out: &mut Vec<(String, f64)>| {
         step += 1;
@@ -244,6 +250,7 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
         submissions_per_step: per_step(&|c| c.submissions as f64),
         blocking_readbacks_per_step: per_step(&|c| c.blocking_waits as f64),
         upload_bytes_per_step: per_step(&|c| c.upload_bytes as f64),
+        upload_writes_per_step: per_step(&|c| c.upload_writes as f64),
         bind_groups_created_per_step: per_step(&|c| c.bind_groups_created as f64),
         host_submit_ms_per_step: per_step(&|c| c.submit_s * 1e3),
         host_wait_ms_per_step: per_step(&|c| c.wait_s * 1e3),
@@ -303,12 +310,14 @@ impl BenchReport {
         if self.copies_per_step.is_some() {
             s += &format!(
                 "per step: {} copies, {} clears, {} submissions, {} blocking read-backs, {} bytes \
-                 uploaded, {} bind groups created; host ms: submit {}, wait {}, other {}\n",
+                 uploaded in {} writes, {} bind groups created; host ms: submit {}, wait {}, \
+                 other {}\n",
                 f(self.copies_per_step),
                 f(self.clears_per_step),
                 f(self.submissions_per_step),
                 f(self.blocking_readbacks_per_step),
                 f(self.upload_bytes_per_step),
+                f(self.upload_writes_per_step),
                 f(self.bind_groups_created_per_step),
                 f(self.host_submit_ms_per_step),
                 f(self.host_wait_ms_per_step),
@@ -390,7 +399,8 @@ impl DataBench {
 }
 
 /// Prepares up to `max_batches` training batches of `set` (epoch 0's order, rotation
-/// augmentation as configured) through the pipeline and times them; nothing is trained.
+/// augmentation as configured), with the device tables a GPU run builds with each batch,
+/// through the pipeline and times them; nothing is trained.
 pub fn bench_data(
     set: &dyn crate::data::pipeline::ScenarioSet,
     cfg: &crate::config::Config,
@@ -399,6 +409,8 @@ pub fn bench_data(
     max_batches: Option<usize>,
 ) -> anyhow::Result<DataBench> {
     use crate::data::pipeline::{prepare, run_ordered, Rotation};
+    // The tables a GPU run's workers build with each batch (a typical desktop GPU's limits).
+    let layout = crate::diagnostics::memory::gpu_table_layout(Default::default());
     let bs = batch_size.max(1);
     let nb = max_batches.map_or(set.len() / bs, |m| m.min(set.len() / bs));
     let order = crate::run::order::epoch_order(set.len(), 0, 0);
@@ -415,7 +427,8 @@ pub fn bench_data(
                 slot0: 0,
                 max_deg: cfg.augment.rot_deg,
             };
-            prepare(set, &order[bi * bs..(bi + 1) * bs], &cfg.model, Some(rot)).map(|p| p.batch)
+            let idx = &order[bi * bs..(bi + 1) * bs];
+            prepare(set, idx, &cfg.model, Some(rot), &layout).map(|p| p.batch)
         },
         |_, b| b.map(|_| true),
     )?;

@@ -13,10 +13,11 @@
 //! start table) is left out, which is why the estimate falls a few percent short of the peaks
 //! (1–5% on lavapipe, `tests/gpu/gpu_memory.rs`).
 
-use crate::backend::gpu::{k_ranges, lane_plan, size_class};
+use crate::backend::gpu::size_class;
 use crate::backend::prelude::*;
+use crate::backend::tables::{LaneLayout, LaneTables, TableLayout};
 use crate::backend::{
-    AdamParams, Conv1dGrads, Csr, DxInto, GroupNormGrads, LaneConvGrads, LinearGrads, LossInputs,
+    AdamParams, Conv1dGrads, DxInto, GroupNormGrads, LaneConvGrads, LinearGrads, LossInputs,
     LossParams,
 };
 use crate::config::{LossConfig, ModelConfig};
@@ -87,6 +88,17 @@ pub struct Estimate {
     pub live_peak: u64,
     /// The most bytes the pool holds (`PoolStats::peak_held_bytes`): what the device must have.
     pub pool_peak: u64,
+}
+
+/// The batch tables' layout of a GPU of limits `lim` (as `GpuBackend::table_layout`).
+pub fn gpu_table_layout(lim: DeviceLimits) -> TableLayout {
+    TableLayout {
+        lanes: LaneLayout::Stacked {
+            max_binding: lim.max_binding,
+            budget: lim.budget,
+        },
+        f64_values: false,
+    }
 }
 
 /// The training step of `batch` on the shape-only backend.
@@ -185,11 +197,10 @@ pub struct MT {
 }
 
 /// The LaneConv relations as the GPU lays them out: per chunk of stacked weights, the rows of
-/// the stacked products and the number of dW partials; the index tables they hold.
+/// the stacked products and the number of dW partials (the tables are in the batch's buffer).
 #[derive(Clone)]
 pub struct MRels {
     chunks: Vec<(usize, usize, usize)>,
-    _tables: Vec<Rc<Buf>>,
 }
 
 struct Meta {
@@ -516,45 +527,25 @@ impl LaneConvOps for Meta {
             }
         }
     }
-    /// The stacked layout of `lane_relations_tables`: the centre and every non-empty relation,
-    /// each block the rows of its senders, as many blocks per chunk as fit one binding.
-    fn lane_relations(&mut self, rels: &[Csr], rels_t: &[Csr], n: usize, c: usize) -> MRels {
-        // The launcher's plan (`backend::gpu::lane_plan`): the same layout, chunks and K ranges.
-        let nonempty: Vec<bool> = rels.iter().map(|r| !r.idx.is_empty()).collect();
-        let plan = lane_plan(&nonempty, n, c, self.lim.max_binding, self.lim.budget);
-        let senders = |t: &Csr| t.offsets.windows(2).filter(|w| w[1] > w[0]).count();
-        // Rows of Z per stacked weight: every node in the dense layout, the senders in the
-        // compacted one.
-        let blocks: Vec<usize> = plan
-            .kept
+    fn table_layout(&self) -> TableLayout {
+        gpu_table_layout(self.lim)
+    }
+    /// The GPU's stacked tables (`gpu::lane_tables`, the launcher's chunks and K ranges),
+    /// held in the batch's one buffer (`upload_batch` counted them): per chunk its weights,
+    /// rows of Z and weight-gradient partials.
+    fn lane_relations_from(&mut self, tables: &LaneTables, _views: &[Rc<Buf>]) -> MRels {
+        let LaneTables::Stacked(t) = tables else {
+            panic!("memory estimate: relation tables built for another backend's layout")
+        };
+        let chunks = t
+            .chunks
             .iter()
-            .map(|&r| {
-                if r == 0 || plan.dense {
-                    n
-                } else {
-                    senders(&rels_t[r - 1])
-                }
+            .map(|ch| {
+                let parts = ch.compact.as_ref().map_or(0, |k| k.kranges.len() / 2);
+                (ch.ws.len(), ch.rows, parts)
             })
             .collect();
-        let nnz: usize = rels.iter().map(|r| r.idx.len()).sum();
-        let mut chunks = Vec::new();
-        let mut tables = Vec::new();
-        for b in blocks.chunks(plan.per_chunk) {
-            let rows: usize = b.iter().sum();
-            let ranges = if plan.dense {
-                0
-            } else {
-                k_ranges(b, plan.max_parts).1
-            };
-            chunks.push((b.len(), rows, ranges));
-            // Row map, forward and backward CSRs, sender map, tiles and K ranges (u32 each).
-            let words = 4 * rows + 3 * (n + 1) + 2 * nnz + 3 * rows.div_ceil(64) + 2 * ranges;
-            tables.push(self.buf(words as u64 * 4, false));
-        }
-        MRels {
-            chunks,
-            _tables: tables,
-        }
+        MRels { chunks }
     }
     fn lane_conv_forward(&mut self, x: &MT, ws: &[&MT], rels: &MRels) -> MT {
         let (m, c) = (Self::rows(x), Self::cols(x));

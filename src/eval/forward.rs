@@ -9,7 +9,7 @@ use crate::data::pipeline::{prepare, run_ordered, PipelineOptions, ScenarioSet};
 use crate::data::Scenario;
 use crate::eval::metrics::{softmax, AgentPred, MetricSums, Metrics};
 use crate::loss::loss_from_terms;
-use crate::model::{loss_params, DevBatch, LaneGcn};
+use crate::model::{loss_params, BatchTables, DevBatch, LaneGcn};
 
 /// The host outputs of one forwarded batch.
 pub struct BatchOutput<'a> {
@@ -37,7 +37,7 @@ pub fn forward_batches<'a, B: Backend>(
     for chunk in scenarios.chunks(batch_size.max(1)) {
         let refs: Vec<&Scenario> = chunk.iter().collect();
         let batch = Batch::new(&refs, &cfg.model);
-        let (off, cls, loss) = forward_one(be, model, cfg, &batch, with_loss);
+        let (off, cls, loss) = forward_one(be, model, cfg, &batch, None, with_loss);
         each(BatchOutput {
             scenarios: refs,
             off,
@@ -47,17 +47,22 @@ pub fn forward_batches<'a, B: Backend>(
     }
 }
 
-/// The forward of one batch: (regression offsets, mode scores, loss when asked for).
+/// The forward of one batch, its tables prepared or (None) built here: (regression
+/// offsets, mode scores, loss when asked for).
 fn forward_one<B: Backend>(
     be: &mut B,
     model: &LaneGcn<B>,
     cfg: &Config,
     batch: &Batch,
+    tables: Option<&BatchTables>,
     with_loss: bool,
 ) -> (Vec<f32>, Vec<f32>, Option<f64>) {
     let mc = &cfg.model;
     let lp = loss_params(mc, &cfg.loss);
-    let bt = DevBatch::upload(be, batch, mc);
+    let bt = match tables {
+        Some(t) => DevBatch::upload_tables(be, batch, t, mc),
+        None => DevBatch::upload(be, batch, mc),
+    };
     let fw = model.forward(be, &bt);
     let loss = with_loss.then(|| {
         let (terms, _, _) = be.pred_loss(fw.tape.val(fw.off), fw.tape.val(fw.cls), &bt.loss, &lp);
@@ -131,9 +136,11 @@ fn forward_set_until<B: Backend>(
 ) -> anyhow::Result<bool> {
     let bs = batch_size.max(1);
     let n = set.len();
+    // The workers build each batch's device tables for this backend.
+    let layout = be.table_layout();
     let produce = |bi: usize| {
         let idx: Vec<usize> = (bi * bs..((bi + 1) * bs).min(n)).collect();
-        prepare(set, &idx, &cfg.model, None)
+        prepare(set, &idx, &cfg.model, None, &layout)
     };
     let mut done = true;
     run_ordered(0..n.div_ceil(bs), pipe, produce, |_, p| {
@@ -142,7 +149,7 @@ fn forward_set_until<B: Backend>(
             return Ok(false);
         }
         let p = p?;
-        let (off, cls, loss) = forward_one(be, model, cfg, &p.batch, with_loss);
+        let (off, cls, loss) = forward_one(be, model, cfg, &p.batch, Some(&p.tables), with_loss);
         let refs: Vec<&Scenario> = p.scenarios.iter().map(|s| s.as_ref()).collect();
         each(
             &refs,

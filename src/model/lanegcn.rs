@@ -1,9 +1,10 @@
 //! LaneGCN forward pass, written once against `Backend` and read as the spec reads:
 //! ActorNet → MapNet → A2M → M2M → M2A → A2A → PredNet. The backward is the tape's.
 
+use super::batch_tables::{BatchTables, PairIdx};
 use super::params::{arena_order, relation_keys, ParamSet};
 use super::tape::{DevCsr, Tape, Var};
-use crate::backend::{Backend, Csr, LossInputs, LossParams};
+use crate::backend::{Backend, LossInputs, LossParams};
 use crate::config::{LossConfig, ModelConfig};
 use crate::data::batch::{Batch, Pairs};
 
@@ -50,96 +51,19 @@ pub struct DevBatch<B: Backend> {
     pub loss: LossInputs<B::T>,
 }
 
-/// Index lists queued for the batch's one upload (`TensorOps::upload_batch`), by position.
-#[derive(Default)]
-struct IdxQueue(Vec<Vec<u32>>);
-
-impl IdxQueue {
-    fn push(&mut self, v: Vec<u32>) -> usize {
-        self.0.push(v);
-        self.0.len() - 1
-    }
-    fn csr(&mut self, c: Csr) -> (usize, usize, usize) {
-        (self.push(c.offsets), self.push(c.idx), c.rows)
-    }
-}
-
 fn dev_csr<B: Backend>(up: &[B::I], (o, i, rows): (usize, usize, usize)) -> DevCsr<B> {
     (up[o].clone(), up[i].clone(), rows)
 }
 
-/// The rows of `by` (a CSR over all targets or contexts) that hold at least one pair: their
-/// ids, the selection CSR (row k → [id k]), its transpose over all `by.rows`, the CSR
-/// restricted to those rows, and each original row's position among them.
-fn compact(by: &Csr) -> (Csr, Csr, Csr, Vec<u32>) {
-    let active: Vec<u32> = (0..by.rows as u32)
-        .filter(|&r| by.offsets[r as usize + 1] > by.offsets[r as usize])
-        .collect();
-    let mut pos = vec![u32::MAX; by.rows];
-    for (k, &r) in active.iter().enumerate() {
-        pos[r as usize] = k as u32;
-    }
-    let sel = Csr {
-        rows: active.len(),
-        offsets: (0..=active.len() as u32).collect(),
-        idx: active.clone(),
-    };
-    let sel_t = sel.transpose(by.rows);
-    let mut offsets = vec![0u32];
-    let mut idx = Vec::with_capacity(by.idx.len());
-    for &r in &active {
-        let r = r as usize;
-        idx.extend_from_slice(&by.idx[by.offsets[r] as usize..by.offsets[r + 1] as usize]);
-        offsets.push(idx.len() as u32);
-    }
-    let restricted = Csr {
-        rows: active.len(),
-        offsets,
-        idx,
-    };
-    (sel, sel_t, restricted, pos)
-}
-
-/// The index lists of a pair set, queued in `q`: (tgt, ctx, the seven CSRs in `DevPairs`'s
-/// order).
-type PairIdx = (usize, usize, [(usize, usize, usize); 7]);
-
-fn queue_pairs(q: &mut IdxQueue, p: &Pairs) -> PairIdx {
-    let n = p.len();
-    let (sel_tgt, sel_tgt_t, by_tgt, tpos) = compact(&p.by_tgt);
-    let (sel_ctx, sel_ctx_t, by_ctx, cpos) = compact(&p.by_ctx);
-    let tgt: Vec<u32> = p.tgt.iter().map(|&t| tpos[t as usize]).collect();
-    let ctx: Vec<u32> = p.ctx.iter().map(|&c| cpos[c as usize]).collect();
-    let gather = Csr {
-        rows: n,
-        offsets: (0..=n as u32).collect(),
-        idx: tgt.clone(),
-    };
-    (
-        q.push(tgt),
-        q.push(ctx),
-        [
-            q.csr(sel_tgt),
-            q.csr(sel_tgt_t),
-            q.csr(sel_ctx),
-            q.csr(sel_ctx_t),
-            q.csr(by_tgt),
-            q.csr(by_ctx),
-            q.csr(gather),
-        ],
-    )
-}
-
 fn dev_pairs<B: Backend>(
-    be: &mut B,
     p: &Pairs,
+    dist: B::T,
     up: &[B::I],
     (tgt, ctx, c): PairIdx,
 ) -> DevPairs<B> {
-    let n = p.len();
     DevPairs {
-        num: n,
-        dist: be.upload_f64(&p.dist, &[n, 2]),
+        num: p.len(),
+        dist,
         tgt: up[tgt].clone(),
         ctx: up[ctx].clone(),
         sel_tgt: dev_csr::<B>(up, c[0]),
@@ -153,32 +77,76 @@ fn dev_pairs<B: Backend>(
 }
 
 impl<B: Backend> DevBatch<B> {
-    /// The batch on the backend: its features, ground truth and index lists in one upload
-    /// (`TensorOps::upload_batch`), the LaneConv relations in the backend's form.
+    /// The batch on the backend, its tables built here (`BatchTables::new`) and uploaded
+    /// with it: a convenience for tests and tools. Training, evaluation and the bench build
+    /// the tables on the data workers and call `upload_tables`.
     pub fn upload(be: &mut B, b: &Batch, cfg: &ModelConfig) -> Self {
+        let tables = BatchTables::new(b, cfg, &be.table_layout());
+        Self::upload_tables(be, b, &tables, cfg)
+    }
+
+    /// The batch on the backend with its prepared tables: features, ground truth, pair
+    /// distances, the pairs' index lists and the LaneConv tables in one upload
+    /// (`TensorOps::upload_batch`: one write on the GPU), the relations as views of it.
+    pub fn upload_tables(be: &mut B, b: &Batch, tables: &BatchTables, cfg: &ModelConfig) -> Self {
+        assert_eq!(
+            tables.layout,
+            be.table_layout(),
+            "batch tables built for another table layout than {}'s",
+            be.name()
+        );
         let (n, m) = (b.num_actors(), b.num_nodes());
         let t = cfg.obs_steps;
         let tp = cfg.pred_steps;
-        let rels = be.lane_relations(&b.relations, &b.relations_t, m, cfg.channels);
-        let mut q = IdxQueue::default();
-        let pairs = [&b.a2m, &b.m2a, &b.a2a].map(|p| queue_pairs(&mut q, p));
-        let tensors: [(&[f32], &[usize]); 9] = [
-            (&b.actor_feats, &[n, t, 3]),
-            (&b.actor_ctrs, &[n, 2]),
-            (&b.node_ctrs, &[m, 2]),
-            (&b.node_feats, &[m, 2]),
-            (&b.node_meta, &[m, 4]),
-            (&b.actor_ctrs, &[n, 2]),
-            (&b.frames, &[n, 6]),
-            (&b.gt, &[n, tp, 2]),
-            (&b.has, &[n, tp]),
+        let sizes = [&b.a2m, &b.m2a, &b.a2a].map(|p| [p.len(), 2]);
+        let shapes: [&[usize]; 9] = [
+            &[n, t, 3],
+            &[n, 2],
+            &[m, 2],
+            &[m, 2],
+            &[m, 4],
+            &[n, 2],
+            &[n, 6],
+            &[n, tp, 2],
+            &[n, tp],
         ];
-        let idx: Vec<&[u32]> = q.0.iter().map(|v| v.as_slice()).collect();
-        let (ts, up) = be.upload_batch(&tensors, &idx);
+        let data: [&[f32]; 9] = [
+            &b.actor_feats,
+            &b.actor_ctrs,
+            &b.node_ctrs,
+            &b.node_feats,
+            &b.node_meta,
+            &b.actor_ctrs,
+            &b.frames,
+            &b.gt,
+            &b.has,
+        ];
+        let mut tensors: Vec<(&[f32], &[usize])> = data.into_iter().zip(shapes).collect();
+        if let Some(d) = &tables.dist {
+            tensors.extend(
+                d.iter()
+                    .map(|v| v.as_slice())
+                    .zip(sizes.iter().map(|s| &s[..])),
+            );
+        }
+        let (idx, lanes_at) = tables.lists(b);
+        let (mut ts, up) = be.upload_batch(&tensors, &idx);
+        let rels = be.lane_relations_from(&tables.lanes, &up[lanes_at..]);
+        // An f64 backend keeps the distances whole (the CPU: there is no device write to save).
+        let dists: Vec<B::T> = match tables.dist {
+            Some(_) => ts.split_off(9),
+            None => [&b.a2m, &b.m2a, &b.a2a]
+                .iter()
+                .zip(&sizes)
+                .map(|(p, s)| be.upload_f64(&p.dist, s))
+                .collect(),
+        };
+        let [d_a2m, d_m2a, d_a2a]: [B::T; 3] = dists
+            .try_into()
+            .unwrap_or_else(|_| unreachable!("three pair distances"));
         let [actor_feats, actor_ctrs, node_ctrs, node_feats, node_meta, ctrs, frames, gt, has]: [B::T; 9] =
             ts.try_into().unwrap_or_else(|_| unreachable!("nine tensors uploaded"));
-        let [a2m, m2a, a2a] = [(&b.a2m, pairs[0]), (&b.m2a, pairs[1]), (&b.a2a, pairs[2])]
-            .map(|(p, ids)| dev_pairs(be, p, &up, ids));
+        let pi = tables.pairs;
         DevBatch {
             num_actors: n,
             num_nodes: m,
@@ -188,9 +156,9 @@ impl<B: Backend> DevBatch<B> {
             node_feats,
             node_meta,
             rels,
-            a2m,
-            m2a,
-            a2a,
+            a2m: dev_pairs(&b.a2m, d_a2m, &up, pi[0]),
+            m2a: dev_pairs(&b.m2a, d_m2a, &up, pi[1]),
+            a2a: dev_pairs(&b.a2a, d_a2a, &up, pi[2]),
             loss: LossInputs {
                 ctrs,
                 frames,

@@ -10,7 +10,7 @@ use crate::dist::{self, Collective, Single};
 use crate::eval::forward::validate;
 use crate::eval::metrics::Metrics;
 use crate::model::checkpoint::{Checkpoint, Progress};
-use crate::model::{DevBatch, LaneGcn, ParamSet};
+use crate::model::{BatchTables, DevBatch, LaneGcn, ParamSet};
 use crate::run::guard::guarded;
 use anyhow::{bail, Context, Result};
 use std::io::Write;
@@ -527,6 +527,9 @@ impl<'a, B: Backend> Run<'a, B> {
         let mut seen = 0usize;
         let (mc, max_deg) = (&self.cfg.model, self.cfg.augment.rot_deg);
         let sh = self.share.clone();
+        // The backend's table layout, asked once: the workers build each batch's device
+        // tables with it, so the step only uploads.
+        let layout = be.table_layout();
         // This rank's share of batch bi of the epoch, built by the pipeline's workers ahead of
         // its step; the rotation angles depend on (seed, epoch, bi, global slot) only, so
         // resuming draws the same ones, whatever the number of ranks.
@@ -539,7 +542,7 @@ impl<'a, B: Backend> Run<'a, B> {
                 max_deg,
             };
             let idx = &order[bi * bs + sh.start..bi * bs + sh.end];
-            prepare(train, idx, mc, Some(rot)).map(|p| p.batch)
+            prepare(train, idx, mc, Some(rot), &layout).map(|p| (p.batch, p.tables))
         };
         let mut finished = true;
         run_ordered(self.prog.batch..nb, pipe, produce, |bi, batch| {
@@ -554,9 +557,9 @@ impl<'a, B: Backend> Run<'a, B> {
                 finished = false;
                 return Ok(false);
             }
-            let batch =
+            let (batch, tables) =
                 batch.with_context(|| format!("preparing batch {bi} of epoch {}", epoch + 1))?;
-            let Some(st) = self.step(be, &batch, nb)? else {
+            let Some(st) = self.step(be, &batch, &tables, nb)? else {
                 return Ok(true);
             };
             seen += bs;
@@ -593,7 +596,13 @@ impl<'a, B: Backend> Run<'a, B> {
 
     /// Forward, backward and Adam on the batch `prog.batch` of the epoch (one transaction,
     /// `model::step`); `None` when a non-finite loss, gradient or update skipped it.
-    fn step(&mut self, be: &mut B, batch: &Batch, nb: usize) -> Result<Option<Step>> {
+    fn step(
+        &mut self,
+        be: &mut B,
+        batch: &Batch,
+        tables: &BatchTables,
+        nb: usize,
+    ) -> Result<Option<Step>> {
         let (cfg, epoch, bi) = (self.cfg, self.prog.epoch, self.prog.batch);
         // The reference advances the epoch counter before the step and sets lr from it.
         let epoch_f = epoch as f32 + (bi + 1) as f32 / nb as f32;
@@ -609,7 +618,7 @@ impl<'a, B: Backend> Run<'a, B> {
         // A device fault inside the step becomes an error; the parameters are untouched (the
         // update is taken only at the end) and the checkpoints on disk are complete files.
         let out = guarded(|| {
-            let bt = DevBatch::upload(be, batch, &cfg.model);
+            let bt = DevBatch::upload_tables(be, batch, tables, &cfg.model);
             crate::model::train_step(be, model, m, v, &bt, &cfg.loss, &ap, coll)
         })
         .map_err(|e| {

@@ -118,3 +118,56 @@ pub fn adapter(name: &str, pci: &str, software: bool) -> lanegcn::backend::gpu::
         timestamp_query: true,
     }
 }
+
+/// An FNV-1a digest of the state after one `train_step` (upload, loss, gradients, the
+/// non-finite guard and Adam) of `cfg` from `ParamSet::init(cfg, 7)` on `batch`, the batch
+/// put on the backend by `upload`: the parameters, both moments and the loss terms, bit for
+/// bit. Two ways of uploading the same batch give the same digest only if the step is
+/// bit-identical.
+#[allow(dead_code)]
+pub fn step_digest<B: lanegcn::backend::Backend>(
+    be: &mut B,
+    cfg: &ModelConfig,
+    batch: &lanegcn::data::batch::Batch,
+    upload: impl FnOnce(&mut B, &lanegcn::data::batch::Batch) -> lanegcn::model::DevBatch<B>,
+) -> u64 {
+    use lanegcn::model::{adam_moments, train_step, LaneGcn};
+    let ps = ParamSet::init(cfg, 7);
+    let mut model = LaneGcn::new(be, cfg, &ps);
+    let (mut m, mut v) = adam_moments(be, &model, &ps.shapes, None);
+    let bt = upload(be, batch);
+    let ap = lanegcn::backend::AdamParams {
+        lr: 1e-3,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        step: 1,
+    };
+    let lc = lanegcn::config::LossConfig::default();
+    let out = train_step(
+        be,
+        &mut model,
+        &mut m,
+        &mut v,
+        &bt,
+        &lc,
+        &ap,
+        &lanegcn::dist::Single,
+    );
+    assert!(out.rejected.is_none(), "step rejected: {:?}", out.rejected);
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    let mut eat = |w: u64| {
+        for b in w.to_le_bytes() {
+            h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    for t in out.terms {
+        eat(t.to_bits());
+    }
+    for t in model.params.iter().chain(&m).chain(&v) {
+        for x in be.download(t) {
+            eat(x.to_bits() as u64);
+        }
+    }
+    h
+}

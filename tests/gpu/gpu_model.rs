@@ -17,11 +17,12 @@ use crate::common;
 use common::gpu;
 use lanegcn::backend::cpu::CpuBackend;
 use lanegcn::backend::gpu::NormChoice;
+use lanegcn::backend::LaneConvOps;
 use lanegcn::backend::{AdamParams, Backend};
 use lanegcn::config::{LossConfig, ModelConfig};
 use lanegcn::data::batch::Batch;
 use lanegcn::data::toy::toy_scenario;
-use lanegcn::model::{DevBatch, LaneGcn, ParamSet};
+use lanegcn::model::{BatchTables, DevBatch, LaneGcn, ParamSet};
 
 const LR: f32 = 1e-3;
 
@@ -313,4 +314,75 @@ fn gpu_resume_is_bit_identical() {
     }
     let _ = std::fs::remove_dir_all(full_dir);
     let _ = std::fs::remove_dir_all(dir);
+}
+
+/// The batch's tables built on another thread, as the data workers build them, and uploaded
+/// in one write give the step of the inline upload (`DevBatch::upload`) bit for bit, in the
+/// dense (tiny, 8 channels) and the sender-compacted (default, 128 channels) LaneConv layouts.
+#[test]
+fn training_step_with_worker_built_tables_is_bit_identical() {
+    for (name, cfg) in [
+        ("tiny", ModelConfig::tiny()),
+        ("default", ModelConfig::default()),
+    ] {
+        let b = batch(&cfg, &[11, 12], 6, 6, 10);
+        let mut g = gpu();
+        let inline = common::step_digest(&mut g, &cfg, &b, |be, b| DevBatch::upload(be, b, &cfg));
+        let layout = g.table_layout();
+        let tables = std::thread::scope(|s| {
+            s.spawn(|| BatchTables::new(&b, &cfg, &layout))
+                .join()
+                .unwrap()
+        });
+        let worker = common::step_digest(&mut g, &cfg, &b, |be, b| {
+            DevBatch::upload_tables(be, b, &tables, &cfg)
+        });
+        eprintln!("{name}: step digest {inline:016x}");
+        assert_eq!(
+            inline, worker,
+            "{name}: the worker-built tables change the step"
+        );
+    }
+}
+
+/// A batch, its LaneConv tables and pair distances included, goes to the GPU in one write;
+/// a repeated step of the same batch writes nothing else (the dispatch parameters are cached).
+#[test]
+fn a_batch_is_one_write_and_a_repeated_step_writes_only_it() {
+    let cfg = ModelConfig::default();
+    let b = batch(&cfg, &[11, 12], 6, 6, 10);
+    let mut g = gpu();
+    let tables = BatchTables::new(&b, &cfg, &g.table_layout());
+    let ps = ParamSet::init(&cfg, 7);
+    let mut model = LaneGcn::new(&mut g, &cfg, &ps);
+    let (mut m, mut v) = lanegcn::model::adam_moments(&mut g, &model, &ps.shapes, None);
+    let ap = AdamParams {
+        lr: 1e-9,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        step: 1,
+    };
+    let writes = |g: &lanegcn::backend::gpu::GpuBackend| g.counters().upload_writes;
+    for step in 0..2 {
+        let w0 = writes(&g);
+        let bt = DevBatch::upload_tables(&mut g, &b, &tables, &cfg);
+        assert_eq!(writes(&g) - w0, 1, "the batch's upload took several writes");
+        let out = lanegcn::model::train_step(
+            &mut g,
+            &mut model,
+            &mut m,
+            &mut v,
+            &bt,
+            &LossConfig::default(),
+            &ap,
+            &lanegcn::dist::Single,
+        );
+        assert!(out.rejected.is_none());
+        let w = writes(&g) - w0;
+        eprintln!("step {step}: {w} upload writes");
+        if step == 1 {
+            assert_eq!(w, 1, "a repeated step wrote more than its batch");
+        }
+    }
 }

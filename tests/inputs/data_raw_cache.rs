@@ -38,7 +38,8 @@ fn batches(set: &dyn ScenarioSet, cfg: &Config, bs: usize) -> Vec<String> {
                 max_deg: cfg.augment.rot_deg,
             };
             let idx = &order[bi * bs..((bi + 1) * bs).min(set.len())];
-            prepare(set, idx, &cfg.model, Some(rot)).map(|p| format!("{:?}", p.batch))
+            let layout = lanegcn::diagnostics::memory::gpu_table_layout(Default::default());
+            prepare(set, idx, &cfg.model, Some(rot), &layout).map(|p| format!("{:?}", p.batch))
         },
         |_, b| {
             out.push(b?);

@@ -47,7 +47,10 @@ fn epoch_batches(
                 slot0: 0,
                 max_deg: cfg.augment.rot_deg,
             };
-            prepare(set, &order[bi * bs..(bi + 1) * bs], &cfg.model, Some(rot)).map(|p| p.batch)
+            // With a GPU's device tables: they too are a function of the batch alone.
+            let layout = lanegcn::diagnostics::memory::gpu_table_layout(Default::default());
+            let idx = &order[bi * bs..(bi + 1) * bs];
+            prepare(set, idx, &cfg.model, Some(rot), &layout).map(|p| (p.batch, p.tables))
         },
         |bi, b| {
             assert_eq!(bi, out.len());

@@ -8,9 +8,10 @@
 use super::elementwise::{add_to_acc, dx_as_asked};
 use super::matmul::strided_gemm_seq;
 use super::tensor::{row_chunk, scratch, vec_written};
-use super::{CpuBackend, CpuRels};
+use super::{CpuBackend, CpuCsr, CpuRels};
 use super::{Real, Tensor};
-use crate::backend::{Csr, LaneConvOps, TensorOps};
+use crate::backend::tables::{LaneLayout, LaneTables, TableLayout};
+use crate::backend::LaneConvOps;
 use crate::backend::{DxInto, LaneConvGrads};
 use rayon::prelude::*;
 
@@ -276,17 +277,26 @@ impl<R: Real> LaneConvOps for CpuBackend<R> {
     ) -> Tensor<R> {
         csr_gather_sum(offsets, idx, rows, x, acc)
     }
-    fn lane_relations(
-        &mut self,
-        rels: &[Csr],
-        rels_t: &[Csr],
-        _num_nodes: usize,
-        _channels: usize,
-    ) -> CpuRels {
-        let up = |be: &mut Self, c: &Csr| (be.upload_idx(&c.offsets), be.upload_idx(&c.idx));
+    fn table_layout(&self) -> TableLayout {
+        TableLayout {
+            lanes: LaneLayout::Csr,
+            f64_values: std::mem::size_of::<R>() > 4,
+        }
+    }
+    /// The per-relation CSRs and their transposes, as the batch's upload holds them.
+    fn lane_relations_from(&mut self, tables: &LaneTables, views: &[Self::I]) -> CpuRels {
+        assert!(
+            matches!(tables, LaneTables::Csr) && views.len().is_multiple_of(4),
+            "CPU LaneConv: relation tables built for another backend's layout"
+        );
+        let csrs: Vec<CpuCsr> = views
+            .chunks(2)
+            .map(|p| (p[0].clone(), p[1].clone()))
+            .collect();
+        let (fwd, bwd) = csrs.split_at(csrs.len() / 2);
         CpuRels {
-            fwd: rels.iter().map(|c| up(self, c)).collect(),
-            bwd: rels_t.iter().map(|c| up(self, c)).collect(),
+            fwd: fwd.to_vec(),
+            bwd: bwd.to_vec(),
         }
     }
     fn lane_conv_forward(&mut self, x: &Tensor<R>, ws: &[&Tensor<R>], rels: &CpuRels) -> Tensor<R> {

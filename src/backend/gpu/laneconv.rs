@@ -4,13 +4,13 @@
 //! products of every sender with its relation's weight (one GEMM), then y as a CSR gather-sum
 //! of Z; the backward is the same gather over the transposed CSR (no scatter, no atomics).
 //!
-//! Design rule: the relation tables are built once per batch on the CPU (`lane_relations`),
+//! Design rule: the relation tables are built once per batch on the host, by the data workers
+//! (lane_tables.rs), and arrive as views of the batch's one upload (`lane_relations_from`),
 //! in chunks of relations so Z and the weight-gradient partials fit one binding. Models of
 //! C ≥ GEMM_TN channels use the sender-compacted layout (one Z row per sender of each
 //! relation, grouped GEMMs over row tiles and K ranges); narrower models the dense layout (an
 //! N × g·C product), since a grouped product would fill only C of the GEMM's tile columns.
 
-use super::lane_plan::{k_ranges, lane_plan};
 use super::matmul::MatmulParams;
 use super::matmul::GEMM_REDUCE_GROUPED;
 use super::runtime::{GpuBackend, GpuIdx, GpuTensor};
@@ -19,7 +19,7 @@ use super::shader::{
 };
 use super::tensor::span_of;
 use crate::backend::prelude::*;
-use crate::backend::Csr;
+use crate::backend::tables::{LaneLayout, LaneTables, TableLayout};
 use crate::backend::{DxInto, LaneConvGrads};
 
 params!(LaneconvParams for Laneconv {
@@ -44,12 +44,6 @@ pub struct GpuRels {
     /// Weights of the LaneConv: the centre plus one per relation.
     weights: usize,
     chunks: Vec<RelChunk>,
-}
-
-/// Row u of relation r ≥ 1 of `cs` (the relations' CSRs, or their transposes).
-fn rel_row(r: usize, cs: &[Csr], u: usize) -> &[u32] {
-    let c = &cs[r - 1];
-    &c.idx[c.offsets[u] as usize..c.offsets[u + 1] as usize]
 }
 
 /// One chunk of relations, in one of two layouts of the products Z (rows of C):
@@ -104,133 +98,6 @@ impl GpuRels {
 }
 
 impl GpuBackend {
-    /// The sender-compacted layout of a chunk of relations (see `RelChunk`) for c channels,
-    /// with at most `max_parts` weight-gradient partials.
-    fn compact_chunk(
-        &mut self,
-        ws: &[usize],
-        rels: &[Csr],
-        rels_t: &[Csr],
-        n: usize,
-        (c, max_parts): (usize, usize),
-    ) -> RelChunk {
-        // Compact rows: block j = the senders of relation ws[j] (nodes with a receiver).
-        let mut ridx: Vec<u32> = Vec::new();
-        let mut starts = Vec::new();
-        // pos[j][v]: compact row of node v in block j (u32::MAX: not a sender).
-        let mut pos = vec![vec![u32::MAX; n]; ws.len()];
-        for (j, &r) in ws.iter().enumerate() {
-            starts.push(ridx.len());
-            for (v, p) in pos[j].iter_mut().enumerate() {
-                if r == 0 || !rel_row(r, rels_t, v).is_empty() {
-                    *p = ridx.len() as u32;
-                    ridx.push(v as u32);
-                }
-            }
-        }
-        let rows = ridx.len();
-        starts.push(rows);
-        // Row tiles of the GEMM's tile height within each block.
-        let mut tiles = Vec::new();
-        for j in 0..ws.len() {
-            for t0 in (starts[j]..starts[j + 1]).step_by(GEMM_TM as usize) {
-                tiles.extend([t0, starts[j + 1], j * c * c].map(|v| v as u32));
-            }
-        }
-        // K ranges of dW, their partials within one binding (`k_ranges`).
-        let blocks: Vec<usize> = (0..ws.len()).map(|j| starts[j + 1] - starts[j]).collect();
-        let (kch, _) = k_ranges(&blocks, max_parts);
-        let (mut kr, mut ks) = (Vec::new(), vec![0u32]);
-        for j in 0..ws.len() {
-            for k0 in (starts[j]..starts[j + 1]).step_by(kch) {
-                kr.extend([k0 as u32, (k0 + kch).min(starts[j + 1]) as u32]);
-            }
-            ks.push((kr.len() / 2) as u32);
-        }
-        // Forward: row u lists its senders' compact rows, relation by relation in order.
-        let (mut fo, mut fi) = (vec![0u32], Vec::new());
-        for u in 0..n {
-            for (j, &r) in ws.iter().enumerate() {
-                if r == 0 {
-                    fi.push(pos[j][u]);
-                } else {
-                    fi.extend(rel_row(r, rels, u).iter().map(|&v| pos[j][v as usize]));
-                }
-            }
-            fo.push(fi.len() as u32);
-        }
-        // Backward: compact row (j, v) lists the receivers of v in relation ws[j].
-        let (mut bo, mut bi) = (vec![0u32], Vec::new());
-        for (j, &r) in ws.iter().enumerate() {
-            for &v in &ridx[starts[j]..starts[j + 1]] {
-                if r == 0 {
-                    bi.push(v);
-                } else {
-                    bi.extend_from_slice(rel_row(r, rels_t, v as usize));
-                }
-                bo.push(bi.len() as u32);
-            }
-        }
-        // dx: node v gathers its compact rows, block by block.
-        let (mut so, mut si) = (vec![0u32], Vec::new());
-        for v in 0..n {
-            si.extend(pos.iter().map(|p| p[v]).filter(|&q| q != u32::MAX));
-            so.push(si.len() as u32);
-        }
-        let compact = Compact {
-            ridx: self.upload_u32(&ridx),
-            n_tiles: tiles.len() / 3,
-            tiles: self.upload_u32(&tiles),
-            n_kranges: kr.len() / 2,
-            kranges: self.upload_u32(&kr),
-            kstart: self.upload_u32(&ks),
-            smap: (self.upload_u32(&so), self.upload_u32(&si)),
-        };
-        RelChunk {
-            ws: ws.to_vec(),
-            rows,
-            fwd: (self.upload_u32(&fo), self.upload_u32(&fi)),
-            bwd: (self.upload_u32(&bo), self.upload_u32(&bi)),
-            compact: Some(compact),
-        }
-    }
-
-    /// The dense layout of a chunk of relations (see `RelChunk`): Z row v·g + j.
-    fn dense_chunk(&mut self, ws: &[usize], rels: &[Csr], rels_t: &[Csr], n: usize) -> RelChunk {
-        let gc = ws.len() as u32;
-        // Forward: row u lists (v·gc + j) over the chunk's relations j, in order.
-        let (mut fo, mut fi) = (vec![0u32], Vec::new());
-        for u in 0..n {
-            for (j, &r) in ws.iter().enumerate() {
-                if r == 0 {
-                    fi.push(u as u32 * gc + j as u32);
-                } else {
-                    fi.extend(rel_row(r, rels, u).iter().map(|&v| v * gc + j as u32));
-                }
-            }
-            fo.push(fi.len() as u32);
-        }
-        // Backward: row (v·gc + j) lists the receivers u of v in relation ws[j].
-        let (mut bo, mut bi) = (vec![0u32], Vec::new());
-        for v in 0..n {
-            for &r in ws {
-                if r == 0 {
-                    bi.push(v as u32);
-                } else {
-                    bi.extend_from_slice(rel_row(r, rels_t, v));
-                }
-                bo.push(bi.len() as u32);
-            }
-        }
-        RelChunk {
-            ws: ws.to_vec(),
-            rows: n * ws.len(),
-            fwd: (self.upload_u32(&fo), self.upload_u32(&fi)),
-            bwd: (self.upload_u32(&bo), self.upload_u32(&bi)),
-            compact: None,
-        }
-    }
-
     /// out[rows, c] (+)= CSR gather-sum of x read as rows of c values (see laneconv.wgsl).
     #[allow(clippy::too_many_arguments)]
     pub(super) fn gather_into(
@@ -412,32 +279,45 @@ impl LaneConvOps for GpuBackend {
         self.gather_into(offsets, idx, rows, x.cols(), x, &out, add);
         out
     }
-    fn lane_relations(
-        &mut self,
-        rels: &[Csr],
-        rels_t: &[Csr],
-        num_nodes: usize,
-        channels: usize,
-    ) -> GpuRels {
-        // Stacked relations and chunks: one policy with the memory estimate (`lane_plan`).
-        let n = num_nodes;
-        let c = channels.max(1);
-        let nonempty: Vec<bool> = rels.iter().map(|r| !r.idx.is_empty()).collect();
-        let budget = self.pool_stats().budget;
-        let plan = lane_plan(&nonempty, n, channels, self.max_binding(), budget);
-        let (dense, kept, g, max_parts) = (plan.dense, plan.kept, plan.per_chunk, plan.max_parts);
-        let mut chunks = Vec::new();
-        for ws in kept.chunks(g) {
-            chunks.push(if dense {
-                self.dense_chunk(ws, rels, rels_t, n)
-            } else {
-                self.compact_chunk(ws, rels, rels_t, n, (c, max_parts))
-            });
+    fn table_layout(&self) -> TableLayout {
+        TableLayout {
+            lanes: LaneLayout::Stacked {
+                max_binding: self.max_binding(),
+                budget: self.pool_stats().budget,
+            },
+            f64_values: false,
         }
+    }
+    /// Views of the batch's upload: the stacked chunks `lane_tables::stacked_tables` built.
+    fn lane_relations_from(&mut self, tables: &LaneTables, views: &[GpuIdx]) -> GpuRels {
+        let LaneTables::Stacked(t) = tables else {
+            panic!("GPU LaneConv: relation tables built for another backend's layout")
+        };
+        let mut views = views.iter().cloned();
+        let mut next = || views.next().expect("a view for every LaneConv table");
+        let chunks = t
+            .chunks
+            .iter()
+            .map(|ch| RelChunk {
+                ws: ch.ws.clone(),
+                rows: ch.rows,
+                fwd: (next(), next()),
+                bwd: (next(), next()),
+                compact: ch.compact.as_ref().map(|k| Compact {
+                    ridx: next(),
+                    n_tiles: k.tiles.len() / 3,
+                    tiles: next(),
+                    n_kranges: k.kranges.len() / 2,
+                    kranges: next(),
+                    kstart: next(),
+                    smap: (next(), next()),
+                }),
+            })
+            .collect();
         GpuRels {
-            rows: n,
-            channels,
-            weights: rels.len() + 1,
+            rows: t.rows,
+            channels: t.channels,
+            weights: t.weights,
             chunks,
         }
     }

@@ -22,6 +22,7 @@ mod conv1d;
 mod counters;
 mod elementwise;
 mod lane_plan;
+pub(crate) mod lane_tables;
 mod laneconv;
 mod loss;
 mod matmul;

@@ -1,0 +1,234 @@
+//! The GPU's LaneConv tables of a batch, built on the host by a pure function of the batch's
+//! relations, the model's width and the adapter's layout inputs (binding limit, memory
+//! budget): the data workers build them with the rest of the batch, and the training thread
+//! only uploads them (`TensorOps::upload_batch`, one write) and takes views
+//! (`LaneConvOps::lane_relations_from`). The layouts are described in laneconv.rs (`RelChunk`)
+//! and shaders/laneconv.wgsl.
+
+use super::lane_plan::{k_ranges, lane_plan};
+use super::shader::GEMM_TM;
+use crate::backend::Csr;
+
+/// The stacked relations of a batch (the centre and every relation), in chunks of relations
+/// so that the products Z and the weight-gradient partials fit one binding.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct StackedTables {
+    pub rows: usize,
+    pub channels: usize,
+    /// Weights of the LaneConv: the centre plus one per relation.
+    pub weights: usize,
+    pub chunks: Vec<ChunkTables>,
+}
+
+/// One chunk of relations: sender-compacted (`compact` given) or dense.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ChunkTables {
+    /// The weight index of each stacked relation j of the chunk (0 = the centre).
+    pub ws: Vec<usize>,
+    /// Rows of Z.
+    pub rows: usize,
+    /// Receiver rows u → rows of Z (offsets, indices), relation by relation in order.
+    pub fwd: (Vec<u32>, Vec<u32>),
+    /// Rows of Z → receivers u.
+    pub bwd: (Vec<u32>, Vec<u32>),
+    pub compact: Option<CompactTables>,
+}
+
+/// The tables of the sender-compacted layout.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CompactTables {
+    /// Source node of each row of Z (the senders of block 0, then of block 1, …).
+    pub ridx: Vec<u32>,
+    /// Per row tile of Z: (first row, end row of its block, weight offset j·C·C).
+    pub tiles: Vec<u32>,
+    /// K ranges of the weight gradient (each within one block): (begin, end) per range.
+    pub kranges: Vec<u32>,
+    /// The first K range of each block (g + 1 entries).
+    pub kstart: Vec<u32>,
+    /// Nodes v → the rows of v in Z (offsets, indices; dx gathers them).
+    pub smap: (Vec<u32>, Vec<u32>),
+}
+
+impl StackedTables {
+    /// The index lists, in the order `lane_relations_from` takes their views: per chunk the
+    /// forward and backward CSRs, then (compacted) ridx, tiles, kranges, kstart and the
+    /// sender map.
+    pub fn lists(&self) -> Vec<&[u32]> {
+        let mut out: Vec<&[u32]> = Vec::new();
+        for ch in &self.chunks {
+            out.extend([&ch.fwd.0, &ch.fwd.1, &ch.bwd.0, &ch.bwd.1].map(|v| v.as_slice()));
+            if let Some(k) = &ch.compact {
+                out.extend(
+                    [
+                        &k.ridx, &k.tiles, &k.kranges, &k.kstart, &k.smap.0, &k.smap.1,
+                    ]
+                    .map(|v| v.as_slice()),
+                );
+            }
+        }
+        out
+    }
+}
+
+/// Row u of relation r ≥ 1 of `cs` (the relations' CSRs, or their transposes).
+fn rel_row(r: usize, cs: &[Csr], u: usize) -> &[u32] {
+    let c = &cs[r - 1];
+    &c.idx[c.offsets[u] as usize..c.offsets[u + 1] as usize]
+}
+
+/// The tables of `rels` (receiver rows, senders) and their transposes `rels_t` over
+/// `num_nodes` nodes, for LaneConvs `channels` wide, chunked by `lane_plan` for this binding
+/// limit and memory budget.
+pub fn stacked_tables(
+    rels: &[Csr],
+    rels_t: &[Csr],
+    num_nodes: usize,
+    channels: usize,
+    max_binding: u64,
+    budget: Option<u64>,
+) -> StackedTables {
+    let n = num_nodes;
+    let c = channels.max(1);
+    let nonempty: Vec<bool> = rels.iter().map(|r| !r.idx.is_empty()).collect();
+    let plan = lane_plan(&nonempty, n, channels, max_binding, budget);
+    let chunks = plan
+        .kept
+        .chunks(plan.per_chunk)
+        .map(|ws| {
+            if plan.dense {
+                dense_chunk(ws, rels, rels_t, n)
+            } else {
+                compact_chunk(ws, rels, rels_t, n, (c, plan.max_parts))
+            }
+        })
+        .collect();
+    StackedTables {
+        rows: n,
+        channels,
+        weights: rels.len() + 1,
+        chunks,
+    }
+}
+
+/// The sender-compacted layout of a chunk of relations for c channels, with at most
+/// `max_parts` weight-gradient partials.
+fn compact_chunk(
+    ws: &[usize],
+    rels: &[Csr],
+    rels_t: &[Csr],
+    n: usize,
+    (c, max_parts): (usize, usize),
+) -> ChunkTables {
+    // Compact rows: block j = the senders of relation ws[j] (nodes with a receiver).
+    let mut ridx: Vec<u32> = Vec::new();
+    let mut starts = Vec::new();
+    // pos[j][v]: compact row of node v in block j (u32::MAX: not a sender).
+    let mut pos = vec![vec![u32::MAX; n]; ws.len()];
+    for (j, &r) in ws.iter().enumerate() {
+        starts.push(ridx.len());
+        for (v, p) in pos[j].iter_mut().enumerate() {
+            if r == 0 || !rel_row(r, rels_t, v).is_empty() {
+                *p = ridx.len() as u32;
+                ridx.push(v as u32);
+            }
+        }
+    }
+    let rows = ridx.len();
+    starts.push(rows);
+    // Row tiles of the GEMM's tile height within each block.
+    let mut tiles = Vec::new();
+    for j in 0..ws.len() {
+        for t0 in (starts[j]..starts[j + 1]).step_by(GEMM_TM as usize) {
+            tiles.extend([t0, starts[j + 1], j * c * c].map(|v| v as u32));
+        }
+    }
+    // K ranges of dW, their partials within one binding (`k_ranges`).
+    let blocks: Vec<usize> = (0..ws.len()).map(|j| starts[j + 1] - starts[j]).collect();
+    let (kch, _) = k_ranges(&blocks, max_parts);
+    let (mut kr, mut ks) = (Vec::new(), vec![0u32]);
+    for j in 0..ws.len() {
+        for k0 in (starts[j]..starts[j + 1]).step_by(kch) {
+            kr.extend([k0 as u32, (k0 + kch).min(starts[j + 1]) as u32]);
+        }
+        ks.push((kr.len() / 2) as u32);
+    }
+    // Forward: row u lists its senders' compact rows, relation by relation in order.
+    let (mut fo, mut fi) = (vec![0u32], Vec::new());
+    for u in 0..n {
+        for (j, &r) in ws.iter().enumerate() {
+            if r == 0 {
+                fi.push(pos[j][u]);
+            } else {
+                fi.extend(rel_row(r, rels, u).iter().map(|&v| pos[j][v as usize]));
+            }
+        }
+        fo.push(fi.len() as u32);
+    }
+    // Backward: compact row (j, v) lists the receivers of v in relation ws[j].
+    let (mut bo, mut bi) = (vec![0u32], Vec::new());
+    for (j, &r) in ws.iter().enumerate() {
+        for &v in &ridx[starts[j]..starts[j + 1]] {
+            if r == 0 {
+                bi.push(v);
+            } else {
+                bi.extend_from_slice(rel_row(r, rels_t, v as usize));
+            }
+            bo.push(bi.len() as u32);
+        }
+    }
+    // dx: node v gathers its compact rows, block by block.
+    let (mut so, mut si) = (vec![0u32], Vec::new());
+    for v in 0..n {
+        si.extend(pos.iter().map(|p| p[v]).filter(|&q| q != u32::MAX));
+        so.push(si.len() as u32);
+    }
+    ChunkTables {
+        ws: ws.to_vec(),
+        rows,
+        fwd: (fo, fi),
+        bwd: (bo, bi),
+        compact: Some(CompactTables {
+            ridx,
+            tiles,
+            kranges: kr,
+            kstart: ks,
+            smap: (so, si),
+        }),
+    }
+}
+
+/// The dense layout of a chunk of relations: Z row v·g + j.
+fn dense_chunk(ws: &[usize], rels: &[Csr], rels_t: &[Csr], n: usize) -> ChunkTables {
+    let gc = ws.len() as u32;
+    // Forward: row u lists (v·gc + j) over the chunk's relations j, in order.
+    let (mut fo, mut fi) = (vec![0u32], Vec::new());
+    for u in 0..n {
+        for (j, &r) in ws.iter().enumerate() {
+            if r == 0 {
+                fi.push(u as u32 * gc + j as u32);
+            } else {
+                fi.extend(rel_row(r, rels, u).iter().map(|&v| v * gc + j as u32));
+            }
+        }
+        fo.push(fi.len() as u32);
+    }
+    // Backward: row (v·gc + j) lists the receivers u of v in relation ws[j].
+    let (mut bo, mut bi) = (vec![0u32], Vec::new());
+    for v in 0..n {
+        for &r in ws {
+            if r == 0 {
+                bi.push(v as u32);
+            } else {
+                bi.extend_from_slice(rel_row(r, rels_t, v));
+            }
+            bo.push(bi.len() as u32);
+        }
+    }
+    ChunkTables {
+        ws: ws.to_vec(),
+        rows: n * ws.len(),
+        fwd: (fo, fi),
+        bwd: (bo, bi),
+        compact: None,
+    }
+}
