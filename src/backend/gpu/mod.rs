@@ -23,6 +23,7 @@ mod counters;
 mod deferred;
 mod elementwise;
 mod lane_plan;
+pub(crate) mod lane_tables;
 mod laneconv;
 mod loss;
 mod matmul;
