@@ -12,8 +12,9 @@
 #   * `train --max-steps STEPS` (default 40) of a small model (a CPU step is quick; the data
 #     side is the paper's: 6 scales, full lane graphs) at batch size 32, with its peak resident
 #     set.
-# Each run's peak resident set (VmHWM) and largest RssFile (file-backed resident memory) and
-# RssAnon, sampled from /proc/PID/status every half second, are printed after it.
+# Each run's peak resident set (VmHWM) and largest RssFile (file-backed resident memory),
+# RssAnon and AnonHugePages (the part of RssAnon in 2 MiB transparent huge pages, from
+# /proc/PID/smaps_rollup), sampled every half second, are printed after it.
 # Every figure line carries the load average. Remove WORK_DIR afterwards.
 set -euo pipefail
 work=${1:-/tmp/lanegcn-data-scale}
@@ -40,24 +41,26 @@ done
 # Runs a command, sampling its /proc/PID/status; prints its output's last lines, then the
 # largest VmHWM, RssFile and RssAnon seen.
 sampled() {
-  local out="$work/sampled.log" f=0 a=0 h=0
+  local out="$work/sampled.log" f=0 a=0 h=0 t=0
   "$@" > "$out" 2>&1 &
   local pid=$!
   while kill -0 "$pid" 2>/dev/null; do
     if [ -r "/proc/$pid/status" ]; then
-      local rf ra rh
+      local rf ra rh rt
       rf=$(awk '/^RssFile:/ {print $2}' "/proc/$pid/status" 2>/dev/null || echo 0)
       ra=$(awk '/^RssAnon:/ {print $2}' "/proc/$pid/status" 2>/dev/null || echo 0)
       rh=$(awk '/^VmHWM:/ {print $2}' "/proc/$pid/status" 2>/dev/null || echo 0)
+      rt=$(awk '/^AnonHugePages:/ {print $2}' "/proc/$pid/smaps_rollup" 2>/dev/null || echo 0)
       [ "${rf:-0}" -gt "$f" ] && f=$rf
       [ "${ra:-0}" -gt "$a" ] && a=$ra
       [ "${rh:-0}" -gt "$h" ] && h=$rh
+      [ "${rt:-0}" -gt "$t" ] && t=$rt
     fi
     sleep 0.5
   done
   wait "$pid"
   grep -v "^\s*epoch" "$out" | tail -3
-  echo "peak resident set (VmHWM, sampled) ${h} KiB, largest RssFile ${f} KiB, largest RssAnon ${a} KiB"
+  echo "peak resident set (VmHWM, sampled) ${h} KiB, largest RssFile ${f} KiB, largest RssAnon ${a} KiB (AnonHugePages ${t} KiB)"
 }
 drop() {
   sync
