@@ -141,12 +141,9 @@ pub fn prepare<'a, S: ScenarioSet + ?Sized>(
 /// Runs `produce(bi)` for every `bi` in `range` on `opts.workers` threads (worker k takes
 /// k, k + workers, …) and hands the results to `consume` in index order on the calling thread.
 /// A worker starts batch `bi` only once `bi - opts.depth` has been consumed, so at most
-/// `depth + 1` results not yet consumed (the one being consumed included) exist at any time,
-/// whatever the scheduling. Each result is lent to `consume` ([`Lent`]): once consumed it goes
-/// back to the worker that made it, which frees it before it builds anything else, so every
-/// batch is allocated and freed by one thread (see [`Lent`] for why). `consume` returns false
-/// to stop early; the workers then stop too. With 0 workers everything runs inline, in the
-/// same order.
+/// `depth + 1` results (the one being consumed included) are alive at any time, whatever the
+/// scheduling. `consume` returns false to stop early; the workers then stop too. With 0
+/// workers everything runs inline, in the same order.
 pub fn run_ordered<T, P, C>(
     range: Range<usize>,
     opts: &PipelineOptions,
@@ -156,12 +153,12 @@ pub fn run_ordered<T, P, C>(
 where
     T: Send,
     P: Fn(usize) -> T + Sync,
-    C: for<'a> FnMut(usize, Lent<'a, T>) -> Result<bool>,
+    C: FnMut(usize, T) -> Result<bool>,
 {
     let w = opts.workers.min(range.len());
     if w == 0 {
         for bi in range {
-            if !consume(bi, Lent::inline(produce(bi)))? {
+            if !consume(bi, produce(bi))? {
                 break;
             }
         }
@@ -173,51 +170,34 @@ where
     std::thread::scope(|scope| {
         let produce = &produce;
         let gate = &gate;
-        // However the consumer ends (a panic included), the workers waiting at the gate stop.
-        let _stop = StopOnDrop(gate);
-        let mut rxs = Vec::with_capacity(w);
-        let mut backs = Vec::with_capacity(w);
-        for k in 0..w {
-            // The gate bounds what a worker holds; the channels never block the sender.
-            let (tx, rx) = mpsc::channel::<T>();
-            let (back, back_rx) = mpsc::channel::<T>();
-            let r = range.clone();
-            std::thread::Builder::new()
-                .name(format!("batch-prep-{k}"))
-                .spawn_scoped(scope, move || {
-                    for bi in (r.start + k..r.end).step_by(w) {
-                        // The consumer stopped: nothing more is wanted.
-                        if !gate.wait_for(bi, ahead, &back_rx) {
-                            break;
+        let rxs: Vec<mpsc::Receiver<T>> = (0..w)
+            .map(|k| {
+                // The gate bounds what a worker holds; the channel never blocks the sender.
+                let (tx, rx) = mpsc::channel();
+                let r = range.clone();
+                std::thread::Builder::new()
+                    .name(format!("batch-prep-{k}"))
+                    .spawn_scoped(scope, move || {
+                        for bi in (r.start + k..r.end).step_by(w) {
+                            // The consumer stopped: nothing more is wanted.
+                            if !gate.wait_for(bi, ahead) || tx.send(produce(bi)).is_err() {
+                                break;
+                            }
                         }
-                        if let Err(mpsc::SendError(t)) = tx.send(produce(bi)) {
-                            drop(t);
-                            break;
-                        }
-                    }
-                    // Free what comes back until the consumer is done.
-                    for t in back_rx {
-                        drop(t);
-                    }
-                })
-                .expect("spawning a batch preparation thread");
-            rxs.push(rx);
-            backs.push(back);
-        }
+                    })
+                    .expect("spawning a batch preparation thread");
+                rx
+            })
+            .collect();
         let mut res = Ok(());
         for bi in range {
-            let k = (bi - start) % w;
             // A closed channel means its worker panicked; the scope re-raises the panic.
-            let Ok(t) = rxs[k].recv() else {
+            let Ok(t) = rxs[(bi - start) % w].recv() else {
                 break;
             };
-            let lent = Lent {
-                val: Some(t),
-                back: Some(&backs[k]),
-            };
-            // `lent` is dropped inside `consume` (sent back to worker k, which the gate then
-            // wakes to free it) or kept by it (`Lent::into_inner`).
-            match consume(bi, lent) {
+            // `t` is moved into `consume` and dropped there (or kept by it) before the next
+            // batch is let in.
+            match consume(bi, t) {
                 Ok(true) => gate.consumed(bi),
                 Ok(false) => break,
                 Err(e) => {
@@ -226,90 +206,11 @@ where
                 }
             }
         }
-        // Unblock workers waiting at the gate; what was made and not consumed goes back to
-        // its worker too.
+        // Unblock workers waiting at the gate or to hand over batches nobody will take.
         gate.stop();
-        for (rx, back) in rxs.iter().zip(&backs) {
-            for t in rx.try_iter() {
-                let _ = back.send(t);
-            }
-        }
         drop(rxs);
-        drop(backs);
         res
     })
-}
-
-/// A result of [`run_ordered`]'s `produce`, lent to its `consume`: dereferences to the value;
-/// dropped, it goes back to the worker thread that made it, which frees it there.
-///
-/// Why: a batch is a few dozen buffers whose sizes vary from batch to batch. Freed on the
-/// consuming thread, they are cross-thread frees for the allocator: mimalloc queues them on
-/// the owning thread's pages until that thread next searches those pages, and a large page
-/// (one buffer) of a size class the worker does not ask for again stays claimed, so the peak
-/// follows the sizes met over the whole run rather than what is alive. Freed by the thread
-/// that made them, just before it builds its next batch, they are reusable by that batch.
-pub struct Lent<'a, T> {
-    val: Option<T>,
-    back: Option<&'a mpsc::Sender<T>>,
-}
-
-impl<T> Lent<'_, T> {
-    /// A value made on the consuming thread (no workers): freed where it is dropped.
-    fn inline(t: T) -> Self {
-        Lent {
-            val: Some(t),
-            back: None,
-        }
-    }
-
-    /// The value itself, to keep past `consume`; it is then freed wherever it is dropped.
-    pub fn into_inner(mut self) -> T {
-        self.val
-            .take()
-            .expect("a lent value is present until dropped")
-    }
-}
-
-impl<T> Lent<'_, Result<T>> {
-    /// The batch, or the error met preparing it (taken out, for the caller to return).
-    pub fn get(&mut self) -> Result<&T> {
-        if let Some(Err(_)) = &self.val {
-            if let Some(Err(e)) = self.val.take() {
-                return Err(e);
-            }
-        }
-        match &self.val {
-            Some(Ok(t)) => Ok(t),
-            _ => Err(anyhow::anyhow!("the error of this batch was already taken")),
-        }
-    }
-}
-
-impl<T> std::ops::Deref for Lent<'_, T> {
-    type Target = T;
-    fn deref(&self) -> &T {
-        self.val
-            .as_ref()
-            .expect("a lent value is present until dropped")
-    }
-}
-
-impl<T> std::ops::DerefMut for Lent<'_, T> {
-    fn deref_mut(&mut self) -> &mut T {
-        self.val
-            .as_mut()
-            .expect("a lent value is present until dropped")
-    }
-}
-
-impl<T> Drop for Lent<'_, T> {
-    fn drop(&mut self) {
-        if let (Some(t), Some(back)) = (self.val.take(), self.back) {
-            // A worker that has exited (it panicked) cannot take it: freed here then.
-            let _ = back.send(t);
-        }
-    }
 }
 
 /// The next batch index the consumer will take, shared by the workers of [`run_ordered`].
@@ -326,28 +227,14 @@ impl Gate {
         }
     }
 
-    /// Blocks until batch `bi` is at most `ahead` past the next one to be consumed, freeing
-    /// what comes back on `back` meanwhile and before returning; false once the consumer has
-    /// stopped.
-    fn wait_for<T>(&self, bi: usize, ahead: usize, back: &mpsc::Receiver<T>) -> bool {
+    /// Blocks until batch `bi` is at most `ahead` past the next one to be consumed; false
+    /// once the consumer has stopped.
+    fn wait_for(&self, bi: usize, ahead: usize) -> bool {
         let mut g = self.next.lock().unwrap_or_else(|e| e.into_inner());
-        loop {
-            // Looked at under the lock: the consumer sends before it notifies, so a value
-            // sent after this look wakes the wait below.
-            if let Ok(t) = back.try_recv() {
-                drop(g);
-                drop(t);
-                g = self.next.lock().unwrap_or_else(|e| e.into_inner());
-                continue;
-            }
-            if g.1 {
-                return false;
-            }
-            if bi <= g.0 + ahead {
-                return true;
-            }
+        while !g.1 && bi > g.0 + ahead {
             g = self.cv.wait(g).unwrap_or_else(|e| e.into_inner());
         }
+        !g.1
     }
 
     fn consumed(&self, bi: usize) {
@@ -358,15 +245,6 @@ impl Gate {
     fn stop(&self) {
         self.next.lock().unwrap_or_else(|e| e.into_inner()).1 = true;
         self.cv.notify_all();
-    }
-}
-
-/// Stops the gate when dropped.
-struct StopOnDrop<'a>(&'a Gate);
-
-impl Drop for StopOnDrop<'_> {
-    fn drop(&mut self) {
-        self.0.stop();
     }
 }
 

@@ -417,7 +417,7 @@ pub fn bench_data(
             };
             prepare(set, &order[bi * bs..(bi + 1) * bs], &cfg.model, Some(rot)).map(|p| p.batch)
         },
-        |_, mut b| b.get().map(|_| true),
+        |_, b| b.map(|_| true),
     )?;
     let secs = t.elapsed().as_secs_f64().max(1e-9);
     let sps = (nb * bs) as f64 / secs;

@@ -136,12 +136,12 @@ fn forward_set_until<B: Backend>(
         prepare(set, &idx, &cfg.model, None)
     };
     let mut done = true;
-    run_ordered(0..n.div_ceil(bs), pipe, produce, |_, mut p| {
+    run_ordered(0..n.div_ceil(bs), pipe, produce, |_, p| {
         if stop() {
             done = false;
             return Ok(false);
         }
-        let p = p.get()?;
+        let p = p?;
         let (off, cls, loss) = forward_one(be, model, cfg, &p.batch, with_loss);
         let refs: Vec<&Scenario> = p.scenarios.iter().map(|s| s.as_ref()).collect();
         each(

@@ -542,7 +542,7 @@ impl<'a, B: Backend> Run<'a, B> {
             prepare(train, idx, mc, Some(rot)).map(|p| p.batch)
         };
         let mut finished = true;
-        run_ordered(self.prog.batch..nb, pipe, produce, |bi, mut batch| {
+        run_ordered(self.prog.batch..nb, pipe, produce, |bi, batch| {
             debug_assert_eq!(bi, self.prog.batch);
             if self.opts.max_steps.is_some_and(|ms| self.steps_here >= ms) {
                 finished = false;
@@ -554,10 +554,9 @@ impl<'a, B: Backend> Run<'a, B> {
                 finished = false;
                 return Ok(false);
             }
-            let batch = batch
-                .get()
-                .with_context(|| format!("preparing batch {bi} of epoch {}", epoch + 1))?;
-            let Some(st) = self.step(be, batch, nb)? else {
+            let batch =
+                batch.with_context(|| format!("preparing batch {bi} of epoch {}", epoch + 1))?;
+            let Some(st) = self.step(be, &batch, nb)? else {
                 return Ok(true);
             };
             seen += bs;

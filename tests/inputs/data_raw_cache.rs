@@ -41,7 +41,7 @@ fn batches(set: &dyn ScenarioSet, cfg: &Config, bs: usize) -> Vec<String> {
             prepare(set, idx, &cfg.model, Some(rot)).map(|p| format!("{:?}", p.batch))
         },
         |_, b| {
-            out.push(b.into_inner()?);
+            out.push(b?);
             Ok(true)
         },
     )

@@ -49,9 +49,9 @@ fn epoch_batches(
             };
             prepare(set, &order[bi * bs..(bi + 1) * bs], &cfg.model, Some(rot)).map(|p| p.batch)
         },
-        |bi, mut b| {
+        |bi, b| {
             assert_eq!(bi, out.len());
-            out.push(format!("{:?}", b.get()?));
+            out.push(format!("{:?}", b?));
             Ok(true)
         },
     )
@@ -120,7 +120,7 @@ fn stopping_early_stops_the_workers() {
         &pipe,
         |bi| bi * 2,
         |bi, v| {
-            assert_eq!(*v, bi * 2);
+            assert_eq!(v, bi * 2);
             seen.push(bi);
             Ok(bi < 4)
         },
@@ -140,113 +140,51 @@ fn stopping_early_stops_the_workers() {
     assert!(e.to_string().contains("stop at 7"));
 }
 
-/// A value that records which thread made it and which thread freed it.
+/// Counts the values alive at once: made by the workers, dropped by the consumer.
 struct Counted<'a> {
     bi: usize,
-    made_on: std::thread::ThreadId,
-    freed: &'a std::sync::Mutex<Vec<(usize, bool)>>,
+    alive: &'a std::sync::atomic::AtomicUsize,
 }
 
 impl Drop for Counted<'_> {
     fn drop(&mut self) {
-        let same = std::thread::current().id() == self.made_on;
-        self.freed.lock().unwrap().push((self.bi, same));
+        self.alive.fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
     }
 }
 
 #[test]
-fn batches_not_consumed_never_exceed_depth_plus_one_and_are_freed_by_their_worker() {
+fn prepared_batches_alive_never_exceed_depth_plus_one() {
     use std::sync::atomic::{AtomicUsize, Ordering::SeqCst};
     for (workers, depth) in [(2, 2), (3, 1), (5, 3), (1, 2)] {
         let pipe = PipelineOptions { workers, depth };
-        let pending = AtomicUsize::new(0);
+        let alive = AtomicUsize::new(0);
         let most = AtomicUsize::new(0);
-        let freed = std::sync::Mutex::new(Vec::new());
         let mut seen = 0;
-        let consumer = std::thread::current().id();
         run_ordered(
             0..60,
             &pipe,
             |bi| {
-                let now = pending.fetch_add(1, SeqCst) + 1;
+                let now = alive.fetch_add(1, SeqCst) + 1;
                 most.fetch_max(now, SeqCst);
-                Counted {
-                    bi,
-                    made_on: std::thread::current().id(),
-                    freed: &freed,
-                }
+                Counted { bi, alive: &alive }
             },
             |bi, c| {
                 assert_eq!(c.bi, bi);
-                assert_ne!(c.made_on, consumer, "made on a worker");
                 seen += 1;
                 // A slow step: the workers run ahead as far as they may.
                 std::thread::sleep(std::time::Duration::from_millis(2));
-                pending.fetch_sub(1, SeqCst);
                 Ok(true)
             },
         )
         .unwrap();
         assert_eq!(seen, 60);
+        assert_eq!(alive.load(SeqCst), 0);
         let most = most.load(SeqCst);
         assert!(
             (2..=depth + 1).contains(&most),
-            "{workers} workers, depth {depth}: {most} not consumed at once"
+            "{workers} workers, depth {depth}: {most} alive at once"
         );
-        // Every value freed once, all by the thread that made it, by the time the run returns.
-        let mut freed = freed.into_inner().unwrap();
-        assert!(
-            freed.iter().all(|&(_, same)| same),
-            "{workers} workers: {freed:?}"
-        );
-        freed.sort();
-        assert_eq!(freed, (0..60).map(|bi| (bi, true)).collect::<Vec<_>>());
     }
-}
-
-#[test]
-fn a_value_kept_past_consume_and_an_error_from_produce() {
-    let pipe = PipelineOptions::default();
-    let freed = std::sync::Mutex::new(Vec::new());
-    let mut kept = Vec::new();
-    run_ordered(
-        0..10,
-        &pipe,
-        |bi| Counted {
-            bi,
-            made_on: std::thread::current().id(),
-            freed: &freed,
-        },
-        |bi, c| {
-            if bi % 3 == 0 {
-                kept.push(c.into_inner());
-            }
-            Ok(true)
-        },
-    )
-    .unwrap();
-    // The kept ones are alive until dropped here, on the consuming thread.
-    assert_eq!(kept.iter().map(|c| c.bi).collect::<Vec<_>>(), [0, 3, 6, 9]);
-    assert_eq!(freed.lock().unwrap().len(), 6);
-    drop(kept);
-    let freed = freed.into_inner().unwrap();
-    assert_eq!(freed.len(), 10);
-    assert!(freed.iter().all(|&(bi, same)| same == (bi % 3 != 0)));
-
-    let e = run_ordered(
-        0..20,
-        &pipe,
-        |bi| {
-            anyhow::ensure!(bi != 5, "batch 5 is broken");
-            Ok(bi)
-        },
-        |bi, mut v| {
-            assert_eq!(*v.get()?, bi);
-            Ok(true)
-        },
-    )
-    .unwrap_err();
-    assert!(e.to_string().contains("batch 5 is broken"), "{e:#}");
 }
 
 #[test]
