@@ -135,10 +135,10 @@ fn gn_backward_chunk<R: Real>(
     while i < full {
         let mut d = [R::zero(); W];
         for k in 0..W {
-            d[k] = if relu && !(yc[i + k] > R::zero()) {
-                R::zero()
-            } else {
+            d[k] = if !relu || yc[i + k] > R::zero() {
                 dyc[i + k]
+            } else {
+                R::zero()
             };
         }
         let (xs, gs) = (&xc[i..i + W], &gamma[i..i + W]);
@@ -152,10 +152,10 @@ fn gn_backward_chunk<R: Real>(
         i += W;
     }
     for i in full..n {
-        let d = if relu && !(yc[i] > R::zero()) {
-            R::zero()
-        } else {
+        let d = if !relu || yc[i] > R::zero() {
             dyc[i]
+        } else {
+            R::zero()
         };
         let xh = (xc[i] - mean) * rstd;
         pg[i] = pg[i] + d * xh;

@@ -196,8 +196,15 @@ impl GpuBackend {
         let words = std::mem::take(&mut d.words);
         let groups = std::mem::take(&mut d.groups);
         let bufs = std::mem::take(&mut d.bufs);
+        // Each buffer bound up to its last pending byte (the counters' bytes bound).
+        let ends: Vec<u64> = bufs
+            .iter()
+            .map(|b| d.ranges[&(Arc::as_ptr(b) as usize)].values().max().copied())
+            .map(|e| e.unwrap_or(4))
+            .collect();
         d.ranges.clear();
         let held = std::mem::take(&mut d.held);
+        let part_end = d.used;
         // Later partials go after those still to be queued; the rest of the arena is free.
         d.used = d.open_end;
         let arena = d.arena.clone().expect("queued partials live in the arena");
@@ -209,13 +216,13 @@ impl GpuBackend {
             }
             _ => self.upload_u32(&words),
         };
-        let whole = |b: &Arc<PoolBuf>| GpuTensor {
+        let upto = |b: &Arc<PoolBuf>, end: u64| GpuTensor {
             buf: b.clone(),
             off: 0,
-            shape: vec![(b.raw().size() / 4) as usize],
+            shape: vec![(end / 4) as usize],
         };
-        let part = whole(&arena);
-        let dst: Vec<GpuTensor> = bufs.iter().map(whole).collect();
+        let part = upto(&arena, part_end);
+        let dst: Vec<GpuTensor> = bufs.iter().zip(ends).map(|(b, e)| upto(b, e)).collect();
         let mut args = vec![(&part).into(), (&table).into()];
         args.extend((0..DEST_SLOTS).map(|i| Arg::from(dst.get(i))));
         let p = NormParams {
