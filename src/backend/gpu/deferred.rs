@@ -10,9 +10,10 @@
 //! queued dispatch (`touch`), so every reader and writer sees the finished sums in program
 //! order; so do `sync` and drop, and a fault drops the queue. Each workgroup of the one
 //! dispatch does the arithmetic of one workgroup of the kernel it replaces, so the results
-//! are bit-identical with deferral on or off (`GpuBackend::set_deferred_reductions`). The job
-//! table is uploaded only when it differs from the last one (a step queues the same jobs on
-//! the same pooled buffers every time, so after the first step there is no upload).
+//! are bit-identical with deferral on or off (`GpuBackend::set_deferred_reductions`). A job
+//! table is uploaded only when none of the last few on the device holds the same words (a
+//! step queues the same jobs on the same pooled buffers every time, so after the first step
+//! there is no upload).
 
 use super::cmd::Arg;
 use super::norm::{NormParams, REDUCE_DEFERRED};
@@ -29,6 +30,8 @@ const RED_VALS: usize = 8;
 const ARENA_MIN: u64 = 1 << 20;
 /// Past this, a full arena is reduced and reused within the step.
 const ARENA_CAP: u64 = 64 << 20;
+/// Job tables kept on the device for reuse.
+const TABLES: usize = 8;
 
 /// The queue (`GpuBackend::deferred`).
 #[derive(Default)]
@@ -47,8 +50,9 @@ pub(super) struct Deferred {
     ranges: HashMap<usize, BTreeMap<u64, u64>>,
     /// The destinations, held until their sums are recorded.
     held: Vec<GpuTensor>,
-    /// The table on the device and the words it holds.
-    table: Option<(GpuIdx, Vec<u32>)>,
+    /// Tables on the device and the words each holds, the latest last (a step that reduces
+    /// more than once uploads none of its tables again).
+    tables: Vec<(GpuIdx, Vec<u32>)>,
 }
 
 impl Deferred {
@@ -208,13 +212,14 @@ impl GpuBackend {
         // Later partials go after those still to be queued; the rest of the arena is free.
         d.used = d.open_end;
         let arena = d.arena.clone().expect("queued partials live in the arena");
-        let table = match d.table.take() {
-            Some((t, w)) if w == words => t,
-            Some((t, _)) if t.len() >= words.len() => {
-                self.write_bytes(&t.buf, t.off, bytemuck::cast_slice(&words));
-                t
+        let table = match d.tables.iter().position(|(_, w)| *w == words) {
+            Some(i) => d.tables.remove(i).0,
+            None => {
+                if d.tables.len() >= TABLES {
+                    d.tables.remove(0);
+                }
+                self.upload_u32(&words)
             }
-            _ => self.upload_u32(&words),
         };
         let upto = |b: &Arc<PoolBuf>, end: u64| GpuTensor {
             buf: b.clone(),
@@ -232,7 +237,7 @@ impl GpuBackend {
         };
         let grid = self.grid_rows(groups as usize);
         self.launch(&REDUCE_DEFERRED, &p, &args, grid);
-        self.deferred.table = Some((table, words));
+        self.deferred.tables.push((table, words));
         drop(held);
     }
 }
