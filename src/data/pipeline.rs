@@ -201,6 +201,10 @@ where
                 rx
             })
             .collect();
+        // Releases the workers however this thread leaves the loop, a panic in `consume`
+        // included: a worker waiting at the gate would otherwise keep the scope from
+        // joining, and the panic would hang instead of propagating.
+        let _release = StopOnDrop(gate);
         let mut res = Ok(());
         for bi in range {
             // A closed channel means its worker panicked; the scope re-raises the panic.
@@ -223,6 +227,15 @@ where
         drop(rxs);
         res
     })
+}
+
+/// Stops the gate when dropped (the end of `run_ordered`'s consuming loop, or its unwind).
+struct StopOnDrop<'a>(&'a Gate);
+
+impl Drop for StopOnDrop<'_> {
+    fn drop(&mut self) {
+        self.0.stop();
+    }
 }
 
 /// The next batch index the consumer will take, shared by the workers of [`run_ordered`].

@@ -143,6 +143,36 @@ fn stopping_early_stops_the_workers() {
     assert!(e.to_string().contains("stop at 7"));
 }
 
+/// A panic in the consumer reaches the caller, and the workers, waiting at the gate for a
+/// batch that will never be consumed, are released rather than keeping the call from
+/// returning.
+#[test]
+fn a_panicking_consumer_propagates_and_releases_the_workers() {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let r = std::panic::catch_unwind(|| {
+            let pipe = PipelineOptions {
+                workers: 2,
+                depth: 1,
+            };
+            let _ = run_ordered(
+                0..100,
+                &pipe,
+                |bi| bi,
+                |bi, _| {
+                    assert!(bi != 3, "consumer fails at batch 3");
+                    Ok(true)
+                },
+            );
+        });
+        let _ = tx.send(r.is_err());
+    });
+    let panicked = rx
+        .recv_timeout(std::time::Duration::from_secs(60))
+        .expect("run_ordered hung after its consumer panicked");
+    assert!(panicked, "the consumer's panic did not reach the caller");
+}
+
 /// Counts the values alive at once: made by the workers, dropped by the consumer.
 struct Counted<'a> {
     bi: usize,
