@@ -365,6 +365,8 @@ fn families(sw: bool) -> Vec<Family> {
         f("wide_1920", nodes / 4, 128, 1920),
         // ActorNet's conv1d as GEMM: im2col rows (actors × 20 steps) × 3·C.
         f("conv_im2col_384", actors * 20, 384, 128),
+        // ActorNet's first group: 32-channel conv im2col, rows = actors × 20, K = 96, N = 32.
+        f("conv_im2col_n32", actors * 20, 96, 32),
         // The prediction header's output layer (30 steps × 2 per mode): N = 60.
         f("header_60", actors * 6, 128, 60),
         // The 2-wide inputs (lane node centres/feats, Att distances): K = 2, thin.

@@ -1,7 +1,8 @@
 // Matrix products for linear_forward / linear_backward, the conv1d im2col products and the
-// LaneConv products: C[M, N] (+)= A·B (+ bias[N]) with arbitrary strides, A(m, k) =
-// A[m·rsa + k·csa], B(k, n) = B[k·rsb + n·csb]. One kernel serves y = x·wᵀ, dx = dy·w and
-// dw = dyᵀ·x by strides.
+// LaneConv products: C[M, N] (+)= A·B (+ bias[N]) (then ReLU, or a ReLU mask) with arbitrary
+// strides, A(m, k) = A[aoff + m·rsa + k·csa], B(k, n) = B[boff + k·rsb + n·csb], C(m, n) at
+// C[coff + m·ldc + n]. One kernel serves y = x·wᵀ, dx = dy·w and dw = dyᵀ·x by strides, and
+// the offsets let it read or write a column block of a matrix in place.
 //
 // Design rule, per shape family (the launcher in matmul.rs / tuning.rs picks):
 // - M and N both > 32 (linear layers, LaneConv's products, im2col, the header): the

@@ -1,7 +1,9 @@
 //! Matrix products (matmul.wgsl) and the linear layer built from them.
 //!
-//! C[M, N] (+)= A·B (+ bias) with arbitrary strides, so one kernel serves y = x·wᵀ, dx = dy·w
-//! and dw = dyᵀ·x. Every output element is summed over k in ascending order by one
+//! C[M, N] (+)= A·B (+ bias) (then ReLU or a ReLU mask) with arbitrary strides and element
+//! offsets (`Place`), so one kernel serves y = x·wᵀ, dx = dy·w and dw = dyᵀ·x, on whole
+//! tensors or on column blocks of them in place (the Att's [d; q; z] weight, the header's
+//! heads). Every output element is summed over k in ascending order by one
 //! invocation (no atomics), so a repeated launch is bit-identical; split-K partials are added
 //! in split order.
 //!
