@@ -521,9 +521,14 @@ impl<B: Backend> Tape<B> {
                             .zip(&zs)
                             .map(|(p, z)| p.as_ref().or(z.as_ref()).expect("a part or zeros"))
                             .collect();
+                        // A block without a gradient sends none to its input either.
                         let intos: Vec<DxInto<B::T>> = xs
                             .iter()
-                            .map(|&x| dx_into(&mut grads, x, ng_of(x)))
+                            .zip(&parts)
+                            .map(|(&x, p)| match p {
+                                Some(_) => dx_into(&mut grads, x, ng_of(x)),
+                                None => DxInto::Skip,
+                            })
                             .collect();
                         let xt: Vec<&B::T> = xs.iter().map(|&x| &self.vals[x]).collect();
                         be.write_grads_into(vec![dest(*w)]);
@@ -731,3 +736,6 @@ impl<B: Backend> Tape<B> {
         pgrads
     }
 }
+
+#[cfg(test)]
+mod tests;
