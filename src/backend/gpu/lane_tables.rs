@@ -232,3 +232,125 @@ fn dense_chunk(ws: &[usize], rels: &[Csr], rels_t: &[Csr], n: usize) -> ChunkTab
         compact: None,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `nrel` relations over `n` nodes (a few random edges each, the last one empty), and
+    /// their transposes.
+    fn graph(n: usize, nrel: usize) -> (Vec<Csr>, Vec<Csr>) {
+        let mut s = 12345u64;
+        let mut next = |m: usize| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 33) % m as u64) as u32
+        };
+        let rels: Vec<Csr> = (0..nrel)
+            .map(|r| {
+                let e = if r + 1 == nrel { 0 } else { 2 * n };
+                let (u, v): (Vec<u32>, Vec<u32>) = (0..e).map(|_| (next(n), next(n))).unzip();
+                Csr::from_edges(n, &u, &v)
+            })
+            .collect();
+        let rels_t = rels.iter().map(|c| c.transpose(n)).collect();
+        (rels, rels_t)
+    }
+
+    fn row(c: &(Vec<u32>, Vec<u32>), u: usize) -> &[u32] {
+        &c.1[c.0[u] as usize..c.0[u + 1] as usize]
+    }
+
+    /// Every chunk's forward rows list, relation by relation in order, the Z rows of exactly
+    /// the senders the relations name; the backward, dx and tile tables agree with them.
+    #[test]
+    fn compacted_tables_reproduce_every_relation() {
+        let (n, c) = (90, 64);
+        let (rels, rels_t) = graph(n, 5);
+        // One chunk, and chunks of two weights (a binding of 2.5 relations' products).
+        for max_binding in [1 << 30, (n * c * 4 * 5 / 2) as u64] {
+            let t = stacked_tables(&rels, &rels_t, n, c, max_binding, None);
+            let ws: Vec<usize> = t.chunks.iter().flat_map(|ch| ch.ws.clone()).collect();
+            assert_eq!(
+                ws,
+                (0..=rels.len()).collect::<Vec<_>>(),
+                "every weight once"
+            );
+            assert_eq!(t.chunks.len() > 1, max_binding < 1 << 30);
+            for ch in &t.chunks {
+                let k = ch
+                    .compact
+                    .as_ref()
+                    .expect("64 channels: the compacted layout");
+                assert_eq!(k.ridx.len(), ch.rows);
+                for u in 0..n {
+                    let mut want = Vec::new();
+                    for &r in &ch.ws {
+                        if r == 0 {
+                            want.push(u as u32);
+                        } else {
+                            want.extend_from_slice(rel_row(r, &rels, u));
+                        }
+                    }
+                    let got: Vec<u32> = row(&ch.fwd, u)
+                        .iter()
+                        .map(|&q| k.ridx[q as usize])
+                        .collect();
+                    assert_eq!(got, want, "forward row {u} of chunk {:?}", ch.ws);
+                    // dx: node u gathers only its own rows of Z.
+                    assert!(row(&k.smap, u)
+                        .iter()
+                        .all(|&q| k.ridx[q as usize] == u as u32));
+                }
+                // Backward: each Z row lists the receivers whose forward rows name it.
+                let mut recv = vec![Vec::new(); ch.rows];
+                for u in 0..n {
+                    for &q in row(&ch.fwd, u) {
+                        recv[q as usize].push(u as u32);
+                    }
+                }
+                for (q, r) in recv.iter_mut().enumerate() {
+                    let mut b = row(&ch.bwd, q).to_vec();
+                    b.sort_unstable();
+                    r.sort_unstable();
+                    assert_eq!(&b, r, "backward row {q}");
+                }
+                // Row tiles and K ranges cover the rows once, each inside one block.
+                let tiles: usize = k
+                    .tiles
+                    .chunks(3)
+                    .map(|w| (w[1] - w[0]).min(GEMM_TM) as usize)
+                    .sum();
+                assert_eq!(tiles, ch.rows);
+                let kr: u32 = k.kranges.chunks(2).map(|w| w[1] - w[0]).sum();
+                assert_eq!(kr as usize, ch.rows);
+                assert_eq!(k.kstart.len(), ch.ws.len() + 1);
+            }
+        }
+    }
+
+    /// A narrow model's dense layout: row u lists v·g + j for the senders v of relation j,
+    /// and drops the empty relation.
+    #[test]
+    fn dense_tables_reproduce_every_relation() {
+        let (n, c) = (40, 8);
+        let (rels, rels_t) = graph(n, 4);
+        let t = stacked_tables(&rels, &rels_t, n, c, 1 << 30, None);
+        let ch = &t.chunks[0];
+        assert_eq!(ch.ws, vec![0, 1, 2, 3], "the empty relation 4 is dropped");
+        assert!(ch.compact.is_none());
+        let g = ch.ws.len() as u32;
+        for u in 0..n {
+            let mut want = Vec::new();
+            for (j, &r) in ch.ws.iter().enumerate() {
+                if r == 0 {
+                    want.push(u as u32 * g);
+                } else {
+                    want.extend(rel_row(r, &rels, u).iter().map(|&v| v * g + j as u32));
+                }
+            }
+            assert_eq!(row(&ch.fwd, u), &want[..], "forward row {u}");
+        }
+    }
+}
