@@ -346,7 +346,8 @@ fn training_step_with_worker_built_tables_is_bit_identical() {
 }
 
 /// A batch, its LaneConv tables and pair distances included, goes to the GPU in one write;
-/// a repeated step of the same batch writes nothing else (the dispatch parameters are cached).
+/// a repeated step of the same batch and Adam scalars writes nothing else (the dispatch
+/// parameters are cached; in training Adam's step size changes each step, one more write).
 #[test]
 fn a_batch_is_one_write_and_a_repeated_step_writes_only_it() {
     let cfg = ModelConfig::default();
