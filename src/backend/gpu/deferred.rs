@@ -18,8 +18,7 @@
 use super::cmd::Arg;
 use super::norm::{NormParams, REDUCE_DEFERRED};
 use super::pool::PoolBuf;
-use super::runtime::{GpuBackend, GpuIdx, GpuTensor};
-use std::collections::{BTreeMap, HashMap};
+use super::runtime::{GpuBackend, GpuTensor};
 use std::sync::Arc;
 
 /// Destination buffers one reduction dispatch binds (norm.wgsl `dst0`..`dst3`).
@@ -32,50 +31,6 @@ const ARENA_MIN: u64 = 1 << 20;
 const ARENA_CAP: u64 = 64 << 20;
 /// Job tables kept on the device for reuse.
 const TABLES: usize = 8;
-
-/// The queue (`GpuBackend::deferred`).
-#[derive(Default)]
-pub(super) struct Deferred {
-    /// The partials arena and the bytes of it in use.
-    arena: Option<Arc<PoolBuf>>,
-    used: u64,
-    /// The end of the partials handed out but not yet queued (kept over a flush).
-    open_end: u64,
-    /// The job table: `JOB_WORDS` words per job (see norm.wgsl), and the workgroups of all.
-    words: Vec<u32>,
-    groups: u32,
-    /// The destination buffers, in slot order.
-    bufs: Vec<Arc<PoolBuf>>,
-    /// Pending destination byte ranges per buffer: start → end, disjoint.
-    ranges: HashMap<usize, BTreeMap<u64, u64>>,
-    /// The destinations, held until their sums are recorded.
-    held: Vec<GpuTensor>,
-    /// Tables on the device and the words each holds, the latest last (a step that reduces
-    /// more than once uploads none of its tables again).
-    tables: Vec<(GpuIdx, Vec<u32>)>,
-}
-
-impl Deferred {
-    fn overlaps(&self, buf: &Arc<PoolBuf>, off: u64, bytes: u64) -> bool {
-        let Some(m) = self.ranges.get(&(Arc::as_ptr(buf) as usize)) else {
-            return false;
-        };
-        m.range(..off + bytes.max(1))
-            .next_back()
-            .is_some_and(|(_, &end)| end > off)
-    }
-
-    /// Drop the queued jobs (after a fault: nothing pending will run).
-    pub(super) fn clear(&mut self) {
-        self.words.clear();
-        self.groups = 0;
-        self.bufs.clear();
-        self.ranges.clear();
-        self.held.clear();
-        self.used = 0;
-        self.open_end = 0;
-    }
-}
 
 impl GpuBackend {
     /// Queue the parameter-gradient sums and run them in one dispatch per step (default), or

@@ -21,6 +21,7 @@ mod context;
 mod conv1d;
 mod counters;
 mod deferred;
+mod deferred_queue;
 mod elementwise;
 mod lane_plan;
 pub(crate) mod lane_tables;

@@ -93,7 +93,7 @@ pub struct GpuBackend {
     /// Kernel choices (tuning.rs).
     pub(super) tuning: Tuning,
     /// Queued parameter-gradient sums (deferred.rs).
-    pub(super) deferred: super::deferred::Deferred,
+    pub(super) deferred: super::deferred_queue::Deferred,
 }
 
 impl GpuBackend {
