@@ -6,7 +6,8 @@
 //! RAYON_NUM_THREADS=1 mpirun -np N target/release/examples/dist_step [global batch] [steps]
 
 use lanegcn::backend::cpu::CpuBackend;
-use lanegcn::backend::{AdamParams, Backend};
+use lanegcn::backend::prelude::*;
+use lanegcn::backend::AdamParams;
 use lanegcn::config::Config;
 use lanegcn::data::batch::Batch;
 use lanegcn::data::preprocess::PreprocessConfig;
