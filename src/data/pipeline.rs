@@ -204,7 +204,7 @@ where
         // Releases the workers however this thread leaves the loop, a panic in `consume`
         // included: a worker waiting at the gate would otherwise keep the scope from
         // joining, and the panic would hang instead of propagating.
-        let _release = StopOnDrop(gate);
+        let release = StopOnDrop(gate);
         let mut res = Ok(());
         for bi in range {
             // A closed channel means its worker panicked; the scope re-raises the panic.
@@ -222,8 +222,9 @@ where
                 }
             }
         }
-        // Unblock workers waiting at the gate or to hand over batches nobody will take.
-        gate.stop();
+        // Unblock workers waiting at the gate (`release`, dropped here) or to hand over
+        // batches nobody will take.
+        drop(release);
         drop(rxs);
         res
     })
