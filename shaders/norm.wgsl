@@ -318,11 +318,14 @@ fn group_norm_backward_reduce(@builtin(workgroup_id) wid: vec3<u32>, @builtin(lo
 // Every queued stage 2 of a step in one dispatch (deferred.rs): the parameter-gradient sums
 // (dγ/dβ above, the bias gradient's column sums in matmul.wgsl) that nothing reads before the
 // optimizer. Job j is JOB_WORDS words of `jobs`: its first workgroup, the offset of its
-// partials [chunks, width] in `part`, chunks, width, `split`, the destination slots (a | b << 8)
-// and the destination offsets of a and b: value i < split goes to a[i], the rest to
-// b[i − split]. Each workgroup does exactly what one workgroup of those kernels does (the same
-// lanes, the same tree), so the sums are bit-identical to theirs.
-const JOB_WORDS: u32 = 8u;
+// partials in `part`, chunks, width, `split`, the destination slots (a | b << 8), the
+// destination offsets of a and b, and the partials' row stride: value i < width of chunk k is
+// part[offset + k · stride + i], so a job may sum a block of `width` columns out of wider
+// partials (the six heads' bias gradients out of one column sum, each written in place).
+// Value i < split goes to a[i], the rest to b[i − split]. Each workgroup does exactly what one
+// workgroup of those kernels does (the same lanes, the same tree), so the sums are
+// bit-identical to theirs.
+const JOB_WORDS: u32 = 9u;
 
 fn put_dst(slot: u32, i: u32, v: f32) {
     switch slot {
@@ -363,12 +366,13 @@ fn reduce_deferred(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroup
     let chunks = jobs[jb + 2u];
     let width = jobs[jb + 3u];
     let split = jobs[jb + 4u];
+    let stride = jobs[jb + 8u];
     let i = (g - jobs[jb]) * RED_VALS + lid % RED_VALS;
     let lane = lid / RED_VALS;
     var s = 0.0;
     if i < width {
         for (var k = lane; k < chunks; k += RED_LANES) {
-            s = s + part[base + k * width + i];
+            s = s + part[base + k * stride + i];
         }
     }
     tree[lid] = s;

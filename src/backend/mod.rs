@@ -136,6 +136,9 @@ pub struct BackendCounters {
     pub blocking_waits: u64,
     pub upload_writes: u64,
     pub upload_bytes: u64,
+    /// Dispatches of the queued parameter-gradient sums (one per step when nothing reads a
+    /// pending sum before the optimizer).
+    pub deferred_flushes: u64,
     /// Bind groups created (a cached one is reused across steps).
     pub bind_groups_created: u64,
     /// Recording dispatches and commands (bind groups, parameters, encoding).
@@ -160,6 +163,7 @@ impl BackendCounters {
             blocking_waits: self.blocking_waits - earlier.blocking_waits,
             upload_writes: self.upload_writes - earlier.upload_writes,
             upload_bytes: self.upload_bytes - earlier.upload_bytes,
+            deferred_flushes: self.deferred_flushes - earlier.deferred_flushes,
             bind_groups_created: self.bind_groups_created - earlier.bind_groups_created,
             record_s: self.record_s - earlier.record_s,
             submit_s: self.submit_s - earlier.submit_s,

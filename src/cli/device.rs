@@ -38,11 +38,18 @@ pub struct DeviceArgs {
 
 /// clap value parser of a memory size (6G, 6000M, 512K, bytes).
 pub fn parse_memory(s: &str) -> std::result::Result<u64, String> {
-    match lanegcn::backend::gpu::parse_bytes(s) {
-        Some(0) => Err("0 bytes leaves no memory to run in".to_string()),
-        Some(b) => Ok(b),
-        None => Err(format!("`{s}` is not a size like 6G or 6000M")),
+    let why = match lanegcn::backend::gpu::parse_bytes(s) {
+        Some(0) => "0 bytes leaves no memory to run in".to_string(),
+        Some(b) => return Ok(b),
+        None => format!("`{s}` is not a size like 6G or 6000M"),
+    };
+    // clap's message names only the option: a value from the environment names the variable.
+    if std::env::var("LANEGCN_GPU_MEMORY").is_ok_and(|v| v.trim() == s.trim()) {
+        return Err(format!(
+            "{why} (from LANEGCN_GPU_MEMORY={s}): set LANEGCN_GPU_MEMORY to a size, or unset it"
+        ));
     }
+    Err(why)
 }
 
 /// The backend a command runs on.

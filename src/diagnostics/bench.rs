@@ -53,6 +53,9 @@ pub struct BenchReport {
     /// Host-to-device writes per step (the batch's one, and any dispatch parameters new
     /// to the cache).
     pub upload_writes_per_step: Option<f64>,
+    /// Dispatches of the queued parameter-gradient sums per step (deferred.rs): 1 when no
+    /// op reads or writes a pending sum before the optimizer.
+    pub deferred_flushes_per_step: Option<f64>,
     pub bind_groups_created_per_step: Option<f64>,
     /// Host milliseconds per step inside the queue's submit calls and waiting for the device.
     pub host_submit_ms_per_step: Option<f64>,
@@ -251,6 +254,7 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
         blocking_readbacks_per_step: per_step(&|c| c.blocking_waits as f64),
         upload_bytes_per_step: per_step(&|c| c.upload_bytes as f64),
         upload_writes_per_step: per_step(&|c| c.upload_writes as f64),
+        deferred_flushes_per_step: per_step(&|c| c.deferred_flushes as f64),
         bind_groups_created_per_step: per_step(&|c| c.bind_groups_created as f64),
         host_submit_ms_per_step: per_step(&|c| c.submit_s * 1e3),
         host_wait_ms_per_step: per_step(&|c| c.wait_s * 1e3),
@@ -310,7 +314,7 @@ impl BenchReport {
         if self.copies_per_step.is_some() {
             s += &format!(
                 "per step: {} copies, {} clears, {} submissions, {} blocking read-backs, {} bytes \
-                 uploaded in {} writes, {} bind groups created; host ms: submit {}, wait {}, \
+                 uploaded in {} writes, {} deferred-sum flushes, {} bind groups created; host ms: submit {}, wait {}, \
                  other {}\n",
                 f(self.copies_per_step),
                 f(self.clears_per_step),
@@ -318,6 +322,7 @@ impl BenchReport {
                 f(self.blocking_readbacks_per_step),
                 f(self.upload_bytes_per_step),
                 f(self.upload_writes_per_step),
+                f(self.deferred_flushes_per_step),
                 f(self.bind_groups_created_per_step),
                 f(self.host_submit_ms_per_step),
                 f(self.host_wait_ms_per_step),

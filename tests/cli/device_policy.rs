@@ -146,6 +146,21 @@ fn unknown_adapter_is_an_error_listing_the_adapters() {
 }
 
 #[test]
+fn an_invalid_memory_variable_is_refused_naming_it() {
+    let args = ["predict", "--data", "synthetic:2:1", "--out", "unused.json"];
+    let (ok, _, err) = cli(&args, &[("LANEGCN_GPU_MEMORY", "lots")]);
+    assert!(!ok, "{err}");
+    assert!(
+        err.contains("LANEGCN_GPU_MEMORY=lots") && err.contains("not a size like 6G"),
+        "{err}"
+    );
+    // On the command line the option alone is named.
+    let (ok, _, err) = cli(&[&args[..], &["--gpu-memory", "lots"]].concat(), &[]);
+    assert!(!ok && err.contains("--gpu-memory"), "{err}");
+    assert!(!err.contains("LANEGCN_GPU_MEMORY="), "{err}");
+}
+
+#[test]
 fn software_adapter_alone_means_the_cpu_backend_with_a_notice() {
     let dir = tmp("fallback");
     let (ok, _, err) = predict(&dir, &["--device", "gpu"]);

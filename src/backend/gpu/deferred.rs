@@ -23,6 +23,8 @@ use std::sync::Arc;
 
 /// Destination buffers one reduction dispatch binds (norm.wgsl `dst0`..`dst3`).
 const DEST_SLOTS: usize = 4;
+/// Words per job in the table (norm.wgsl `JOB_WORDS`).
+const JOB_WORDS: usize = 9;
 /// Values of a job's row per workgroup (norm.wgsl `RED_VALS`).
 const RED_VALS: usize = 8;
 /// The first partials arena; it doubles when a step needs more, up to `ARENA_CAP`.
@@ -59,12 +61,14 @@ impl GpuBackend {
         let need = bytes.max(4).next_multiple_of(align);
         let cap = self.deferred.arena.as_ref().map_or(0, |a| a.raw().size());
         if self.deferred.used + need > cap {
-            // Reduce what the arena holds, then start it over (larger if this does not fit).
+            // Reduce what the arena holds, then start over in one twice as large (up to the
+            // cap): a step queues the same partials every time, so after the first steps they
+            // all fit and the queue runs once per step, before the optimizer.
             self.flush_deferred();
             self.deferred.used = 0;
-            if need > cap {
-                let limit = ARENA_CAP.min(self.max_binding());
-                let size = need.max((2 * cap).clamp(ARENA_MIN, limit));
+            let limit = ARENA_CAP.min(self.max_binding());
+            let size = need.max((2 * cap).max(ARENA_MIN).min(limit));
+            if size > cap {
                 self.deferred.arena = None;
                 self.deferred.arena = Some(self.pool_get(size, false));
             }
@@ -89,11 +93,27 @@ impl GpuBackend {
         a: &GpuTensor,
         b: Option<&GpuTensor>,
     ) {
+        self.defer_reduce_cols(part, chunks, (0, width), a, b, true);
+    }
+
+    /// Queue the sums over the `chunks` rows of `part` [chunks, stride] of the columns
+    /// `col..col + a.len() + b.len()` only, into a then b. `last`: no later job reads `part`
+    /// (until then a flush keeps its rows from being handed out again).
+    pub(super) fn defer_reduce_cols(
+        &mut self,
+        part: &GpuTensor,
+        chunks: usize,
+        (col, stride): (usize, usize),
+        a: &GpuTensor,
+        b: Option<&GpuTensor>,
+        last: bool,
+    ) {
         let dests: Vec<&GpuTensor> = std::iter::once(a).chain(b).collect();
-        assert_eq!(
-            dests.iter().map(|d| d.len()).sum::<usize>(),
-            width,
-            "deferred reduction: destinations of another size"
+        let width: usize = dests.iter().map(|d| d.len()).sum();
+        assert!(
+            col + width <= stride && chunks * stride <= part.len(),
+            "deferred reduction: columns {col}..{} of partials [{chunks}, {stride}]",
+            col + width
         );
         let d = &self.deferred;
         let mut new_bufs: Vec<&Arc<PoolBuf>> = Vec::new();
@@ -129,13 +149,14 @@ impl GpuBackend {
         let d = &mut self.deferred;
         d.words.extend_from_slice(&[
             d.groups,
-            elem(part),
+            elem(part) + col as u32,
             chunks as u32,
             width as u32,
             a.len() as u32,
             sa | (sb << 8),
             elem(a),
             b.map_or(0, elem),
+            stride as u32,
         ]);
         d.groups += width.div_ceil(RED_VALS) as u32;
         for t in dests {
@@ -143,13 +164,21 @@ impl GpuBackend {
             r.insert(t.off, t.off + t.len() as u64 * 4);
             d.held.push(t.clone());
         }
-        d.open_end = 0;
+        d.open_end = if last {
+            0
+        } else {
+            d.open_end.max(part.off + part.len() as u64 * 4)
+        };
     }
 
     /// Record the queued sums as one dispatch (nothing if none are queued).
     pub(super) fn flush_deferred(&mut self) {
         if self.deferred.words.is_empty() {
             return;
+        }
+        self.counters.deferred_flushes += 1;
+        if std::env::var_os("LANEGCN_TRACE_FLUSH").is_some() {
+            eprintln!("FLUSH {}", std::backtrace::Backtrace::force_capture());
         }
         let d = &mut self.deferred;
         let words = std::mem::take(&mut d.words);
@@ -186,7 +215,7 @@ impl GpuBackend {
         let mut args = vec![(&part).into(), (&table).into()];
         args.extend((0..DEST_SLOTS).map(|i| Arg::from(dst.get(i))));
         let p = NormParams {
-            jobs: (words.len() / 8) as u32,
+            jobs: (words.len() / JOB_WORDS) as u32,
             groups,
             ..Default::default()
         };

@@ -585,13 +585,36 @@ impl GpuBackend {
             total,
             "linear_heads: dy width"
         );
-        let db_all = self.col_sums(dy, n, total);
+        // dy's column sums for all heads at once. Deferring, the partials are taken once and
+        // each head's bias gradient is a job over its block of columns, written in place (a
+        // copy out of one summed row would read a pending sum and force the queue out early);
+        // the same partials in the same order, so bit-identical to one sum of all columns.
+        let sums = if self.tuning.defer_reductions {
+            // The chunking of `col_sums`.
+            let rpc = n.div_ceil(1024).max(64);
+            let chunks = n.div_ceil(rpc);
+            let part = self.partials(chunks.max(1), total, "column-sum partials");
+            let p = MatmulParams {
+                m: n as u32,
+                n: total as u32,
+                kchunk: rpc as u32,
+                splits: chunks as u32,
+                ..Default::default()
+            };
+            let grid = [total.div_ceil(WG_ROW as usize) as u32, chunks as u32, 1];
+            self.launch(&COL_SUMS_PARTIAL, &p, &[dy.into(), (&part).into()], grid);
+            Err((part, chunks))
+        } else {
+            Ok(self.col_sums(dy, n, total))
+        };
+        let heads = xs.len();
         let mut dests = std::mem::take(&mut self.grad_dests).into_iter();
         let mut col = 0;
         let mut out = Vec::with_capacity(xs.len());
         for ((x, w), into) in xs.iter().zip(ws).zip(dxs) {
             let (i, o) = (x.cols(), w.rows());
             self.grad_dests = vec![dests.next().flatten(), dests.next().flatten()];
+            let out_len = out.len();
             let (dx, dw, db) = self.with_dests(
                 &["linear dw", "bias gradient"],
                 |be| {
@@ -617,9 +640,16 @@ impl GpuBackend {
                     let ep = Epilogue::default();
                     be.gemm_ex((o, i, n), (dy, (1, total)), (x, (i, 1)), &dw, at, ep);
                     let db = be.alloc(&[o], "bias gradient");
-                    let bytes = o as u64 * 4;
-                    let src = db_all.off + col as u64 * 4;
-                    be.copy_range(&db_all.buf, src, &db.buf, db.off, bytes);
+                    match &sums {
+                        Err((part, chunks)) => {
+                            let last = out_len + 1 == heads;
+                            be.defer_reduce_cols(part, *chunks, (col, total), &db, None, last);
+                        }
+                        Ok(db_all) => {
+                            let src = db_all.off + col as u64 * 4;
+                            be.copy_range(&db_all.buf, src, &db.buf, db.off, o as u64 * 4);
+                        }
+                    }
                     (dx, dw, db)
                 },
                 |r| vec![&mut r.1, &mut r.2],

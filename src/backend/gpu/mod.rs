@@ -205,16 +205,21 @@ impl TensorOps for GpuBackend {
             let is = idx.iter().map(|d| self.upload_u32(d)).collect();
             return (ts, is);
         }
-        let mut host = vec![0u32; total];
-        let words = tensors
-            .iter()
-            .map(|(d, _)| bytemuck::cast_slice::<f32, u32>(d))
-            .chain(idx.iter().copied());
-        for (w, &s) in words.zip(&starts) {
-            host[s..s + w.len()].copy_from_slice(w);
-        }
         let buf = self.pool_get(total as u64 * 4, false);
-        self.write_bytes(&buf, 0, bytemuck::cast_slice(&host));
+        // Each part and the zeros after it, packed straight into the staging memory.
+        let parts: Vec<&[u8]> = tensors
+            .iter()
+            .map(|(d, _)| bytemuck::cast_slice::<f32, u8>(d))
+            .chain(idx.iter().map(|d| bytemuck::cast_slice::<u32, u8>(d)))
+            .collect();
+        let ends: Vec<usize> = starts[1..].iter().copied().chain([total]).collect();
+        self.write_with(&buf, total as u64 * 4, |view| {
+            for ((part, &s), &e) in parts.iter().zip(&starts).zip(&ends) {
+                let (s, e) = (s * 4, e * 4);
+                view.slice(s..s + part.len()).copy_from_slice(part);
+                view.slice(s + part.len()..e).fill(0);
+            }
+        });
         let ts = tensors
             .iter()
             .zip(&starts)

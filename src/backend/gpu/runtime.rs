@@ -280,12 +280,8 @@ impl GpuBackend {
     }
 
     pub(super) fn alloc(&mut self, shape: &[usize], what: &str) -> GpuTensor {
-        if let Some(i) = self
-            .redirect
-            .iter()
-            .position(|(w, t)| *w == what && t.shape == shape)
-        {
-            return self.redirect.swap_remove(i).1;
+        if let Some(t) = take_first(&mut self.redirect, |(w, t)| *w == what && t.shape == shape) {
+            return t;
         }
         let n: usize = shape.iter().product();
         let bytes = n as u64 * 4;
@@ -545,6 +541,34 @@ impl GpuBackend {
         self.counters.upload_bytes += data.len() as u64;
     }
 
+    /// One write of `bytes` bytes at the start of `dst`, packed by `fill` straight into
+    /// wgpu's staging memory (no host copy of its own); `fill` gets the view to write every
+    /// byte of. Falls back to a packed host copy where the queue hands out no view.
+    pub(super) fn write_with(
+        &mut self,
+        dst: &Arc<PoolBuf>,
+        bytes: u64,
+        fill: impl Fn(&mut wgpu::WriteOnly<'_, [u8]>),
+    ) {
+        let Some(size) = wgpu::BufferSize::new(bytes) else {
+            return;
+        };
+        self.touch(dst, 0, bytes);
+        // As in `write_bytes`: the pending commands go first.
+        self.flush();
+        self.check_poisoned();
+        match self.ctx.queue.write_buffer_with(dst.raw(), 0, size) {
+            Some(mut view) => fill(&mut view.slice(..)),
+            None => {
+                let mut host = vec![0u8; bytes as usize];
+                fill(&mut wgpu::WriteOnly::from(&mut host[..]));
+                self.ctx.queue.write_buffer(dst.raw(), 0, &host);
+            }
+        }
+        self.counters.upload_writes += 1;
+        self.counters.upload_bytes += bytes;
+    }
+
     pub(super) fn copy_of(&mut self, t: &GpuTensor) -> GpuTensor {
         let out = self.alloc(&t.shape, "copy");
         self.copy_range(&t.buf, t.off, &out.buf, 0, t.len() as u64 * 4);
@@ -632,5 +656,30 @@ impl Drop for GpuBackend {
             self.flush_deferred();
         }
         self.flush();
+    }
+}
+
+/// Take the first entry of `list` that `pred` accepts, keeping the others in order: the
+/// backward's allocations under one label and shape get their destinations in the order
+/// they were given.
+fn take_first<T>(list: &mut Vec<(&'static str, T)>, pred: impl Fn(&(&str, T)) -> bool) -> Option<T> {
+    let i = list.iter().position(|e| pred(e))?;
+    Some(list.remove(i).1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::take_first;
+
+    /// Several destinations under one label and shape go out in order, whatever comes between.
+    #[test]
+    fn gradient_destinations_sharing_a_label_and_shape_go_out_in_order() {
+        let mut dests = vec![("dw", (1, 4)), ("db", (2, 4)), ("dw", (3, 4)), ("dw", (4, 4))];
+        let mut next = |label: &str| take_first(&mut dests, |(w, t)| *w == label && t.1 == 4);
+        assert_eq!(next("dw"), Some((1, 4)));
+        assert_eq!(next("dw"), Some((3, 4)));
+        assert_eq!(next("db"), Some((2, 4)));
+        assert_eq!(next("dw"), Some((4, 4)));
+        assert_eq!(next("dw"), None);
     }
 }
