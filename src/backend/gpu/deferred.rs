@@ -59,20 +59,31 @@ impl GpuBackend {
         self.check_size(bytes, what, &[rows, width]);
         let align = (self.limits.min_storage_buffer_offset_alignment as u64).max(4);
         let need = bytes.max(4).next_multiple_of(align);
-        let cap = self.deferred.arena.as_ref().map_or(0, |a| a.raw().size());
+        let limit = ARENA_CAP.min(self.max_binding());
+        let mut cap = self.deferred.arena.as_ref().map_or(0, |a| a.raw().size());
+        // A step that overflowed the arena: the next one starts in an arena that holds all of
+        // its partials, so from the second step on every step runs the queue once, before
+        // the optimizer, on the same buffers (and bind groups).
+        let want = self.deferred.want.min(limit);
+        if self.deferred.used == 0 && want > cap {
+            self.deferred.arena = None;
+            self.deferred.arena = Some(self.pool_get(want, false));
+            cap = want;
+        }
         if self.deferred.used + need > cap {
             // Reduce what the arena holds, then start over in one twice as large (up to the
-            // cap): a step queues the same partials every time, so after the first steps they
-            // all fit and the queue runs once per step, before the optimizer.
+            // cap).
+            self.deferred.filling = true;
             self.flush_deferred();
+            self.deferred.filling = false;
             self.deferred.used = 0;
-            let limit = ARENA_CAP.min(self.max_binding());
             let size = need.max((2 * cap).max(ARENA_MIN).min(limit));
             if size > cap {
                 self.deferred.arena = None;
                 self.deferred.arena = Some(self.pool_get(size, false));
             }
         }
+        self.deferred.requested += need;
         let off = self.deferred.used;
         self.deferred.used += need;
         self.deferred.open_end = self.deferred.used;
@@ -177,6 +188,15 @@ impl GpuBackend {
             return;
         }
         self.counters.deferred_flushes += 1;
+        if !self.deferred.filling {
+            // A flush the arena did not force ends a run of partials: size the next one's.
+            let d = &mut self.deferred;
+            let cap = d.arena.as_ref().map_or(0, |a| a.raw().size());
+            if d.requested > cap {
+                d.want = d.requested.next_power_of_two();
+            }
+            d.requested = 0;
+        }
         if std::env::var_os("LANEGCN_TRACE_FLUSH").is_some() {
             eprintln!("FLUSH {}", std::backtrace::Backtrace::force_capture());
         }

@@ -13,6 +13,12 @@ pub(super) struct Deferred {
     /// The partials arena and the bytes of it in use.
     pub(super) arena: Option<Arc<PoolBuf>>,
     pub(super) used: u64,
+    /// Partials bytes handed out since the last flush the full arena did not force, the
+    /// arena size the next run of partials wants (the last overflowing run's total), and
+    /// whether the full arena is forcing the flush now.
+    pub(super) requested: u64,
+    pub(super) want: u64,
+    pub(super) filling: bool,
     /// The end of the partials handed out but not yet queued (kept over a flush).
     pub(super) open_end: u64,
     /// The job table: `JOB_WORDS` words per job (see norm.wgsl), and the workgroups of all.

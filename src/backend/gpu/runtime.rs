@@ -662,7 +662,10 @@ impl Drop for GpuBackend {
 /// Take the first entry of `list` that `pred` accepts, keeping the others in order: the
 /// backward's allocations under one label and shape get their destinations in the order
 /// they were given.
-fn take_first<T>(list: &mut Vec<(&'static str, T)>, pred: impl Fn(&(&str, T)) -> bool) -> Option<T> {
+fn take_first<T>(
+    list: &mut Vec<(&'static str, T)>,
+    pred: impl Fn(&(&str, T)) -> bool,
+) -> Option<T> {
     let i = list.iter().position(|e| pred(e))?;
     Some(list.remove(i).1)
 }
@@ -674,7 +677,12 @@ mod tests {
     /// Several destinations under one label and shape go out in order, whatever comes between.
     #[test]
     fn gradient_destinations_sharing_a_label_and_shape_go_out_in_order() {
-        let mut dests = vec![("dw", (1, 4)), ("db", (2, 4)), ("dw", (3, 4)), ("dw", (4, 4))];
+        let mut dests = vec![
+            ("dw", (1, 4)),
+            ("db", (2, 4)),
+            ("dw", (3, 4)),
+            ("dw", (4, 4)),
+        ];
         let mut next = |label: &str| take_first(&mut dests, |(w, t)| *w == label && t.1 == 4);
         assert_eq!(next("dw"), Some((1, 4)));
         assert_eq!(next("dw"), Some((3, 4)));

@@ -321,3 +321,73 @@ fn linear_heads_in_place() {
     }
     g.set_gemm_kernel(GemmChoice::Auto);
 }
+
+/// The heads' bias gradients as column-block jobs of the deferred queue (each head's block of
+/// one column sum over dy): written straight into their destinations, views of one gradient
+/// arena, with no copy and nothing recorded early, and bit for bit what the immediate column
+/// sums and copies give.
+#[test]
+fn heads_bias_gradients_summed_in_place() {
+    let cases: &[(usize, usize, &[usize])] = &[
+        (60, 128, &[60; 6]),
+        (7, 5, &[3, 5, 2]),
+        (2500, 36, &[60, 60]),
+    ];
+    for &(n, i, os) in cases {
+        let run = |defer: bool| {
+            let g = &mut gpu();
+            g.set_deferred_reductions(defer);
+            let k = os.len();
+            let total: usize = os.iter().sum();
+            let xs: Vec<_> = (0..k)
+                .map(|j| g.upload(&rnd(40 + j as u64, n * i, -1.0, 1.0), &[n, i]))
+                .collect();
+            // The parameters as one arena (w0, b0, w1, b1, ...), as the model lays them out.
+            let host: Vec<Vec<f32>> = (0..k)
+                .flat_map(|j| [rnd(50 + j as u64, os[j] * i, -0.5, 0.5), vec![0.0; os[j]]])
+                .collect();
+            let shapes: Vec<Vec<usize>> =
+                (0..k).flat_map(|j| [vec![os[j], i], vec![os[j]]]).collect();
+            let data: Vec<&[f32]> = host.iter().map(|h| h.as_slice()).collect();
+            let order: Vec<usize> = (0..2 * k).collect();
+            let params = g.upload_arena(&data, &shapes, &order);
+            let ws: Vec<_> = params.iter().step_by(2).cloned().collect();
+            let dy = g.upload(&rnd(60, n * total, -1.0, 1.0), &[n, total]);
+            let dests = g.grad_arena(&params).expect("a gradient arena");
+            g.write_grads_into(dests.iter().cloned().map(Some).collect());
+            let (xr, wr): (Vec<_>, Vec<_>) = (xs.iter().collect(), ws.iter().collect());
+            let c0 = g.counters();
+            let gr = g.linear_heads_backward(&xr, &wr, &dy, (0..k).map(|_| DxInto::New).collect());
+            let c1 = g.counters();
+            let (copies, flushes) = (
+                c1.copies - c0.copies,
+                c1.deferred_flushes - c0.deferred_flushes,
+            );
+            let mut bits = Vec::new();
+            for j in 0..k {
+                let db = g.download(gr[j].db.as_ref().unwrap());
+                assert_eq!(
+                    db,
+                    g.download(&dests[2 * j + 1]),
+                    "head {j}: db is its destination"
+                );
+                bits.push(db.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+            }
+            (bits, copies, flushes)
+        };
+        let (on, copies_on, flushes_on) = run(true);
+        let (off, copies_off, _) = run(false);
+        let case = format!("n={n} i={i} os={os:?}");
+        assert_eq!(on, off, "{case}: bias gradients with deferral on and off");
+        assert_eq!(copies_on, 0, "{case}: copies with the sums in place");
+        assert_eq!(
+            flushes_on, 0,
+            "{case}: the sums stay queued through the backward"
+        );
+        assert_eq!(
+            copies_off as usize,
+            os.len(),
+            "{case}: one copy per head when not deferring"
+        );
+    }
+}
