@@ -88,8 +88,9 @@ step gpu_kernels 200 "$B/gpu_kernels" --bench --noplot --warm-up-time 1 --measur
 if [ -d ../shared/fixtures/official_lanegcn ]; then
   step reference-check-gpu 120 "$B/lanegcn" reference-check --fixture ../shared/fixtures/official_lanegcn --device gpu "${aa[@]}"
 fi
-# The step's counters (dispatches, copies, submissions, blocking read-backs, uploads, host
-# time, and FLOPs, bytes and dispatches per kernel family) at batch 32, into the summary.
+# The step's counters (dispatches, copies, submissions, blocking read-backs, uploads, the
+# deferred-sum flushes, host time, and FLOPs, bytes and dispatches per kernel family) at
+# batch 32, into the summary.
 if [ -f "$OUT/bench-bs32-table.txt" ]; then
   sed -n '/^train:/p;/^host:/p;/^per step/,$p' "$OUT/bench-bs32-table.txt" >>"$OUT/summary.txt"
 fi

@@ -197,8 +197,10 @@ impl GpuBackend {
             }
             d.requested = 0;
         }
+        // What forced this dispatch, for finding a flush cause (docs/gpu.md).
         if std::env::var_os("LANEGCN_TRACE_FLUSH").is_some() {
-            eprintln!("FLUSH {}", std::backtrace::Backtrace::force_capture());
+            let bt = std::backtrace::Backtrace::force_capture();
+            eprintln!("deferred parameter-gradient sums recorded at:\n{bt}");
         }
         let d = &mut self.deferred;
         let words = std::mem::take(&mut d.words);

@@ -666,7 +666,7 @@ fn take_first<T>(
     list: &mut Vec<(&'static str, T)>,
     pred: impl Fn(&(&str, T)) -> bool,
 ) -> Option<T> {
-    let i = list.iter().position(|e| pred(e))?;
+    let i = list.iter().position(pred)?;
     Some(list.remove(i).1)
 }
 
