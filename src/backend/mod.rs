@@ -40,58 +40,115 @@ impl Csr {
     /// Build from (receiver, sender) lists, keeping the list order inside each row
     /// (the reference's index_add_ sums in list order).
     pub fn from_edges(rows: usize, u: &[u32], v: &[u32]) -> Csr {
-        let mut counts = vec![0u32; rows + 1];
+        let mut c = Csr::default();
+        c.fill_from_edges(rows, u, v, &mut Vec::new());
+        c
+    }
+
+    /// `from_edges` into this CSR's buffers (their capacity kept), with `fill` as scratch.
+    pub fn fill_from_edges(&mut self, rows: usize, u: &[u32], v: &[u32], fill: &mut Vec<u32>) {
+        self.rows = rows;
+        let counts = &mut self.offsets;
+        counts.clear();
+        counts.resize(rows + 1, 0);
         for &r in u {
             counts[r as usize + 1] += 1;
         }
         for i in 0..rows {
             counts[i + 1] += counts[i];
         }
+        self.idx.clear();
         // Receivers already in order (the dilated lane relations, the Att targets): the
         // senders are the index list as they stand, no scatter needed.
         if u.is_sorted() {
-            return Csr {
-                rows,
-                offsets: counts,
-                idx: v.to_vec(),
-            };
+            self.idx.extend_from_slice(v);
+            return;
         }
-        let mut fill = counts.clone();
-        let mut idx = vec![0u32; u.len()];
+        fill.clear();
+        fill.extend_from_slice(counts);
+        self.idx.resize(u.len(), 0);
         for (&r, &s) in u.iter().zip(v) {
-            idx[fill[r as usize] as usize] = s;
+            self.idx[fill[r as usize] as usize] = s;
             fill[r as usize] += 1;
         }
-        Csr {
-            rows,
-            offsets: counts,
-            idx,
+    }
+
+    /// Appends `rows` rows to this CSR: receiver `u[i]` (local, below `rows`) gathers sender
+    /// `v[i] + off`, in list order inside each row. Appending each scenario's edges in turn
+    /// gives `from_edges` of the concatenated, offset lists, without building them.
+    pub fn append_edges(
+        &mut self,
+        rows: usize,
+        u: &[u32],
+        v: &[u32],
+        off: u32,
+        fill: &mut Vec<u32>,
+    ) {
+        if self.offsets.is_empty() {
+            self.offsets.push(0);
         }
+        let base = self.idx.len() as u32;
+        let o0 = self.offsets.len();
+        self.offsets.resize(o0 + rows, 0);
+        let counts = &mut self.offsets[o0 - 1..];
+        for &r in u {
+            counts[r as usize + 1] += 1;
+        }
+        counts[0] = base;
+        for i in 0..rows {
+            counts[i + 1] += counts[i];
+        }
+        self.rows += rows;
+        if u.is_sorted() {
+            self.idx.extend(v.iter().map(|&s| s + off));
+            return;
+        }
+        fill.clear();
+        fill.extend_from_slice(&counts[..rows]);
+        self.idx.resize(base as usize + u.len(), 0);
+        for (&r, &s) in u.iter().zip(v) {
+            self.idx[fill[r as usize] as usize] = s + off;
+            fill[r as usize] += 1;
+        }
+    }
+
+    /// Empties this CSR, its buffers kept.
+    pub fn clear(&mut self) {
+        self.rows = 0;
+        self.offsets.clear();
+        self.idx.clear();
     }
 
     /// The transpose: row `s` gathers every receiver `r` with an edge (r, s), in ascending
     /// `r` (a counting sort straight from the rows, without an edge list in between).
     pub fn transpose(&self, cols: usize) -> Csr {
-        let mut counts = vec![0u32; cols + 1];
+        let mut t = Csr::default();
+        self.transpose_into(cols, &mut t, &mut Vec::new());
+        t
+    }
+
+    /// `transpose` into `out`'s buffers, with `fill` as scratch.
+    pub fn transpose_into(&self, cols: usize, out: &mut Csr, fill: &mut Vec<u32>) {
+        out.rows = cols;
+        let counts = &mut out.offsets;
+        counts.clear();
+        counts.resize(cols + 1, 0);
         for &s in &self.idx {
             counts[s as usize + 1] += 1;
         }
         for i in 0..cols {
             counts[i + 1] += counts[i];
         }
-        let mut fill = counts.clone();
-        let mut idx = vec![0u32; self.idx.len()];
+        fill.clear();
+        fill.extend_from_slice(&counts[..cols]);
+        out.idx.clear();
+        out.idx.resize(self.idx.len(), 0);
         for r in 0..self.rows {
             let row = &self.idx[self.offsets[r] as usize..self.offsets[r + 1] as usize];
             for &s in row {
-                idx[fill[s as usize] as usize] = r as u32;
+                out.idx[fill[s as usize] as usize] = r as u32;
                 fill[s as usize] += 1;
             }
-        }
-        Csr {
-            rows: cols,
-            offsets: counts,
-            idx,
         }
     }
 

@@ -4,7 +4,7 @@
 //! of the batch's relations, the model's width and the layout. The data workers build them;
 //! the training thread uploads them in the batch's one write and takes views.
 
-use super::gpu::lane_tables::stacked_tables;
+use super::gpu::lane_tables::stacked_tables_into;
 pub use super::gpu::lane_tables::{ChunkTables, CompactTables, StackedTables};
 use super::Csr;
 
@@ -49,19 +49,41 @@ impl LaneTables {
         channels: usize,
         layout: &LaneLayout,
     ) -> Self {
+        let mut t = LaneTables::Csr;
+        t.fill(rels, rels_t, num_nodes, channels, layout);
+        t
+    }
+
+    /// `LaneTables::new` into these tables' buffers (the same values).
+    pub fn fill(
+        &mut self,
+        rels: &[Csr],
+        rels_t: &[Csr],
+        num_nodes: usize,
+        channels: usize,
+        layout: &LaneLayout,
+    ) {
         match *layout {
-            LaneLayout::Csr => LaneTables::Csr,
+            LaneLayout::Csr => *self = LaneTables::Csr,
             LaneLayout::Stacked {
                 max_binding,
                 budget,
-            } => LaneTables::Stacked(stacked_tables(
-                rels,
-                rels_t,
-                num_nodes,
-                channels,
-                max_binding,
-                budget,
-            )),
+            } => {
+                if !matches!(self, LaneTables::Stacked(_)) {
+                    *self = LaneTables::Stacked(StackedTables::default());
+                }
+                let LaneTables::Stacked(t) = self else {
+                    unreachable!()
+                };
+                stacked_tables_into(t, rels, rels_t, num_nodes, channels, max_binding, budget);
+            }
+        }
+    }
+
+    /// Shrinks buffers far larger than these tables need (`data::recycle::trim`).
+    pub fn trim(&mut self) {
+        if let LaneTables::Stacked(t) = self {
+            t.trim();
         }
     }
 

@@ -1,6 +1,7 @@
 //! Batching: scenarios concatenated with index offsets, every graph relation as CSR (and its
 //! transpose, so every backward is a gather too), Att pairs found by radius per scenario.
 
+use super::recycle::Recycle;
 use super::Scenario;
 use crate::backend::Csr;
 use crate::config::ModelConfig;
@@ -34,9 +35,44 @@ impl Pairs {
 /// With `quirk`, the index offsets advance only past scenarios that have a pair, as in the
 /// reference implementation (see `ModelConfig::att_offset_quirk`).
 pub fn find_pairs(tgt_ctrs: &[&[f32]], ctx_ctrs: &[&[f32]], radius: f32, quirk: bool) -> Pairs {
-    let mut tgt = Vec::new();
-    let mut ctx = Vec::new();
-    let mut dist = Vec::new();
+    let mut p = Pairs::default();
+    fill_pairs(
+        &mut p,
+        tgt_ctrs,
+        ctx_ctrs,
+        radius,
+        quirk,
+        &mut Scratch::default(),
+    );
+    p
+}
+
+/// Scratch vectors of a batch build (kept per thread, so a warm build allocates none).
+#[derive(Default)]
+pub(crate) struct Scratch {
+    fill: Vec<u32>,
+    all_t: Vec<f32>,
+    all_c: Vec<f32>,
+    ids: Vec<u32>,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
+}
+
+/// `find_pairs` into `p`'s buffers.
+fn fill_pairs(
+    p: &mut Pairs,
+    tgt_ctrs: &[&[f32]],
+    ctx_ctrs: &[&[f32]],
+    radius: f32,
+    quirk: bool,
+    sc: &mut Scratch,
+) {
+    let (tgt, ctx, dist) = (&mut p.tgt, &mut p.ctx, &mut p.dist);
+    tgt.clear();
+    ctx.clear();
+    dist.clear();
     let (mut ht, mut hc) = (0u32, 0u32);
     let (mut total_t, mut total_c) = (0usize, 0usize);
     let r2 = sqrt_le_bound(radius);
@@ -54,7 +90,6 @@ pub fn find_pairs(tgt_ctrs: &[&[f32]], ctx_ctrs: &[&[f32]], radius: f32, quirk: 
                 }
             }
         }
-        let _ = before;
         if !quirk || tgt.len() > before {
             ht += nt as u32;
             hc += nc as u32;
@@ -64,35 +99,35 @@ pub fn find_pairs(tgt_ctrs: &[&[f32]], ctx_ctrs: &[&[f32]], radius: f32, quirk: 
     }
     // Offsets are computed from the global centres so the quirk's shifted indices get the
     // offsets the reference computes for them.
-    let all_t: Vec<f32> = tgt_ctrs.iter().flat_map(|s| s.iter().copied()).collect();
-    let all_c: Vec<f32> = ctx_ctrs.iter().flat_map(|s| s.iter().copied()).collect();
+    sc.all_t.clear();
+    sc.all_t
+        .extend(tgt_ctrs.iter().flat_map(|s| s.iter().copied()));
+    sc.all_c.clear();
+    sc.all_c
+        .extend(ctx_ctrs.iter().flat_map(|s| s.iter().copied()));
     // Stable sort by target (only needed when the quirk reorders indices).
-    let (tgt, ctx) = if tgt.is_sorted() {
-        (tgt, ctx)
-    } else {
+    if !tgt.is_sorted() {
         let mut order: Vec<usize> = (0..tgt.len()).collect();
         order.sort_by_key(|&i| tgt[i]);
-        (
-            order.iter().map(|&i| tgt[i]).collect(),
-            order.iter().map(|&i| ctx[i]).collect(),
-        )
-    };
+        let (t0, c0) = (tgt.clone(), ctx.clone());
+        tgt.clear();
+        tgt.extend(order.iter().map(|&i| t0[i]));
+        ctx.clear();
+        ctx.extend(order.iter().map(|&i| c0[i]));
+    }
+    let (all_t, all_c) = (&sc.all_t, &sc.all_c);
     dist.reserve(2 * tgt.len());
-    for (&t, &c) in tgt.iter().zip(&ctx) {
+    for (&t, &c) in tgt.iter().zip(ctx.iter()) {
         let (t, c) = (2 * t as usize, 2 * c as usize);
         dist.push(all_t[t] as f64 - all_c[c] as f64);
         dist.push(all_t[t + 1] as f64 - all_c[c + 1] as f64);
     }
-    let ids: Vec<u32> = (0..tgt.len() as u32).collect();
-    let by_tgt = Csr::from_edges(total_t, &tgt, &ids);
-    let by_ctx = Csr::from_edges(total_c, &ctx, &ids);
-    Pairs {
-        tgt,
-        ctx,
-        dist,
-        by_tgt,
-        by_ctx,
-    }
+    sc.ids.clear();
+    sc.ids.extend(0..tgt.len() as u32);
+    p.by_tgt
+        .fill_from_edges(total_t, &p.tgt, &sc.ids, &mut sc.fill);
+    p.by_ctx
+        .fill_from_edges(total_c, &p.ctx, &sc.ids, &mut sc.fill);
 }
 
 /// The largest f32 `x` with `sqrt(x) <= r`: correctly rounded sqrt is monotone, so for every
@@ -157,6 +192,21 @@ pub struct Batch {
     pub has: Vec<f32>,
     /// [N, 6] = rot (row-major) ++ orig of each actor's scenario.
     pub frames: Vec<f32>,
+    /// Where the buffers go when the batch is dropped (set for batches built by
+    /// `pipeline::prepare`; a clone or a `Batch::new` batch frees them).
+    pub(crate) recycle: Recycle<Batch>,
+}
+
+impl Drop for Batch {
+    /// Hands a pooled batch's buffers back to its pool (trimmed where a large batch grew
+    /// them far beyond this one's needs); the pool frees them when it is full.
+    fn drop(&mut self) {
+        if let Some(pool) = self.recycle.take() {
+            let mut shell = std::mem::take(self);
+            shell.trim();
+            pool.give(shell);
+        }
+    }
 }
 
 impl Batch {
@@ -169,14 +219,42 @@ impl Batch {
 
     /// Concatenate scenarios (actors, nodes, edges with offsets) and find the Att pairs.
     pub fn new(scenarios: &[&Scenario], cfg: &ModelConfig) -> Batch {
-        let mut b = Batch {
-            num_scenarios: scenarios.len(),
-            ids: scenarios.iter().map(|s| s.id.clone()).collect(),
-            ..Default::default()
-        };
+        let mut b = Batch::default();
+        b.fill(scenarios, cfg);
+        b
+    }
+
+    /// `Batch::new` into this batch's buffers: every field is rebuilt (the result is the same
+    /// bits as a new batch's), and a buffer already large enough is not reallocated.
+    pub fn fill(&mut self, scenarios: &[&Scenario], cfg: &ModelConfig) {
+        SCRATCH.with(|sc| self.fill_with(scenarios, cfg, &mut sc.borrow_mut()));
+    }
+
+    fn fill_with(&mut self, scenarios: &[&Scenario], cfg: &ModelConfig, sc: &mut Scratch) {
+        let b = self;
+        b.num_scenarios = scenarios.len();
+        b.ids.truncate(scenarios.len());
+        b.ids.resize(scenarios.len(), String::new());
+        for (id, s) in b.ids.iter_mut().zip(scenarios) {
+            id.clear();
+            id.push_str(&s.id);
+        }
         let s_count = cfg.num_scales;
-        let mut rel_u: Vec<Vec<u32>> = vec![Vec::new(); 2 * s_count + 2];
-        let mut rel_v: Vec<Vec<u32>> = vec![Vec::new(); 2 * s_count + 2];
+        let nrel = 2 * s_count + 2;
+        for v in [
+            &mut b.actor_feats,
+            &mut b.actor_ctrs,
+            &mut b.node_ctrs,
+            &mut b.node_feats,
+            &mut b.node_meta,
+            &mut b.gt,
+            &mut b.has,
+            &mut b.frames,
+        ] {
+            v.clear();
+        }
+        b.actor_counts.clear();
+        b.node_counts.clear();
         // Sized up front: growing these by doubling would copy each several times.
         let (na, nm): (usize, usize) = scenarios.iter().fold((0, 0), |(a, m), s| {
             (a + s.num_actors, m + s.graph.num_nodes)
@@ -189,13 +267,16 @@ impl Batch {
         b.gt.reserve(na * cfg.pred_steps * 2);
         b.has.reserve(na * cfg.pred_steps);
         b.frames.reserve(6 * na);
-        for (r, (u, v)) in rel_u.iter_mut().zip(&mut rel_v).enumerate() {
+        b.relations.truncate(nrel);
+        b.relations.resize_with(nrel, Csr::default);
+        for (r, csr) in b.relations.iter_mut().enumerate() {
+            csr.clear();
             let ne: usize = scenarios
                 .iter()
                 .map(|s| relation(&s.graph, r, s_count).map_or(0, |e| e.u.len()))
                 .sum();
-            u.reserve(ne);
-            v.reserve(ne);
+            csr.offsets.reserve(nm + 1);
+            csr.idx.reserve(ne);
         }
         let mut node_off = 0u32;
         for s in scenarios {
@@ -215,11 +296,10 @@ impl Batch {
                     g.intersect[i],
                 ]);
             }
-            for r in 0..rel_u.len() {
-                if let Some(e) = relation(g, r, s_count) {
-                    rel_u[r].extend(e.u.iter().map(|&u| u + node_off));
-                    rel_v[r].extend(e.v.iter().map(|&v| v + node_off));
-                }
+            // Each scenario's rows in turn: the CSR of the concatenated, offset edge lists.
+            for (r, csr) in b.relations.iter_mut().enumerate() {
+                let (u, v) = relation(g, r, s_count).map_or((&[][..], &[][..]), |e| (&e.u, &e.v));
+                csr.append_edges(g.num_nodes, u, v, node_off, &mut sc.fill);
             }
             node_off += g.num_nodes as u32;
             b.gt.extend_from_slice(&s.gt_preds);
@@ -230,17 +310,51 @@ impl Batch {
             }
         }
         let m = node_off as usize;
-        for (u, v) in rel_u.iter().zip(&rel_v) {
-            let csr = Csr::from_edges(m, u, v);
-            b.relations_t.push(csr.transpose(m));
-            b.relations.push(csr);
+        b.relations_t.truncate(nrel);
+        b.relations_t.resize_with(nrel, Csr::default);
+        for (csr, t) in b.relations.iter_mut().zip(&mut b.relations_t) {
+            // A batch of no scenarios: empty relations over no rows, as `from_edges` gives.
+            if csr.offsets.is_empty() {
+                csr.offsets.push(0);
+            }
+            csr.transpose_into(m, t, &mut sc.fill);
         }
         let actor_ctrs: Vec<&[f32]> = scenarios.iter().map(|s| s.ctrs.as_slice()).collect();
         let node_ctrs: Vec<&[f32]> = scenarios.iter().map(|s| s.graph.ctrs.as_slice()).collect();
         let q = cfg.att_offset_quirk;
-        b.a2m = find_pairs(&node_ctrs, &actor_ctrs, cfg.a2m_radius, q);
-        b.m2a = find_pairs(&actor_ctrs, &node_ctrs, cfg.m2a_radius, q);
-        b.a2a = find_pairs(&actor_ctrs, &actor_ctrs, cfg.a2a_radius, q);
-        b
+        fill_pairs(&mut b.a2m, &node_ctrs, &actor_ctrs, cfg.a2m_radius, q, sc);
+        fill_pairs(&mut b.m2a, &actor_ctrs, &node_ctrs, cfg.m2a_radius, q, sc);
+        fill_pairs(&mut b.a2a, &actor_ctrs, &actor_ctrs, cfg.a2a_radius, q, sc);
+    }
+
+    /// Shrinks the buffers a batch far larger than this one grew (before it goes back to a
+    /// pool), so that a pool's memory follows the typical batch, not the largest one met.
+    fn trim(&mut self) {
+        use super::recycle::trim;
+        for v in [
+            &mut self.actor_feats,
+            &mut self.actor_ctrs,
+            &mut self.node_ctrs,
+            &mut self.node_feats,
+            &mut self.node_meta,
+            &mut self.gt,
+            &mut self.has,
+            &mut self.frames,
+        ] {
+            trim(v);
+        }
+        for p in [&mut self.a2m, &mut self.m2a, &mut self.a2a] {
+            trim(&mut p.tgt);
+            trim(&mut p.ctx);
+            trim(&mut p.dist);
+            for c in [&mut p.by_tgt, &mut p.by_ctx] {
+                trim(&mut c.offsets);
+                trim(&mut c.idx);
+            }
+        }
+        for c in self.relations.iter_mut().chain(&mut self.relations_t) {
+            trim(&mut c.offsets);
+            trim(&mut c.idx);
+        }
     }
 }

@@ -21,6 +21,7 @@ pub mod npy;
 pub mod pipeline;
 pub mod preprocess;
 pub mod record;
+pub mod recycle;
 pub mod source;
 pub mod synthetic;
 pub mod toy;

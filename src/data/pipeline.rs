@@ -11,6 +11,7 @@
 use super::augment::{rotate_scenario, rotation_angle};
 use super::batch::Batch;
 use super::cache::CacheSet;
+use super::recycle::{Pool, Recycle};
 use super::Scenario;
 use crate::backend::tables::TableLayout;
 use crate::config::ModelConfig;
@@ -121,9 +122,45 @@ pub struct Prepared<'a> {
     pub tables: BatchTables,
 }
 
+/// The buffers of prepared batches and their tables, kept for the next batches: at most
+/// this many of each (the default pipeline has 3 batches alive at once; a deeper one frees
+/// what it returns beyond the cap).
+const POOL_CAP: usize = 8;
+
+/// The process's pools of prepared-batch buffers (`prepare` takes from them; dropping a
+/// prepared batch or its tables gives back).
+pub struct BatchPool {
+    pub batches: Pool<Batch>,
+    pub tables: Pool<BatchTables>,
+}
+
+impl BatchPool {
+    pub const fn new(cap: usize) -> Self {
+        BatchPool {
+            batches: Pool::new(cap),
+            tables: Pool::new(cap),
+        }
+    }
+}
+
+static POOL: BatchPool = BatchPool::new(POOL_CAP);
+
 /// The batch of scenarios `idx` of `set`, rotated by `rot` when given, with its tables for a
-/// backend of table layout `layout` (`LaneConvOps::table_layout`).
+/// backend of table layout `layout` (`LaneConvOps::table_layout`). The batch and the tables
+/// are built into recycled buffers (the process's pool) and hand them back when dropped.
 pub fn prepare<'a, S: ScenarioSet + ?Sized>(
+    set: &'a S,
+    idx: &[usize],
+    mc: &ModelConfig,
+    rot: Option<Rotation>,
+    layout: &TableLayout,
+) -> Result<Prepared<'a>> {
+    prepare_in(&POOL, set, idx, mc, rot, layout)
+}
+
+/// `prepare` with the buffers of `pool`.
+pub fn prepare_in<'a, S: ScenarioSet + ?Sized>(
+    pool: &'static BatchPool,
     set: &'a S,
     idx: &[usize],
     mc: &ModelConfig,
@@ -141,8 +178,15 @@ pub fn prepare<'a, S: ScenarioSet + ?Sized>(
         }
     }
     let refs: Vec<&Scenario> = scenarios.iter().map(|s| s.as_ref()).collect();
-    let batch = Batch::new(&refs, mc);
-    let tables = BatchTables::new(&batch, mc, layout);
+    let mut batch = pool.batches.take().unwrap_or_default();
+    batch.fill(&refs, mc);
+    batch.recycle = Recycle::to(&pool.batches);
+    let mut tables = pool
+        .tables
+        .take()
+        .unwrap_or_else(|| BatchTables::empty(*layout));
+    tables.fill(&batch, mc, layout);
+    tables.recycle = Recycle::to(&pool.tables);
     Ok(Prepared {
         scenarios,
         batch,
@@ -281,4 +325,162 @@ pub fn peak_rss_bytes() -> Option<u64> {
     let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
     let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kib * 1024)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::tables::{LaneLayout, LaneTables};
+    use crate::data::toy::toy_scenario;
+
+    /// Scenarios of varied sizes (so that a recycled buffer is met by a larger and a smaller
+    /// batch than the one that sized it).
+    fn scenarios(mc: &ModelConfig) -> Vec<Scenario> {
+        (0..12)
+            .map(|i| toy_scenario(i as u64, 2 + i % 5, 2 + i % 4, 3 + (i * 7) % 9, mc))
+            .collect()
+    }
+
+    fn pool() -> &'static BatchPool {
+        Box::leak(Box::new(BatchPool::new(POOL_CAP)))
+    }
+
+    /// Every f32 of a batch as bits, every other field as `Debug` text (exact for integers).
+    fn fields(b: &Batch) -> (Vec<Vec<u32>>, String) {
+        let f = [
+            &b.actor_feats,
+            &b.actor_ctrs,
+            &b.node_ctrs,
+            &b.node_feats,
+            &b.node_meta,
+            &b.gt,
+            &b.has,
+            &b.frames,
+        ]
+        .map(|v| v.iter().map(|x| x.to_bits()).collect())
+        .to_vec();
+        (f, format!("{b:?}"))
+    }
+
+    /// Batches and tables built into recycled buffers equal fresh ones field by field, for
+    /// the CPU's layout, a GPU's compacted and dense layouts and a binding small enough to
+    /// chunk the relations, through batches larger and smaller than the buffers' last use.
+    #[test]
+    fn a_recycled_build_equals_a_fresh_one() {
+        let wide = ModelConfig::default();
+        let narrow = ModelConfig {
+            channels: 32,
+            ..ModelConfig::default()
+        };
+        let quirk = ModelConfig {
+            att_offset_quirk: true,
+            ..ModelConfig::default()
+        };
+        let layouts = [
+            TableLayout {
+                lanes: LaneLayout::Csr,
+                f64_values: true,
+            },
+            crate::diagnostics::memory::gpu_table_layout(Default::default()),
+            TableLayout {
+                lanes: LaneLayout::Stacked {
+                    max_binding: 1 << 17,
+                    budget: None,
+                },
+                f64_values: false,
+            },
+        ];
+        for mc in [&wide, &narrow, &quirk] {
+            let set = scenarios(mc);
+            let pool = pool();
+            for layout in &layouts {
+                for idx in [&[0, 1, 2, 3, 4, 5][..], &[6], &[7, 8, 9], &[], &[10, 11, 1]] {
+                    let p = prepare_in(pool, &set, idx, mc, None, layout).unwrap();
+                    let refs: Vec<&Scenario> = idx.iter().map(|&i| &set[i]).collect();
+                    let fresh = Batch::new(&refs, mc);
+                    assert_eq!(fields(&p.batch), fields(&fresh), "batch {idx:?}");
+                    assert_eq!(p.tables, BatchTables::new(&fresh, mc, layout), "{idx:?}");
+                    // Relations as `from_edges` of the concatenated, offset edge lists.
+                    let m = fresh.num_nodes();
+                    let sc = mc.num_scales;
+                    for (r, (c, ct)) in p
+                        .batch
+                        .relations
+                        .iter()
+                        .zip(&p.batch.relations_t)
+                        .enumerate()
+                    {
+                        let (mut u, mut v, mut off) = (Vec::new(), Vec::new(), 0u32);
+                        for s in &refs {
+                            let g = &s.graph;
+                            let e = match r {
+                                _ if r < sc => g.pre.get(r),
+                                _ if r < 2 * sc => g.suc.get(r - sc),
+                                _ if r == 2 * sc => Some(&g.left),
+                                _ => Some(&g.right),
+                            };
+                            if let Some(e) = e {
+                                u.extend(e.u.iter().map(|&x| x + off));
+                                v.extend(e.v.iter().map(|&x| x + off));
+                            }
+                            off += g.num_nodes as u32;
+                        }
+                        assert_eq!(
+                            *c,
+                            crate::backend::Csr::from_edges(m, &u, &v),
+                            "relation {r}"
+                        );
+                        assert_eq!(*ct, c.transpose(m));
+                    }
+                }
+                assert!(!pool.batches.is_empty() && !pool.tables.is_empty());
+            }
+        }
+    }
+
+    /// A warm build reuses the buffers of the batch dropped before it (the same allocations:
+    /// nothing is allocated for them), and the pool keeps no more than it was given.
+    #[test]
+    fn a_warm_build_reuses_the_buffers() {
+        let mc = ModelConfig::default();
+        let set = scenarios(&mc);
+        let layout = crate::diagnostics::memory::gpu_table_layout(Default::default());
+        let pool = pool();
+        let idx = [3, 1, 4, 5];
+        let ptrs = |p: &Prepared| {
+            let LaneTables::Stacked(t) = &p.tables.lanes else {
+                panic!("stacked tables")
+            };
+            let k = t.chunks[0].compact.as_ref().unwrap();
+            [
+                p.batch.actor_feats.as_ptr() as usize,
+                p.batch.node_meta.as_ptr() as usize,
+                p.batch.relations[0].idx.as_ptr() as usize,
+                p.batch.relations_t[0].offsets.as_ptr() as usize,
+                p.batch.a2m.tgt.as_ptr() as usize,
+                p.batch.a2a.by_ctx.idx.as_ptr() as usize,
+                p.tables.pair_lists[0].as_ptr() as usize,
+                p.tables.dist.as_ref().unwrap()[1].as_ptr() as usize,
+                t.chunks[0].fwd.1.as_ptr() as usize,
+                k.smap.1.as_ptr() as usize,
+            ]
+        };
+        let first = prepare_in(pool, &set, &idx, &mc, None, &layout).unwrap();
+        let cold = ptrs(&first);
+        let cold_tables = first.tables.clone();
+        drop(first);
+        assert_eq!((pool.batches.len(), pool.tables.len()), (1, 1));
+        for _ in 0..3 {
+            let warm = prepare_in(pool, &set, &idx, &mc, None, &layout).unwrap();
+            assert_eq!((pool.batches.len(), pool.tables.len()), (0, 0));
+            assert_eq!(ptrs(&warm), cold, "every buffer reused");
+            assert_eq!(warm.tables, cold_tables);
+        }
+        // A clone owns fresh buffers and does not join the pool.
+        let p = prepare_in(pool, &set, &idx, &mc, None, &layout).unwrap();
+        let copy = (p.batch.clone(), p.tables.clone());
+        drop(p);
+        drop(copy);
+        assert_eq!((pool.batches.len(), pool.tables.len()), (1, 1));
+    }
 }

@@ -11,7 +11,7 @@ use crate::backend::Csr;
 
 /// The stacked relations of a batch (the centre and every relation), in chunks of relations
 /// so that the products Z and the weight-gradient partials fit one binding.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct StackedTables {
     pub rows: usize,
     pub channels: usize,
@@ -21,7 +21,7 @@ pub struct StackedTables {
 }
 
 /// One chunk of relations: sender-compacted (`compact` given) or dense.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct ChunkTables {
     /// The weight index of each stacked relation j of the chunk (0 = the centre).
     pub ws: Vec<usize>,
@@ -35,7 +35,7 @@ pub struct ChunkTables {
 }
 
 /// The tables of the sender-compacted layout.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct CompactTables {
     /// Source node of each row of Z (the senders of block 0, then of block 1, …).
     pub ridx: Vec<u32>,
@@ -68,9 +68,32 @@ impl StackedTables {
         }
         out
     }
+
+    /// Shrinks buffers far larger than these tables need (`data::recycle::trim`).
+    pub fn trim(&mut self) {
+        use crate::data::recycle::trim;
+        for ch in &mut self.chunks {
+            for v in [&mut ch.fwd.0, &mut ch.fwd.1, &mut ch.bwd.0, &mut ch.bwd.1] {
+                trim(v);
+            }
+            if let Some(k) = &mut ch.compact {
+                for v in [
+                    &mut k.ridx,
+                    &mut k.tiles,
+                    &mut k.kranges,
+                    &mut k.kstart,
+                    &mut k.smap.0,
+                    &mut k.smap.1,
+                ] {
+                    trim(v);
+                }
+            }
+        }
+    }
 }
 
 /// Row u of relation r ≥ 1 of `cs` (the relations' CSRs, or their transposes).
+#[cfg(test)]
 fn rel_row(r: usize, cs: &[Csr], u: usize) -> &[u32] {
     let c = &cs[r - 1];
     &c.idx[c.offsets[u] as usize..c.offsets[u + 1] as usize]
@@ -79,6 +102,7 @@ fn rel_row(r: usize, cs: &[Csr], u: usize) -> &[u32] {
 /// The tables of `rels` (receiver rows, senders) and their transposes `rels_t` over
 /// `num_nodes` nodes, for LaneConvs `channels` wide, chunked by `lane_plan` for this binding
 /// limit and memory budget.
+#[cfg(test)]
 pub fn stacked_tables(
     rels: &[Csr],
     rels_t: &[Csr],
@@ -87,150 +111,223 @@ pub fn stacked_tables(
     max_binding: u64,
     budget: Option<u64>,
 ) -> StackedTables {
+    let mut t = StackedTables::default();
+    stacked_tables_into(
+        &mut t,
+        rels,
+        rels_t,
+        num_nodes,
+        channels,
+        max_binding,
+        budget,
+    );
+    t
+}
+
+thread_local! {
+    /// The compacted layout's node → compact row map, kept per thread between batches.
+    static POS: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `stacked_tables` into `out`'s buffers (the same values; a chunk's lists reuse those of the
+/// chunk at the same position).
+pub fn stacked_tables_into(
+    out: &mut StackedTables,
+    rels: &[Csr],
+    rels_t: &[Csr],
+    num_nodes: usize,
+    channels: usize,
+    max_binding: u64,
+    budget: Option<u64>,
+) {
     let n = num_nodes;
     let c = channels.max(1);
     let nonempty: Vec<bool> = rels.iter().map(|r| !r.idx.is_empty()).collect();
     let plan = lane_plan(&nonempty, n, channels, max_binding, budget);
-    let chunks = plan
-        .kept
-        .chunks(plan.per_chunk)
-        .map(|ws| {
+    let groups: Vec<&[usize]> = plan.kept.chunks(plan.per_chunk).collect();
+    out.chunks.truncate(groups.len());
+    out.chunks.resize_with(groups.len(), ChunkTables::default);
+    POS.with(|pos| {
+        let pos = &mut pos.borrow_mut();
+        for (ch, ws) in out.chunks.iter_mut().zip(groups) {
             if plan.dense {
-                dense_chunk(ws, rels, rels_t, n)
+                dense_chunk(ch, ws, rels, rels_t, n);
             } else {
-                compact_chunk(ws, rels, rels_t, n, (c, plan.max_parts))
+                compact_chunk(ch, ws, rels, rels_t, n, (c, plan.max_parts), pos);
             }
-        })
-        .collect();
-    StackedTables {
-        rows: n,
-        channels,
-        weights: rels.len() + 1,
-        chunks,
+        }
+    });
+    out.rows = n;
+    out.channels = channels;
+    out.weights = rels.len() + 1;
+}
+
+/// Relation `r` of `cs` for stacked weight r (None: the centre, r = 0).
+fn rel(cs: &[Csr], r: usize) -> Option<&Csr> {
+    r.checked_sub(1).map(|i| &cs[i])
+}
+
+fn row(c: &Csr, u: usize) -> &[u32] {
+    &c.idx[c.offsets[u] as usize..c.offsets[u + 1] as usize]
+}
+
+/// Clears `ch`'s lists, and its compacted ones (present or not as `compact` says).
+fn reset_chunk(ch: &mut ChunkTables, ws: &[usize], compact: bool) {
+    ch.ws.clear();
+    ch.ws.extend_from_slice(ws);
+    for v in [&mut ch.fwd.0, &mut ch.fwd.1, &mut ch.bwd.0, &mut ch.bwd.1] {
+        v.clear();
+    }
+    if !compact {
+        ch.compact = None;
+    } else {
+        let k = ch.compact.get_or_insert_with(Default::default);
+        for v in [
+            &mut k.ridx,
+            &mut k.tiles,
+            &mut k.kranges,
+            &mut k.kstart,
+            &mut k.smap.0,
+            &mut k.smap.1,
+        ] {
+            v.clear();
+        }
     }
 }
 
 /// The sender-compacted layout of a chunk of relations for c channels, with at most
-/// `max_parts` weight-gradient partials.
+/// `max_parts` weight-gradient partials, into `ch`. `pos` is scratch.
 fn compact_chunk(
+    ch: &mut ChunkTables,
     ws: &[usize],
     rels: &[Csr],
     rels_t: &[Csr],
     n: usize,
     (c, max_parts): (usize, usize),
-) -> ChunkTables {
-    // Compact rows: block j = the senders of relation ws[j] (nodes with a receiver).
-    let mut ridx: Vec<u32> = Vec::new();
-    let mut starts = Vec::new();
-    // pos[j][v]: compact row of node v in block j (u32::MAX: not a sender).
-    let mut pos = vec![vec![u32::MAX; n]; ws.len()];
-    for (j, &r) in ws.iter().enumerate() {
-        starts.push(ridx.len());
-        for (v, p) in pos[j].iter_mut().enumerate() {
-            if r == 0 || !rel_row(r, rels_t, v).is_empty() {
-                *p = ridx.len() as u32;
-                ridx.push(v as u32);
+    pos: &mut Vec<u32>,
+) {
+    reset_chunk(ch, ws, true);
+    let k = ch.compact.as_mut().expect("reset for the compacted layout");
+    let g = ws.len();
+    let fw: Vec<Option<&Csr>> = ws.iter().map(|&r| rel(rels, r)).collect();
+    let bw: Vec<Option<&Csr>> = ws.iter().map(|&r| rel(rels_t, r)).collect();
+    // Compact rows: block j = the senders of relation ws[j] (nodes with a receiver), in node
+    // order; pos[v·g + j] is the compact row of node v in block j (u32::MAX: not a sender),
+    // node-major so that the forward and dx tables read one node's rows together.
+    let sender = |t: &Option<&Csr>, v: usize| t.is_none_or(|t| t.offsets[v + 1] > t.offsets[v]);
+    let mut starts = Vec::with_capacity(g + 1);
+    let mut next = Vec::with_capacity(g);
+    let mut rows = 0usize;
+    for t in &bw {
+        starts.push(rows);
+        next.push(rows as u32);
+        rows += t.map_or(n, |t| {
+            (0..n).filter(|&v| t.offsets[v + 1] > t.offsets[v]).count()
+        });
+    }
+    starts.push(rows);
+    pos.clear();
+    pos.resize(n * g, u32::MAX);
+    k.ridx.resize(rows, 0);
+    for v in 0..n {
+        for (j, t) in bw.iter().enumerate() {
+            if sender(t, v) {
+                pos[v * g + j] = next[j];
+                k.ridx[next[j] as usize] = v as u32;
+                next[j] += 1;
             }
         }
     }
-    let rows = ridx.len();
-    starts.push(rows);
     // Row tiles of the GEMM's tile height within each block.
-    let mut tiles = Vec::new();
-    for j in 0..ws.len() {
+    for j in 0..g {
         for t0 in (starts[j]..starts[j + 1]).step_by(GEMM_TM as usize) {
-            tiles.extend([t0, starts[j + 1], j * c * c].map(|v| v as u32));
+            k.tiles
+                .extend([t0, starts[j + 1], j * c * c].map(|v| v as u32));
         }
     }
     // K ranges of dW, their partials within one binding (`k_ranges`).
-    let blocks: Vec<usize> = (0..ws.len()).map(|j| starts[j + 1] - starts[j]).collect();
+    let blocks: Vec<usize> = (0..g).map(|j| starts[j + 1] - starts[j]).collect();
     let (kch, _) = k_ranges(&blocks, max_parts);
-    let (mut kr, mut ks) = (Vec::new(), vec![0u32]);
-    for j in 0..ws.len() {
+    k.kstart.push(0);
+    for j in 0..g {
         for k0 in (starts[j]..starts[j + 1]).step_by(kch) {
-            kr.extend([k0 as u32, (k0 + kch).min(starts[j + 1]) as u32]);
+            k.kranges
+                .extend([k0 as u32, (k0 + kch).min(starts[j + 1]) as u32]);
         }
-        ks.push((kr.len() / 2) as u32);
+        k.kstart.push((k.kranges.len() / 2) as u32);
     }
     // Forward: row u lists its senders' compact rows, relation by relation in order.
-    let (mut fo, mut fi) = (vec![0u32], Vec::new());
+    let nnz: usize = fw.iter().map(|t| t.map_or(n, |t| t.idx.len())).sum();
+    let (fo, fi) = (&mut ch.fwd.0, &mut ch.fwd.1);
+    fo.reserve(n + 1);
+    fi.reserve(nnz);
+    fo.push(0);
     for u in 0..n {
-        for (j, &r) in ws.iter().enumerate() {
-            if r == 0 {
-                fi.push(pos[j][u]);
-            } else {
-                fi.extend(rel_row(r, rels, u).iter().map(|&v| pos[j][v as usize]));
+        for (j, t) in fw.iter().enumerate() {
+            match t {
+                None => fi.push(pos[u * g + j]),
+                Some(t) => fi.extend(row(t, u).iter().map(|&v| pos[v as usize * g + j])),
             }
         }
         fo.push(fi.len() as u32);
     }
     // Backward: compact row (j, v) lists the receivers of v in relation ws[j].
-    let (mut bo, mut bi) = (vec![0u32], Vec::new());
-    for (j, &r) in ws.iter().enumerate() {
-        for &v in &ridx[starts[j]..starts[j + 1]] {
-            if r == 0 {
-                bi.push(v);
-            } else {
-                bi.extend_from_slice(rel_row(r, rels_t, v as usize));
+    let (bo, bi) = (&mut ch.bwd.0, &mut ch.bwd.1);
+    bo.reserve(rows + 1);
+    bi.reserve(nnz);
+    bo.push(0);
+    for (j, t) in bw.iter().enumerate() {
+        for &v in &k.ridx[starts[j]..starts[j + 1]] {
+            match t {
+                None => bi.push(v),
+                Some(t) => bi.extend_from_slice(row(t, v as usize)),
             }
             bo.push(bi.len() as u32);
         }
     }
     // dx: node v gathers its compact rows, block by block.
-    let (mut so, mut si) = (vec![0u32], Vec::new());
-    for v in 0..n {
-        si.extend(pos.iter().map(|p| p[v]).filter(|&q| q != u32::MAX));
+    let (so, si) = (&mut k.smap.0, &mut k.smap.1);
+    so.reserve(n + 1);
+    si.reserve(rows);
+    so.push(0);
+    for p in pos.chunks_exact(g.max(1)).take(n) {
+        si.extend(p.iter().copied().filter(|&q| q != u32::MAX));
         so.push(si.len() as u32);
     }
-    ChunkTables {
-        ws: ws.to_vec(),
-        rows,
-        fwd: (fo, fi),
-        bwd: (bo, bi),
-        compact: Some(CompactTables {
-            ridx,
-            tiles,
-            kranges: kr,
-            kstart: ks,
-            smap: (so, si),
-        }),
-    }
+    ch.rows = rows;
 }
 
-/// The dense layout of a chunk of relations: Z row v·g + j.
-fn dense_chunk(ws: &[usize], rels: &[Csr], rels_t: &[Csr], n: usize) -> ChunkTables {
+/// The dense layout of a chunk of relations: Z row v·g + j, into `ch`.
+fn dense_chunk(ch: &mut ChunkTables, ws: &[usize], rels: &[Csr], rels_t: &[Csr], n: usize) {
+    reset_chunk(ch, ws, false);
     let gc = ws.len() as u32;
+    let fw: Vec<Option<&Csr>> = ws.iter().map(|&r| rel(rels, r)).collect();
+    let bw: Vec<Option<&Csr>> = ws.iter().map(|&r| rel(rels_t, r)).collect();
     // Forward: row u lists (v·gc + j) over the chunk's relations j, in order.
-    let (mut fo, mut fi) = (vec![0u32], Vec::new());
+    let (fo, fi) = (&mut ch.fwd.0, &mut ch.fwd.1);
+    fo.push(0);
     for u in 0..n {
-        for (j, &r) in ws.iter().enumerate() {
-            if r == 0 {
-                fi.push(u as u32 * gc + j as u32);
-            } else {
-                fi.extend(rel_row(r, rels, u).iter().map(|&v| v * gc + j as u32));
+        for (j, t) in fw.iter().enumerate() {
+            match t {
+                None => fi.push(u as u32 * gc + j as u32),
+                Some(t) => fi.extend(row(t, u).iter().map(|&v| v * gc + j as u32)),
             }
         }
         fo.push(fi.len() as u32);
     }
     // Backward: row (v·gc + j) lists the receivers u of v in relation ws[j].
-    let (mut bo, mut bi) = (vec![0u32], Vec::new());
+    let (bo, bi) = (&mut ch.bwd.0, &mut ch.bwd.1);
+    bo.push(0);
     for v in 0..n {
-        for &r in ws {
-            if r == 0 {
-                bi.push(v as u32);
-            } else {
-                bi.extend_from_slice(rel_row(r, rels_t, v));
+        for t in &bw {
+            match t {
+                None => bi.push(v as u32),
+                Some(t) => bi.extend_from_slice(row(t, v)),
             }
             bo.push(bi.len() as u32);
         }
     }
-    ChunkTables {
-        ws: ws.to_vec(),
-        rows: n * ws.len(),
-        fwd: (fo, fi),
-        bwd: (bo, bi),
-        compact: None,
-    }
+    ch.rows = n * ws.len();
 }
 
 #[cfg(test)]
