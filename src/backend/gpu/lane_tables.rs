@@ -125,8 +125,7 @@ pub fn stacked_tables(
 }
 
 thread_local! {
-    /// The compacted layout's node → compact row map, kept per thread between batches.
-    static POS: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
+    static SCRATCH: std::cell::RefCell<ChunkScratch> = std::cell::RefCell::default();
 }
 
 /// `stacked_tables` into `out`'s buffers (the same values; a chunk's lists reuse those of the
@@ -147,13 +146,13 @@ pub fn stacked_tables_into(
     let groups: Vec<&[usize]> = plan.kept.chunks(plan.per_chunk).collect();
     out.chunks.truncate(groups.len());
     out.chunks.resize_with(groups.len(), ChunkTables::default);
-    POS.with(|pos| {
-        let pos = &mut pos.borrow_mut();
+    SCRATCH.with(|sc| {
+        let sc = &mut sc.borrow_mut();
         for (ch, ws) in out.chunks.iter_mut().zip(groups) {
             if plan.dense {
                 dense_chunk(ch, ws, rels, rels_t, n);
             } else {
-                compact_chunk(ch, ws, rels, rels_t, n, (c, plan.max_parts), pos);
+                compact_chunk(ch, ws, rels, rels_t, n, (c, plan.max_parts), sc);
             }
         }
     });
@@ -195,8 +194,65 @@ fn reset_chunk(ch: &mut ChunkTables, ws: &[usize], compact: bool) {
     }
 }
 
+/// Scratch of `compact_chunk`, kept per thread between batches.
+#[derive(Default)]
+struct ChunkScratch {
+    /// pos[j·n + v]: the compact row of node v in block j (u32::MAX: not a sender).
+    pos: Vec<u32>,
+    /// Per node, the next free entry of its row while a table is filled relation by relation.
+    cursor: Vec<u32>,
+}
+
+/// Fills the CSR (`offs`, `idx`) of `n` rows whose row u is the concatenation over the
+/// passes j = 0..g of `pass(j, u)` (each a list of u32): the row lengths are counted first,
+/// then each pass writes its part of every row, so every pass reads its inputs in order.
+fn fill_by_passes(
+    offs: &mut Vec<u32>,
+    idx: &mut Vec<u32>,
+    cursor: &mut Vec<u32>,
+    n: usize,
+    g: usize,
+    len: impl Fn(usize, usize) -> u32,
+    mut write: impl FnMut(usize, &mut Put),
+) {
+    offs.clear();
+    offs.resize(n + 1, 0);
+    for j in 0..g {
+        for u in 0..n {
+            offs[u + 1] += len(j, u);
+        }
+    }
+    for u in 0..n {
+        offs[u + 1] += offs[u];
+    }
+    cursor.clear();
+    cursor.extend_from_slice(&offs[..n]);
+    idx.clear();
+    idx.resize(offs[n] as usize, 0);
+    let mut put = Put { idx, cursor };
+    for j in 0..g {
+        write(j, &mut put);
+    }
+}
+
+/// Appends to the rows of a CSR being filled by `fill_by_passes`.
+struct Put<'a> {
+    idx: &'a mut [u32],
+    cursor: &'a mut [u32],
+}
+
+impl Put<'_> {
+    /// Appends `x` to row `u`.
+    #[inline]
+    fn put(&mut self, u: usize, x: u32) {
+        let c = &mut self.cursor[u];
+        self.idx[*c as usize] = x;
+        *c += 1;
+    }
+}
+
 /// The sender-compacted layout of a chunk of relations for c channels, with at most
-/// `max_parts` weight-gradient partials, into `ch`. `pos` is scratch.
+/// `max_parts` weight-gradient partials, into `ch`.
 fn compact_chunk(
     ch: &mut ChunkTables,
     ws: &[usize],
@@ -204,40 +260,50 @@ fn compact_chunk(
     rels_t: &[Csr],
     n: usize,
     (c, max_parts): (usize, usize),
-    pos: &mut Vec<u32>,
+    sc: &mut ChunkScratch,
 ) {
     reset_chunk(ch, ws, true);
     let k = ch.compact.as_mut().expect("reset for the compacted layout");
     let g = ws.len();
     let fw: Vec<Option<&Csr>> = ws.iter().map(|&r| rel(rels, r)).collect();
     let bw: Vec<Option<&Csr>> = ws.iter().map(|&r| rel(rels_t, r)).collect();
-    // Compact rows: block j = the senders of relation ws[j] (nodes with a receiver), in node
-    // order; pos[v·g + j] is the compact row of node v in block j (u32::MAX: not a sender),
-    // node-major so that the forward and dx tables read one node's rows together.
-    let sender = |t: &Option<&Csr>, v: usize| t.is_none_or(|t| t.offsets[v + 1] > t.offsets[v]);
-    let mut starts = Vec::with_capacity(g + 1);
-    let mut next = Vec::with_capacity(g);
-    let mut rows = 0usize;
-    for t in &bw {
-        starts.push(rows);
-        next.push(rows as u32);
-        rows += t.map_or(n, |t| {
-            (0..n).filter(|&v| t.offsets[v + 1] > t.offsets[v]).count()
-        });
-    }
-    starts.push(rows);
+    // Compact rows and the backward table, block by block: block j = the senders of relation
+    // ws[j] (nodes with a receiver) in node order, and compact row (j, v) lists the receivers
+    // of v. The senders are the transpose's non-empty rows, so a block's receivers are that
+    // transpose's index list as it stands (one copy).
+    let pos = &mut sc.pos;
     pos.clear();
     pos.resize(n * g, u32::MAX);
-    k.ridx.resize(rows, 0);
-    for v in 0..n {
-        for (j, t) in bw.iter().enumerate() {
-            if sender(t, v) {
-                pos[v * g + j] = next[j];
-                k.ridx[next[j] as usize] = v as u32;
-                next[j] += 1;
+    let mut starts = Vec::with_capacity(g + 1);
+    let (bo, bi) = (&mut ch.bwd.0, &mut ch.bwd.1);
+    bo.push(0);
+    for (j, t) in bw.iter().enumerate() {
+        starts.push(k.ridx.len());
+        let pj = &mut pos[j * n..(j + 1) * n];
+        match t {
+            None => {
+                for (v, p) in pj.iter_mut().enumerate() {
+                    *p = k.ridx.len() as u32;
+                    k.ridx.push(v as u32);
+                    bi.push(v as u32);
+                    bo.push(bi.len() as u32);
+                }
+            }
+            Some(t) => {
+                let (o, base) = (&t.offsets, bi.len() as u32 - t.offsets[0]);
+                for (v, p) in pj.iter_mut().enumerate() {
+                    if o[v + 1] > o[v] {
+                        *p = k.ridx.len() as u32;
+                        k.ridx.push(v as u32);
+                        bo.push(base + o[v + 1]);
+                    }
+                }
+                bi.extend_from_slice(&t.idx[o[0] as usize..o[n] as usize]);
             }
         }
     }
+    let rows = k.ridx.len();
+    starts.push(rows);
     // Row tiles of the GEMM's tile height within each block.
     for j in 0..g {
         for t0 in (starts[j]..starts[j + 1]).step_by(GEMM_TM as usize) {
@@ -256,44 +322,45 @@ fn compact_chunk(
         }
         k.kstart.push((k.kranges.len() / 2) as u32);
     }
+    let pos = &sc.pos;
     // Forward: row u lists its senders' compact rows, relation by relation in order.
-    let nnz: usize = fw.iter().map(|t| t.map_or(n, |t| t.idx.len())).sum();
-    let (fo, fi) = (&mut ch.fwd.0, &mut ch.fwd.1);
-    fo.reserve(n + 1);
-    fi.reserve(nnz);
-    fo.push(0);
-    for u in 0..n {
-        for (j, t) in fw.iter().enumerate() {
-            match t {
-                None => fi.push(pos[u * g + j]),
-                Some(t) => fi.extend(row(t, u).iter().map(|&v| pos[v as usize * g + j])),
+    fill_by_passes(
+        &mut ch.fwd.0,
+        &mut ch.fwd.1,
+        &mut sc.cursor,
+        n,
+        g,
+        |j, u| fw[j].map_or(1, |t| t.offsets[u + 1] - t.offsets[u]),
+        |j, put| {
+            let pj = &pos[j * n..(j + 1) * n];
+            match fw[j] {
+                None => (0..n).for_each(|u| put.put(u, pj[u])),
+                Some(t) => {
+                    for u in 0..n {
+                        for &v in row(t, u) {
+                            put.put(u, pj[v as usize]);
+                        }
+                    }
+                }
             }
-        }
-        fo.push(fi.len() as u32);
-    }
-    // Backward: compact row (j, v) lists the receivers of v in relation ws[j].
-    let (bo, bi) = (&mut ch.bwd.0, &mut ch.bwd.1);
-    bo.reserve(rows + 1);
-    bi.reserve(nnz);
-    bo.push(0);
-    for (j, t) in bw.iter().enumerate() {
-        for &v in &k.ridx[starts[j]..starts[j + 1]] {
-            match t {
-                None => bi.push(v),
-                Some(t) => bi.extend_from_slice(row(t, v as usize)),
-            }
-            bo.push(bi.len() as u32);
-        }
-    }
+        },
+    );
     // dx: node v gathers its compact rows, block by block.
-    let (so, si) = (&mut k.smap.0, &mut k.smap.1);
-    so.reserve(n + 1);
-    si.reserve(rows);
-    so.push(0);
-    for p in pos.chunks_exact(g.max(1)).take(n) {
-        si.extend(p.iter().copied().filter(|&q| q != u32::MAX));
-        so.push(si.len() as u32);
-    }
+    fill_by_passes(
+        &mut k.smap.0,
+        &mut k.smap.1,
+        &mut sc.cursor,
+        n,
+        g,
+        |j, v| (pos[j * n + v] != u32::MAX) as u32,
+        |j, put| {
+            for (v, &q) in pos[j * n..(j + 1) * n].iter().enumerate() {
+                if q != u32::MAX {
+                    put.put(v, q);
+                }
+            }
+        },
+    );
     ch.rows = rows;
 }
 
@@ -448,6 +515,117 @@ mod tests {
                 }
             }
             assert_eq!(row(&ch.fwd, u), &want[..], "forward row {u}");
+        }
+    }
+
+    /// The compacted layout as first written (row by row, one node's blocks at a time): the
+    /// oracle of the relation-by-relation build.
+    fn reference_compact_chunk(
+        ws: &[usize],
+        rels: &[Csr],
+        rels_t: &[Csr],
+        n: usize,
+        (c, max_parts): (usize, usize),
+    ) -> ChunkTables {
+        // Compact rows: block j = the senders of relation ws[j] (nodes with a receiver).
+        let mut ridx: Vec<u32> = Vec::new();
+        let mut starts = Vec::new();
+        // pos[j][v]: compact row of node v in block j (u32::MAX: not a sender).
+        let mut pos = vec![vec![u32::MAX; n]; ws.len()];
+        for (j, &r) in ws.iter().enumerate() {
+            starts.push(ridx.len());
+            for (v, p) in pos[j].iter_mut().enumerate() {
+                if r == 0 || !rel_row(r, rels_t, v).is_empty() {
+                    *p = ridx.len() as u32;
+                    ridx.push(v as u32);
+                }
+            }
+        }
+        let rows = ridx.len();
+        starts.push(rows);
+        // Row tiles of the GEMM's tile height within each block.
+        let mut tiles = Vec::new();
+        for j in 0..ws.len() {
+            for t0 in (starts[j]..starts[j + 1]).step_by(GEMM_TM as usize) {
+                tiles.extend([t0, starts[j + 1], j * c * c].map(|v| v as u32));
+            }
+        }
+        // K ranges of dW, their partials within one binding (`k_ranges`).
+        let blocks: Vec<usize> = (0..ws.len()).map(|j| starts[j + 1] - starts[j]).collect();
+        let (kch, _) = k_ranges(&blocks, max_parts);
+        let (mut kr, mut ks) = (Vec::new(), vec![0u32]);
+        for j in 0..ws.len() {
+            for k0 in (starts[j]..starts[j + 1]).step_by(kch) {
+                kr.extend([k0 as u32, (k0 + kch).min(starts[j + 1]) as u32]);
+            }
+            ks.push((kr.len() / 2) as u32);
+        }
+        // Forward: row u lists its senders' compact rows, relation by relation in order.
+        let (mut fo, mut fi) = (vec![0u32], Vec::new());
+        for u in 0..n {
+            for (j, &r) in ws.iter().enumerate() {
+                if r == 0 {
+                    fi.push(pos[j][u]);
+                } else {
+                    fi.extend(rel_row(r, rels, u).iter().map(|&v| pos[j][v as usize]));
+                }
+            }
+            fo.push(fi.len() as u32);
+        }
+        // Backward: compact row (j, v) lists the receivers of v in relation ws[j].
+        let (mut bo, mut bi) = (vec![0u32], Vec::new());
+        for (j, &r) in ws.iter().enumerate() {
+            for &v in &ridx[starts[j]..starts[j + 1]] {
+                if r == 0 {
+                    bi.push(v);
+                } else {
+                    bi.extend_from_slice(rel_row(r, rels_t, v as usize));
+                }
+                bo.push(bi.len() as u32);
+            }
+        }
+        // dx: node v gathers its compact rows, block by block.
+        let (mut so, mut si) = (vec![0u32], Vec::new());
+        for v in 0..n {
+            si.extend(pos.iter().map(|p| p[v]).filter(|&q| q != u32::MAX));
+            so.push(si.len() as u32);
+        }
+        ChunkTables {
+            ws: ws.to_vec(),
+            rows,
+            fwd: (fo, fi),
+            bwd: (bo, bi),
+            compact: Some(CompactTables {
+                ridx,
+                tiles,
+                kranges: kr,
+                kstart: ks,
+                smap: (so, si),
+            }),
+        }
+    }
+
+    /// The tables equal the row-by-row build's, list for list, for graphs of several sizes
+    /// and chunkings (the relations with empty rows and an empty relation included).
+    #[test]
+    fn compacted_tables_equal_the_row_by_row_build() {
+        for (n, nrel, c) in [(90, 5, 64), (1, 3, 128), (300, 12, 128), (0, 2, 64)] {
+            let (rels, rels_t) = graph(n, nrel);
+            for max_binding in [1 << 30, (n.max(1) * c * 4 * 5 / 2) as u64] {
+                let t = stacked_tables(&rels, &rels_t, n, c, max_binding, None);
+                let plan = lane_plan(
+                    &rels.iter().map(|r| !r.idx.is_empty()).collect::<Vec<_>>(),
+                    n,
+                    c,
+                    max_binding,
+                    None,
+                );
+                for ch in &t.chunks {
+                    let want =
+                        reference_compact_chunk(&ch.ws, &rels, &rels_t, n, (c, plan.max_parts));
+                    assert_eq!(*ch, want, "chunk {:?} of {n} nodes", ch.ws);
+                }
+            }
         }
     }
 }
