@@ -12,6 +12,35 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 /// v2 and v3); `libmimalloc-sys` does not export this one.
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
+/// `mi_option_allow_thp` of the bundled mimalloc v3 (`mi_option_e` in `mimalloc.h`).
+const MI_OPTION_ALLOW_THP: libmimalloc_sys::mi_option_t = 43;
+
+/// Turns transparent huge pages off for this process (`PR_SET_THP_DISABLE`, Linux 3.15+),
+/// as mimalloc itself does for `MIMALLOC_ALLOW_THP=0`; the allocator's arena is reserved (and
+/// asked for huge pages) before `main`, so the option alone would come too late for it.
+#[cfg(target_os = "linux")]
+fn disable_thp() {
+    extern "C" {
+        fn prctl(option: std::ffi::c_int, ...) -> std::ffi::c_int;
+    }
+    const PR_SET_THP_DISABLE: std::ffi::c_int = 41;
+    // SAFETY: sets a flag of this process; no memory is involved. A kernel without the
+    // option returns an error, and the process keeps huge pages (nothing else changes).
+    unsafe {
+        libmimalloc_sys::mi_option_set(MI_OPTION_ALLOW_THP, 0);
+        let _ = prctl(
+            PR_SET_THP_DISABLE,
+            1 as std::ffi::c_ulong,
+            0 as std::ffi::c_ulong,
+            0 as std::ffi::c_ulong,
+            0 as std::ffi::c_ulong,
+        );
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn disable_thp() {}
+
 fn main() {
     cli::device::quiet_headless_probe();
     // mimalloc hands freed memory back to the OS 10 ms after it is freed (its purge delay), and
@@ -22,6 +51,14 @@ fn main() {
     if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
         // SAFETY: sets a plain integer option of the allocator; no memory is involved.
         unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+    }
+    // mimalloc asks for transparent huge pages on its arena; with purging off, every 2 MiB
+    // region ever touched then stays resident whatever is alive in it, and the resident set
+    // of a long data pipeline climbs with the run's length (docs/design.md, "Memory of the
+    // prepared batches"). Small pages keep it at what is in use. MIMALLOC_ALLOW_THP=1
+    // keeps huge pages.
+    if std::env::var_os("MIMALLOC_ALLOW_THP").is_none() {
+        disable_thp();
     }
     if let Err(e) = cli::run() {
         // A run stopped by SIGINT/SIGTERM: where it stopped and how to resume, 130 or 143.

@@ -10,6 +10,13 @@ use super::Scenario;
 
 /// `s` with its agent frame rotated by `phi` radians (counter-clockwise).
 pub fn rotate_scenario(s: &Scenario, phi: f64) -> Scenario {
+    let mut o = s.clone();
+    rotate_in_place(&mut o, phi);
+    o
+}
+
+/// `rotate_scenario` in place: a decoded scenario is rotated without a copy.
+pub fn rotate_in_place(o: &mut Scenario, phi: f64) {
     let (sn, cs) = phi.sin_cos();
     let rot = |v: &mut [f32]| {
         for p in v.chunks_exact_mut(2) {
@@ -18,7 +25,6 @@ pub fn rotate_scenario(s: &Scenario, phi: f64) -> Scenario {
             p[1] = (sn * x + cs * y) as f32;
         }
     };
-    let mut o = s.clone();
     // feats rows are (dx, dy, valid): rotate the displacement, keep the flag.
     for step in o.feats.chunks_exact_mut(3) {
         rot(&mut step[..2]);
@@ -26,10 +32,9 @@ pub fn rotate_scenario(s: &Scenario, phi: f64) -> Scenario {
     rot(&mut o.ctrs);
     rot(&mut o.graph.ctrs);
     rot(&mut o.graph.feats);
-    o.theta = s.theta + phi;
+    o.theta += phi;
     let (st, ct) = o.theta.sin_cos();
     o.rot = [ct as f32, -st as f32, st as f32, ct as f32];
-    o
 }
 
 /// The rotation angle (radians) of scenario `slot` of batch `batch` in epoch `epoch`: uniform in

@@ -8,7 +8,7 @@
 //! index order, so any number of workers (0 = build inline) gives the same batches in the same
 //! order, and a resumed run the same batches as an uninterrupted one.
 
-use super::augment::{rotate_scenario, rotation_angle};
+use super::augment::{rotate_in_place, rotation_angle};
 use super::batch::Batch;
 use super::cache::CacheSet;
 use super::recycle::{Pool, Recycle};
@@ -174,7 +174,8 @@ pub fn prepare_in<'a, S: ScenarioSet + ?Sized>(
     if let Some(r) = rot.filter(|r| r.max_deg > 0.0) {
         for (slot, s) in scenarios.iter_mut().enumerate() {
             let phi = rotation_angle(r.seed, r.epoch, r.batch, r.slot0 + slot, r.max_deg);
-            *s = Cow::Owned(rotate_scenario(s, phi));
+            // A decoded scenario is rotated where it is; a held one is copied first.
+            rotate_in_place(s.to_mut(), phi);
         }
     }
     let refs: Vec<&Scenario> = scenarios.iter().map(|s| s.as_ref()).collect();
