@@ -425,8 +425,6 @@ fn open_shard(path: &Path) -> Result<OpenShard> {
 }
 
 thread_local! {
-    /// Each reading thread's scratch of the relation scales' rebuild.
-    static DILATE: std::cell::RefCell<super::record::DilateScratch> = std::cell::RefCell::default();
     /// Each reading thread's record buffer and decompression scratch, grown to the largest
     /// record it has read and reused: reading allocates nothing per record.
     static BUFFERS: std::cell::RefCell<(Vec<u8>, Vec<u8>)> = const {
@@ -532,15 +530,6 @@ impl CacheSet {
     /// Reads and decodes scenario `i`, verifying its checksum.
     pub fn get(&self, i: usize) -> Result<Scenario> {
         self.with_record(i, unpack)
-    }
-
-    /// Scenario `i` decoded into `s`'s buffers (`record::unpack_into`): a reader that hands
-    /// its scenarios back decodes without allocating once warm.
-    pub fn get_into(&self, i: usize, s: &mut Scenario) -> Result<()> {
-        DILATE.with(|d| {
-            let d = &mut d.borrow_mut();
-            self.with_record(i, |b, scratch| super::record::unpack_into(b, scratch, s, d))
-        })
     }
 
     /// Reads record `i` into this thread's buffer, verifies its checksum and hands it to `f`

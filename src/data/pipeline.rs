@@ -36,11 +36,6 @@ pub trait ScenarioSet: Sync {
     }
     /// Scenario `i`: borrowed when held, decoded when streamed.
     fn get(&self, i: usize) -> Result<Cow<'_, Scenario>>;
-    /// Scenario `i` decoded into `s`'s buffers, where the set decodes (true); false where it
-    /// holds its scenarios (`get` borrows them) and `s` is untouched.
-    fn get_into(&self, _i: usize, _s: &mut Scenario) -> Result<bool> {
-        Ok(false)
-    }
     /// The id of scenario `i` (a set that streams reads it without decoding the scenario).
     fn id(&self, i: usize) -> Result<String> {
         Ok(self.get(i)?.id.clone())
@@ -79,9 +74,6 @@ impl ScenarioSet for CacheSet {
     }
     fn get(&self, i: usize) -> Result<Cow<'_, Scenario>> {
         CacheSet::get(self, i).map(Cow::Owned)
-    }
-    fn get_into(&self, i: usize, s: &mut Scenario) -> Result<bool> {
-        CacheSet::get_into(self, i, s).map(|_| true)
     }
     fn id(&self, i: usize) -> Result<String> {
         CacheSet::id(self, i)
@@ -125,44 +117,10 @@ pub struct Rotation {
 /// scenarios it was built from (inference needs them to map predictions to the world frame
 /// and for the ground truth).
 pub struct Prepared<'a> {
-    pub scenarios: Scenarios<'a>,
+    pub scenarios: Vec<Cow<'a, Scenario>>,
     pub batch: Batch,
     pub tables: BatchTables,
 }
-
-/// The scenarios of a prepared batch: those decoded from a streaming set go back to the
-/// pool's scenario buffers when this is dropped (`Deref`s to the list).
-pub struct Scenarios<'a> {
-    list: Vec<Cow<'a, Scenario>>,
-    pool: &'static Pool<Scenario>,
-}
-
-impl<'a> std::ops::Deref for Scenarios<'a> {
-    type Target = Vec<Cow<'a, Scenario>>;
-    fn deref(&self) -> &Self::Target {
-        &self.list
-    }
-}
-
-impl std::ops::DerefMut for Scenarios<'_> {
-    fn deref_mut(&mut self) -> &mut Self::Target {
-        &mut self.list
-    }
-}
-
-impl Drop for Scenarios<'_> {
-    fn drop(&mut self) {
-        for s in self.list.drain(..) {
-            if let Cow::Owned(s) = s {
-                self.pool.give(s);
-            }
-        }
-    }
-}
-
-/// Decoded scenarios kept for reuse, at most this many (the default pipeline holds two
-/// batches' worth while they are being built).
-const SCENARIO_POOL_CAP: usize = 256;
 
 /// The buffers of prepared batches and their tables, kept for the next batches: at most
 /// this many of each (the default pipeline has 3 batches alive at once; a deeper one frees
@@ -174,7 +132,6 @@ const POOL_CAP: usize = 8;
 pub struct BatchPool {
     pub batches: Pool<Batch>,
     pub tables: Pool<BatchTables>,
-    pub scenarios: Pool<Scenario>,
 }
 
 impl BatchPool {
@@ -182,7 +139,6 @@ impl BatchPool {
         BatchPool {
             batches: Pool::new(cap),
             tables: Pool::new(cap),
-            scenarios: Pool::new(SCENARIO_POOL_CAP),
         }
     }
 }
@@ -211,20 +167,10 @@ pub fn prepare_in<'a, S: ScenarioSet + ?Sized>(
     rot: Option<Rotation>,
     layout: &TableLayout,
 ) -> Result<Prepared<'a>> {
-    let mut scenarios = Scenarios {
-        list: Vec::with_capacity(idx.len()),
-        pool: &pool.scenarios,
-    };
-    for &i in idx {
-        // A streaming set decodes into a kept scenario's buffers; a holding one lends its own.
-        let mut s = pool.scenarios.take().unwrap_or_default();
-        if set.get_into(i, &mut s)? {
-            scenarios.push(Cow::Owned(s));
-        } else {
-            pool.scenarios.give(s);
-            scenarios.push(set.get(i)?);
-        }
-    }
+    let mut scenarios = idx
+        .iter()
+        .map(|&i| set.get(i))
+        .collect::<Result<Vec<_>>>()?;
     if let Some(r) = rot.filter(|r| r.max_deg > 0.0) {
         for (slot, s) in scenarios.iter_mut().enumerate() {
             let phi = rotation_angle(r.seed, r.epoch, r.batch, r.slot0 + slot, r.max_deg);

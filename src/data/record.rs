@@ -115,77 +115,59 @@ impl<'a> Dec<'a> {
         Ok(n)
     }
     fn str(&mut self) -> Result<String> {
-        let mut o = String::new();
-        self.str_into(&mut o)?;
-        Ok(o)
-    }
-    fn str_into(&mut self, o: &mut String) -> Result<()> {
         let n = self.len(1)?;
-        o.clear();
-        o.push_str(std::str::from_utf8(self.take(n)?)?);
-        Ok(())
+        Ok(std::str::from_utf8(self.take(n)?)?.to_string())
     }
-    fn f32s_into(&mut self, o: &mut Vec<f32>) -> Result<()> {
+    fn f32s(&mut self) -> Result<Vec<f32>> {
         let n = self.len(4)?;
         let b = self.take(n * 4)?;
-        o.clear();
-        if self.l.planes {
-            o.extend(
-                (0..n).map(|i| f32::from_le_bytes([b[i], b[n + i], b[2 * n + i], b[3 * n + i]])),
-            );
+        Ok(if self.l.planes {
+            (0..n)
+                .map(|i| f32::from_le_bytes([b[i], b[n + i], b[2 * n + i], b[3 * n + i]]))
+                .collect()
         } else {
-            o.extend(
-                b.chunks_exact(4)
-                    .map(|c| f32::from_le_bytes(c.try_into().expect("4"))),
-            );
-        }
-        Ok(())
+            b.chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().expect("4")))
+                .collect()
+        })
     }
-    fn u32s_into(&mut self, o: &mut Vec<u32>) -> Result<()> {
+    fn u32s(&mut self) -> Result<Vec<u32>> {
         let n = self.len(4)?;
         let mut prev = 0u32;
         let delta = self.l.delta;
-        o.clear();
-        o.extend(self.take(n * 4)?.chunks_exact(4).map(|c| {
-            let w = u32::from_le_bytes(c.try_into().expect("4"));
-            if delta {
-                prev = prev.wrapping_add(w);
-                prev
-            } else {
-                w
-            }
-        }));
-        Ok(())
+        Ok(self
+            .take(n * 4)?
+            .chunks_exact(4)
+            .map(|c| {
+                let w = u32::from_le_bytes(c.try_into().expect("4"));
+                if delta {
+                    prev = prev.wrapping_add(w);
+                    prev
+                } else {
+                    w
+                }
+            })
+            .collect())
     }
-    fn i64s_into(&mut self, o: &mut Vec<i64>) -> Result<()> {
+    fn i64s(&mut self) -> Result<Vec<i64>> {
         let n = self.len(8)?;
-        o.clear();
-        o.extend(
-            self.take(n * 8)?
-                .chunks_exact(8)
-                .map(|c| i64::from_le_bytes(c.try_into().expect("8"))),
-        );
-        Ok(())
+        Ok(self
+            .take(n * 8)?
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().expect("8")))
+            .collect())
     }
-    fn bytes_into(&mut self, o: &mut Vec<u8>) -> Result<()> {
+    fn bytes(&mut self) -> Result<Vec<u8>> {
         let n = self.len(1)?;
-        o.clear();
-        o.extend_from_slice(self.take(n)?);
-        Ok(())
+        Ok(self.take(n)?.to_vec())
     }
-    fn edges_into(&mut self, e: &mut EdgeList) -> Result<()> {
-        self.u32s_into(&mut e.u)?;
-        self.u32s_into(&mut e.v)?;
-        if e.u.len() != e.v.len() {
-            bail!("edge list with {} u and {} v", e.u.len(), e.v.len());
+    fn edges(&mut self) -> Result<EdgeList> {
+        let u = self.u32s()?;
+        let v = self.u32s()?;
+        if u.len() != v.len() {
+            bail!("edge list with {} u and {} v", u.len(), v.len());
         }
-        Ok(())
-    }
-    /// `n` edge lists into `out`, reusing its lists by position.
-    fn edge_lists_into(&mut self, n: usize, out: &mut Vec<EdgeList>) -> Result<()> {
-        out.truncate(n);
-        out.resize_with(n, EdgeList::default);
-        out.iter_mut().try_for_each(|e| self.edges_into(e))
+        Ok(EdgeList { u, v })
     }
 }
 
@@ -240,85 +222,57 @@ pub fn decode(b: &[u8]) -> Result<Scenario> {
 }
 
 fn decode_with(b: &[u8], l: Layout) -> Result<Scenario> {
-    let mut s = Scenario::default();
-    decode_into(b, l, &mut s)?;
-    Ok(s)
-}
-
-/// `decode_with` into `s`'s buffers (every field rewritten; a buffer already large enough is
-/// not reallocated). On an error `s` holds a partial scenario, to be overwritten or dropped.
-fn decode_into(b: &[u8], l: Layout, s: &mut Scenario) -> Result<()> {
     let mut d = Dec { b, pos: 0, l };
-    let mut orig = [0f32; 2];
-    let mut rot = [0f32; 4];
-    d.str_into(&mut s.id)?;
-    d.str_into(&mut s.city)?;
-    s.num_actors = d.u64()? as usize;
-    s.obs_steps = d.u64()? as usize;
-    s.pred_steps = d.u64()? as usize;
-    d.f32s_into(&mut s.feats)?;
-    d.f32s_into(&mut s.ctrs)?;
-    // orig and rot: lists of exactly 2 and 4, read into the arrays without a vector.
-    let small = |d: &mut Dec, out: &mut [f32], what: &str| -> Result<()> {
-        let n = d.len(4)?;
-        if n != out.len() {
-            bail!("bad orig/rot sizes ({what}: {n})");
-        }
-        let b = d.take(n * 4)?;
-        for (i, o) in out.iter_mut().enumerate() {
-            *o = if d.l.planes {
-                f32::from_le_bytes([b[i], b[n + i], b[2 * n + i], b[3 * n + i]])
-            } else {
-                f32::from_le_bytes(b[4 * i..4 * i + 4].try_into().expect("4"))
-            };
-        }
-        Ok(())
-    };
-    small(&mut d, &mut orig, "orig")?;
-    s.theta = d.f64()?;
-    small(&mut d, &mut rot, "rot")?;
-    s.orig = orig;
-    s.rot = rot;
-    d.f32s_into(&mut s.gt_preds)?;
-    d.bytes_into(&mut s.has_preds)?;
+    let id = d.str()?;
+    let city = d.str()?;
+    let num_actors = d.u64()? as usize;
+    let obs_steps = d.u64()? as usize;
+    let pred_steps = d.u64()? as usize;
+    let feats = d.f32s()?;
+    let ctrs = d.f32s()?;
+    let orig = d.f32s()?;
+    let theta = d.f64()?;
+    let rot = d.f32s()?;
+    let gt_preds = d.f32s()?;
+    let has_preds = d.bytes()?;
     let nt = d.len(8)?;
-    s.track_ids.truncate(nt);
-    s.track_ids.resize(nt, String::new());
-    for t in &mut s.track_ids {
-        d.str_into(t)?;
-    }
-    let g = &mut s.graph;
-    g.num_nodes = d.u64()? as usize;
-    d.f32s_into(&mut g.ctrs)?;
-    d.f32s_into(&mut g.feats)?;
-    d.f32s_into(&mut g.turn)?;
-    d.f32s_into(&mut g.control)?;
-    d.f32s_into(&mut g.intersect)?;
-    d.u32s_into(&mut g.lane_idcs)?;
-    d.i64s_into(&mut g.lane_ids)?;
+    let track_ids = (0..nt).map(|_| d.str()).collect::<Result<Vec<_>>>()?;
+    let num_nodes = d.u64()? as usize;
+    let mut g = LaneGraph {
+        num_nodes,
+        ctrs: d.f32s()?,
+        feats: d.f32s()?,
+        turn: d.f32s()?,
+        control: d.f32s()?,
+        intersect: d.f32s()?,
+        lane_idcs: d.u32s()?,
+        lane_ids: d.i64s()?,
+        ..Default::default()
+    };
     let np = d.len(16)?;
-    d.edge_lists_into(np, &mut g.pre)?;
+    g.pre = (0..np).map(|_| d.edges()).collect::<Result<_>>()?;
     let ns = d.len(16)?;
-    d.edge_lists_into(ns, &mut g.suc)?;
-    d.edges_into(&mut g.left)?;
-    d.edges_into(&mut g.right)?;
-    let (id, num_nodes, num_actors) = (&s.id, g.num_nodes, s.num_actors);
-    let (obs_steps, pred_steps) = (s.obs_steps, s.pred_steps);
+    g.suc = (0..ns).map(|_| d.edges()).collect::<Result<_>>()?;
+    g.left = d.edges()?;
+    g.right = d.edges()?;
+    if orig.len() != 2 || rot.len() != 4 {
+        bail!("bad orig/rot sizes");
+    }
     // Checked products: hostile counts must not overflow (a panic in debug builds).
     let is = |len: usize, dims: &[usize]| {
         dims.iter().try_fold(1usize, |p, &d| p.checked_mul(d)) == Some(len)
     };
-    if !is(s.feats.len(), &[num_actors, obs_steps, 3])
-        || !is(s.ctrs.len(), &[num_actors, 2])
-        || !is(s.gt_preds.len(), &[num_actors, pred_steps, 2])
-        || !is(s.has_preds.len(), &[num_actors, pred_steps])
+    if !is(feats.len(), &[num_actors, obs_steps, 3])
+        || !is(ctrs.len(), &[num_actors, 2])
+        || !is(gt_preds.len(), &[num_actors, pred_steps, 2])
+        || !is(has_preds.len(), &[num_actors, pred_steps])
         || !is(g.ctrs.len(), &[num_nodes, 2])
         || !is(g.feats.len(), &[num_nodes, 2])
         || !is(g.turn.len(), &[num_nodes, 2])
         || g.control.len() != num_nodes
         || g.intersect.len() != num_nodes
         || g.lane_idcs.len() != num_nodes
-        || !(s.track_ids.is_empty() || s.track_ids.len() == num_actors)
+        || !(track_ids.is_empty() || track_ids.len() == num_actors)
     {
         bail!("inconsistent array sizes in scenario {id}");
     }
@@ -343,7 +297,22 @@ fn decode_into(b: &[u8], l: Layout, s: &mut Scenario) -> Result<()> {
     if d.pos != b.len() {
         bail!("{} trailing bytes after scenario {id}", b.len() - d.pos);
     }
-    Ok(())
+    Ok(Scenario {
+        id,
+        city,
+        num_actors,
+        obs_steps,
+        pred_steps,
+        feats,
+        ctrs,
+        orig: [orig[0], orig[1]],
+        theta,
+        rot: [rot[0], rot[1], rot[2], rot[3]],
+        gt_preds,
+        has_preds,
+        track_ids,
+        graph: g,
+    })
 }
 
 /// The dilated scales 1..`scales` of a scale-0 relation: entry k − 1 holds the nonzeros of the
@@ -354,70 +323,33 @@ fn decode_into(b: &[u8], l: Layout, s: &mut Scenario) -> Result<()> {
 /// below `num_nodes`. None when the scales together would exceed [`max_dilated`] edges (memory
 /// stays bounded on a hostile record; [`pack`] stores such a relation in full).
 pub fn dilate_scales(e: &EdgeList, num_nodes: usize, scales: usize) -> Option<Vec<EdgeList>> {
-    let mut rel = vec![e.clone()];
-    dilate_scales_into(&mut rel, num_nodes, scales, &mut DilateScratch::default())
-        .then(|| rel.split_off(1))
-}
-
-/// Scratch of [`dilate_scales_into`] (kept per thread by the cache reader).
-#[derive(Default)]
-pub struct DilateScratch {
-    ptr: Vec<usize>,
-    idx: Vec<u32>,
-    fill: Vec<usize>,
-    row: Vec<u32>,
-    nptr: Vec<usize>,
-    nidx: Vec<u32>,
-}
-
-/// [`dilate_scales`] of `rel[0]` into `rel[1..scales]`, reusing those lists' buffers; false
-/// (and `rel` partly written) when the scales exceed [`max_dilated`] edges.
-pub fn dilate_scales_into(
-    rel: &mut Vec<EdgeList>,
-    num_nodes: usize,
-    scales: usize,
-    sc: &mut DilateScratch,
-) -> bool {
     let k = scales.saturating_sub(1);
-    rel.truncate(1 + k);
-    rel.resize_with(1 + k, EdgeList::default);
-    let (base, out) = rel.split_at_mut(1);
-    let e = &base[0];
     if num_nodes == 0 || e.is_empty() {
-        for el in out.iter_mut() {
-            el.u.clear();
-            el.v.clear();
-        }
-        return true;
+        return Some(vec![EdgeList::default(); k]);
     }
     let cap = max_dilated(e.len(), num_nodes);
     // CSR of A, rows sorted and de-duplicated.
-    let ptr = &mut sc.ptr;
-    ptr.clear();
-    ptr.resize(num_nodes + 1, 0);
+    let mut ptr = vec![0usize; num_nodes + 1];
     for &u in &e.u {
         ptr[u as usize + 1] += 1;
     }
     for i in 0..num_nodes {
         ptr[i + 1] += ptr[i];
     }
-    sc.nidx.clear();
-    sc.nidx.resize(e.len(), 0);
-    sc.fill.clear();
-    sc.fill.extend_from_slice(ptr);
+    let mut idx = vec![0u32; e.len()];
+    let mut fill = ptr.clone();
     for (&u, &v) in e.u.iter().zip(&e.v) {
-        sc.nidx[sc.fill[u as usize]] = v;
-        sc.fill[u as usize] += 1;
+        idx[fill[u as usize]] = v;
+        fill[u as usize] += 1;
     }
-    compact_rows_into(ptr, &mut sc.nidx, &mut sc.nptr, &mut sc.idx);
-    std::mem::swap(&mut sc.ptr, &mut sc.nptr);
+    let (mut ptr, mut idx) = compact_rows(&ptr, &mut idx);
     let mut total = 0usize;
-    for el in out.iter_mut() {
-        let (ptr, idx, row) = (&sc.ptr, &sc.idx, &mut sc.row);
-        let (nptr, nidx) = (&mut sc.nptr, &mut sc.nidx);
-        nptr.clear();
+    let mut out = Vec::with_capacity(k);
+    let mut row: Vec<u32> = Vec::new();
+    for _ in 0..k {
+        let mut nptr = Vec::with_capacity(num_nodes + 1);
         nptr.push(0usize);
-        nidx.clear();
+        let mut nidx = Vec::with_capacity(idx.len());
         for u in 0..num_nodes {
             row.clear();
             for &v in &idx[ptr[u]..ptr[u + 1]] {
@@ -427,24 +359,25 @@ pub fn dilate_scales_into(
                 row.sort_unstable();
                 row.dedup();
             }
-            nidx.extend_from_slice(row);
+            nidx.extend_from_slice(&row);
             nptr.push(nidx.len());
             if total + nidx.len() > cap {
-                return false;
+                return None;
             }
         }
-        std::mem::swap(&mut sc.ptr, &mut sc.nptr);
-        std::mem::swap(&mut sc.idx, &mut sc.nidx);
-        let (ptr, idx) = (&sc.ptr, &sc.idx);
+        ptr = nptr;
+        idx = nidx;
         total += idx.len();
-        el.v.clear();
-        el.v.extend_from_slice(idx);
-        el.u.clear();
+        let mut el = EdgeList {
+            u: Vec::with_capacity(idx.len()),
+            v: idx.clone(),
+        };
         for u in 0..num_nodes {
             el.u.extend(std::iter::repeat_n(u as u32, ptr[u + 1] - ptr[u]));
         }
+        out.push(el);
     }
-    true
+    Some(out)
 }
 
 /// The most edges the derived scales of one relation may have together: 16 per node and base
@@ -453,12 +386,12 @@ pub fn max_dilated(base_edges: usize, num_nodes: usize) -> usize {
     16 * (base_edges + num_nodes)
 }
 
-/// Rows of a CSR sorted and de-duplicated, into (`nptr`, `nidx`).
-fn compact_rows_into(ptr: &[usize], idx: &mut [u32], nptr: &mut Vec<usize>, nidx: &mut Vec<u32>) {
+/// Rows of a CSR sorted and de-duplicated, as a new (ptr, idx).
+fn compact_rows(ptr: &[usize], idx: &mut [u32]) -> (Vec<usize>, Vec<u32>) {
     let n = ptr.len() - 1;
-    nptr.clear();
+    let mut nptr = Vec::with_capacity(n + 1);
     nptr.push(0);
-    nidx.clear();
+    let mut nidx = Vec::with_capacity(idx.len());
     for u in 0..n {
         let r = &mut idx[ptr[u]..ptr[u + 1]];
         r.sort_unstable();
@@ -470,6 +403,7 @@ fn compact_rows_into(ptr: &[usize], idx: &mut [u32], nptr: &mut Vec<usize>, nidx
         }
         nptr.push(nidx.len());
     }
+    (nptr, nidx)
 }
 
 /// What [`pack`] may do; each step is recorded in the record's flag byte.
@@ -594,22 +528,9 @@ pub fn pack(s: &Scenario, o: PackOptions) -> Vec<u8> {
 /// Inverse of [`pack`], with the checks of [`decode`]; `scratch` holds the decompressed body
 /// (reused across calls so that a reader allocates it once).
 pub fn unpack(b: &[u8], scratch: &mut Vec<u8>) -> Result<Scenario> {
-    let mut s = Scenario::default();
-    unpack_into(b, scratch, &mut s, &mut DilateScratch::default())?;
-    Ok(s)
-}
-
-/// [`unpack`] into `s`'s buffers (a warm scenario of the same size allocates nothing);
-/// `dil` is the scale rebuild's scratch. On an error `s` holds a partial scenario.
-pub fn unpack_into(
-    b: &[u8],
-    scratch: &mut Vec<u8>,
-    s: &mut Scenario,
-    dil: &mut DilateScratch,
-) -> Result<()> {
     let (flags, body, l) = stored_body(b, scratch)?;
     let (np, ns) = (b[1] as usize, b[2] as usize);
-    decode_into(body, l, s)?;
+    let mut s = decode_with(body, l)?;
     let g = &mut s.graph;
     for (derived, want, rel, name) in [
         (flags & F_PRE != 0, np, &mut g.pre, "pre"),
@@ -625,15 +546,16 @@ pub fn unpack_into(
                 rel.len()
             );
         }
-        if !dilate_scales_into(rel, g.num_nodes, want, dil) {
-            bail!(
+        let more = dilate_scales(&rel[0], g.num_nodes, want).ok_or_else(|| {
+            anyhow!(
                 "scenario {}: the {name} relation's dilated scales exceed {} edges (damaged record)",
                 s.id,
                 max_dilated(rel[0].len(), g.num_nodes)
-            );
-        }
+            )
+        })?;
+        rel.extend(more);
     }
-    Ok(())
+    Ok(s)
 }
 
 /// The scenario id of a stored record ([`pack`]) without decoding the record: its body is

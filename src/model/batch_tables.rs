@@ -138,9 +138,9 @@ fn compact(
     pos.clear();
     pos.resize(by.rows, u32::MAX);
     let active = q.at(sel.1);
-    for (r, (p, w)) in pos.iter_mut().zip(by.offsets.windows(2)).enumerate() {
-        if w[1] > w[0] {
-            *p = active.len() as u32;
+    for r in 0..by.rows {
+        if by.offsets[r + 1] > by.offsets[r] {
+            pos[r] = active.len() as u32;
             active.push(r as u32);
         }
     }
@@ -161,9 +161,9 @@ fn compact(
     );
     o.push(0);
     idx.reserve(by.idx.len());
-    for (p, w) in pos.iter().zip(by.offsets.windows(2)) {
-        if *p != u32::MAX {
-            idx.extend_from_slice(&by.idx[w[0] as usize..w[1] as usize]);
+    for r in 0..by.rows {
+        if pos[r] != u32::MAX {
+            idx.extend_from_slice(&by.idx[by.offsets[r] as usize..by.offsets[r + 1] as usize]);
             o.push(idx.len() as u32);
         }
     }
