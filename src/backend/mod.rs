@@ -15,6 +15,8 @@ pub mod gpu;
 mod ops;
 pub mod tables;
 
+use crate::data::recycle::fit;
+
 pub use ops::{
     AdamOps, Backend, Conv1dOps, ElementwiseOps, LaneConvOps, LossOps, MatmulOps, NormOps,
     TensorOps,
@@ -49,7 +51,7 @@ impl Csr {
     pub fn fill_from_edges(&mut self, rows: usize, u: &[u32], v: &[u32], fill: &mut Vec<u32>) {
         self.rows = rows;
         let counts = &mut self.offsets;
-        counts.clear();
+        fit(counts, rows + 1);
         counts.resize(rows + 1, 0);
         for &r in u {
             counts[r as usize + 1] += 1;
@@ -57,7 +59,7 @@ impl Csr {
         for i in 0..rows {
             counts[i + 1] += counts[i];
         }
-        self.idx.clear();
+        fit(&mut self.idx, u.len());
         // Receivers already in order (the dilated lane relations, the Att targets): the
         // senders are the index list as they stand, no scatter needed.
         if u.is_sorted() {
@@ -131,7 +133,7 @@ impl Csr {
     pub fn transpose_into(&self, cols: usize, out: &mut Csr, fill: &mut Vec<u32>) {
         out.rows = cols;
         let counts = &mut out.offsets;
-        counts.clear();
+        fit(counts, cols + 1);
         counts.resize(cols + 1, 0);
         for &s in &self.idx {
             counts[s as usize + 1] += 1;
@@ -141,7 +143,7 @@ impl Csr {
         }
         fill.clear();
         fill.extend_from_slice(&counts[..cols]);
-        out.idx.clear();
+        fit(&mut out.idx, self.idx.len());
         out.idx.resize(self.idx.len(), 0);
         for r in 0..self.rows {
             let row = &self.idx[self.offsets[r] as usize..self.offsets[r + 1] as usize];

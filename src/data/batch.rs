@@ -1,7 +1,7 @@
 //! Batching: scenarios concatenated with index offsets, every graph relation as CSR (and its
 //! transpose, so every backward is a gather too), Att pairs found by radius per scenario.
 
-use super::recycle::Recycle;
+use super::recycle::{fit, Recycle};
 use super::Scenario;
 use crate::backend::Csr;
 use crate::config::ModelConfig;
@@ -116,7 +116,7 @@ fn fill_pairs(
         ctx.extend(order.iter().map(|&i| c0[i]));
     }
     let (all_t, all_c) = (&sc.all_t, &sc.all_c);
-    dist.reserve(2 * tgt.len());
+    fit(dist, 2 * tgt.len());
     for (&t, &c) in tgt.iter().zip(ctx.iter()) {
         let (t, c) = (2 * t as usize, 2 * c as usize);
         dist.push(all_t[t] as f64 - all_c[c] as f64);
@@ -241,42 +241,30 @@ impl Batch {
         }
         let s_count = cfg.num_scales;
         let nrel = 2 * s_count + 2;
-        for v in [
-            &mut b.actor_feats,
-            &mut b.actor_ctrs,
-            &mut b.node_ctrs,
-            &mut b.node_feats,
-            &mut b.node_meta,
-            &mut b.gt,
-            &mut b.has,
-            &mut b.frames,
-        ] {
-            v.clear();
-        }
         b.actor_counts.clear();
         b.node_counts.clear();
         // Sized up front: growing these by doubling would copy each several times.
         let (na, nm): (usize, usize) = scenarios.iter().fold((0, 0), |(a, m), s| {
             (a + s.num_actors, m + s.graph.num_nodes)
         });
-        b.actor_feats.reserve(na * cfg.obs_steps * 3);
-        b.actor_ctrs.reserve(2 * na);
-        b.node_ctrs.reserve(2 * nm);
-        b.node_feats.reserve(2 * nm);
-        b.node_meta.reserve(4 * nm);
-        b.gt.reserve(na * cfg.pred_steps * 2);
-        b.has.reserve(na * cfg.pred_steps);
-        b.frames.reserve(6 * na);
+        fit(&mut b.actor_feats, na * cfg.obs_steps * 3);
+        fit(&mut b.actor_ctrs, 2 * na);
+        fit(&mut b.node_ctrs, 2 * nm);
+        fit(&mut b.node_feats, 2 * nm);
+        fit(&mut b.node_meta, 4 * nm);
+        fit(&mut b.gt, na * cfg.pred_steps * 2);
+        fit(&mut b.has, na * cfg.pred_steps);
+        fit(&mut b.frames, 6 * na);
         b.relations.truncate(nrel);
         b.relations.resize_with(nrel, Csr::default);
         for (r, csr) in b.relations.iter_mut().enumerate() {
-            csr.clear();
+            csr.rows = 0;
             let ne: usize = scenarios
                 .iter()
                 .map(|s| relation(&s.graph, r, s_count).map_or(0, |e| e.u.len()))
                 .sum();
-            csr.offsets.reserve(nm + 1);
-            csr.idx.reserve(ne);
+            fit(&mut csr.offsets, nm + 1);
+            fit(&mut csr.idx, ne);
         }
         let mut node_off = 0u32;
         for s in scenarios {

@@ -100,3 +100,13 @@ pub fn trim<T>(v: &mut Vec<T>) {
         v.shrink_to(v.len() + v.len() / 4);
     }
 }
+
+/// Empties `v` for `n` elements: a buffer too small grows to n plus an eighth (not the
+/// doubling of `reserve`), so that a recycled buffer follows the batches it meets (a kept
+/// buffer twice the size it needs would stay so for the pool's life).
+pub fn fit<T>(v: &mut Vec<T>, n: usize) {
+    v.clear();
+    if v.capacity() < n {
+        v.reserve_exact(n + n / 8);
+    }
+}

@@ -9,7 +9,7 @@ use crate::backend::tables::{LaneTables, TableLayout};
 use crate::backend::Csr;
 use crate::config::ModelConfig;
 use crate::data::batch::{Batch, Pairs};
-use crate::data::recycle::{trim, Recycle};
+use crate::data::recycle::{fit, trim, Recycle};
 
 /// The host-side tables of one batch, for the layout they were built for.
 #[derive(Clone, Debug, PartialEq)]
@@ -86,7 +86,7 @@ impl BatchTables {
         } else {
             let d = self.dist.get_or_insert_with(Default::default);
             for (v, p) in d.iter_mut().zip([&b.a2m, &b.m2a, &b.a2a]) {
-                v.clear();
+                fit(v, p.dist.len());
                 v.extend(p.dist.iter().map(|&x| x as f32));
             }
         }
@@ -138,9 +138,9 @@ fn compact(
     pos.clear();
     pos.resize(by.rows, u32::MAX);
     let active = q.at(sel.1);
-    for r in 0..by.rows {
-        if by.offsets[r + 1] > by.offsets[r] {
-            pos[r] = active.len() as u32;
+    for (r, (p, w)) in pos.iter_mut().zip(by.offsets.windows(2)).enumerate() {
+        if w[1] > w[0] {
+            *p = active.len() as u32;
             active.push(r as u32);
         }
     }
@@ -159,11 +159,12 @@ fn compact(
         std::mem::take(q.at(restricted.0)),
         std::mem::take(q.at(restricted.1)),
     );
+    fit(&mut o, na + 1);
     o.push(0);
-    idx.reserve(by.idx.len());
-    for r in 0..by.rows {
-        if pos[r] != u32::MAX {
-            idx.extend_from_slice(&by.idx[by.offsets[r] as usize..by.offsets[r + 1] as usize]);
+    fit(&mut idx, by.idx.len());
+    for (p, w) in pos.iter().zip(by.offsets.windows(2)) {
+        if *p != u32::MAX {
+            idx.extend_from_slice(&by.idx[w[0] as usize..w[1] as usize]);
             o.push(idx.len() as u32);
         }
     }
@@ -182,12 +183,15 @@ fn queue_pairs(q: &mut IdxQueue, p: &Pairs, pos: &mut Vec<u32>) -> PairIdx {
     // sel_tgt, sel_tgt_t, sel_ctx, sel_ctx_t, by_tgt, by_ctx, gather: (offsets, idx).
     let c: [(usize, usize); 7] = std::array::from_fn(|_| (q.slot(), q.slot()));
     let nt = compact(q, &p.by_tgt, [c[0], c[1], c[4]], pos);
-    let tgt = std::mem::take(q.at(kt));
-    let mut tgt = tgt;
+    let mut tgt = std::mem::take(q.at(kt));
+    fit(&mut tgt, n);
     tgt.extend(p.tgt.iter().map(|&t| pos[t as usize]));
     let nc = compact(q, &p.by_ctx, [c[2], c[3], c[5]], pos);
+    fit(q.at(kc), n);
     q.at(kc).extend(p.ctx.iter().map(|&x| pos[x as usize]));
+    fit(q.at(c[6].0), n + 1);
     q.at(c[6].0).extend(0..=n as u32);
+    fit(q.at(c[6].1), n);
     q.at(c[6].1).extend_from_slice(&tgt);
     *q.at(kt) = tgt;
     let rows = [nt, p.by_tgt.rows, nc, p.by_ctx.rows, nt, nc, n];

@@ -8,6 +8,7 @@
 use super::lane_plan::{k_ranges, lane_plan};
 use super::shader::GEMM_TM;
 use crate::backend::Csr;
+use crate::data::recycle::fit;
 
 /// The stacked relations of a batch (the centre and every relation), in chunks of relations
 /// so that the products Z and the weight-gradient partials fit one binding.
@@ -215,7 +216,7 @@ fn fill_by_passes(
     len: impl Fn(usize, usize) -> u32,
     mut write: impl FnMut(usize, &mut Put),
 ) {
-    offs.clear();
+    fit(offs, n + 1);
     offs.resize(n + 1, 0);
     for j in 0..g {
         for u in 0..n {
@@ -227,7 +228,7 @@ fn fill_by_passes(
     }
     cursor.clear();
     cursor.extend_from_slice(&offs[..n]);
-    idx.clear();
+    fit(idx, offs[n] as usize);
     idx.resize(offs[n] as usize, 0);
     let mut put = Put { idx, cursor };
     for j in 0..g {
@@ -272,10 +273,19 @@ fn compact_chunk(
     // of v. The senders are the transpose's non-empty rows, so a block's receivers are that
     // transpose's index list as it stands (one copy).
     let pos = &mut sc.pos;
-    pos.clear();
+    fit(pos, n * g);
     pos.resize(n * g, u32::MAX);
     let mut starts = Vec::with_capacity(g + 1);
     let (bo, bi) = (&mut ch.bwd.0, &mut ch.bwd.1);
+    // Rows: every node for the centre, the non-empty rows of each relation's transpose.
+    let rows: usize = bw
+        .iter()
+        .map(|t| t.map_or(n, |t| t.offsets.windows(2).filter(|w| w[1] > w[0]).count()))
+        .sum();
+    let nnz: usize = bw.iter().map(|t| t.map_or(n, |t| t.idx.len())).sum();
+    fit(&mut k.ridx, rows);
+    fit(bo, rows + 1);
+    fit(bi, nnz);
     bo.push(0);
     for (j, t) in bw.iter().enumerate() {
         starts.push(k.ridx.len());
