@@ -5,30 +5,36 @@
 // the offsets let it read or write a column block of a matrix in place.
 //
 // Design rule, per shape family (the launcher in matmul.rs / tuning.rs picks):
-// - M and N both > 32 (linear layers, LaneConv's products, im2col, the header): the
-//   workgroup-tiled kernel, a 64 × 64 output tile per 64 invocations, 8 × 8 outputs each, over
-//   k steps of 16. Per k step each invocation reads 4 vec4 of workgroup memory for 64 FMAs.
-//   Operand tiles are stored k-major (As[k][m], Bs[k][n], 16 vec4 per k row) whatever the
-//   operand's layout: an operand whose k is the unit stride is loaded as 4 rows × 4 k per
-//   invocation and transposed in registers, one whose m (or n) is the unit stride as vec4
-//   along it; both store whole vec4 to consecutive addresses across invocations (no bank
-//   conflicts). An invocation reads rows ty·4 .. +4 and 32 + ty·4 .. +4 (columns likewise),
-//   so the 8 invocations of a 128-bit load phase read 8 distinct consecutive vec4 (or one
+// - M and N both > 32 (linear layers, LaneConv's products, im2col, the header), and N in
+//   17 ..= 32 below many rows (ActorNet's 32-channel convs): the workgroup-tiled kernel, a
+//   GEMM_TM × GEMM_TN output tile over k steps of GEMM_TK = 16, 8 × 8 outputs per
+//   invocation, so (GEMM_TM / 8)·(GEMM_TN / 8) invocations. The tile shape is a compile-time
+//   constant of the section between the TILED markers below: the file as written is the
+//   64 × 64 tile (64 invocations, entry points `gemm`, `gemm_vec4`), and shader.rs adds a
+//   copy of that section per other tile shape, its names suffixed (`gemm_vec4_128x64`,
+//   `mma_64x32`, …) and its GEMM_TM / GEMM_TN its own. Per k step an invocation reads 4 vec4
+//   of workgroup memory for 64 FMAs, whatever the tile.
+//   Operand tiles are stored k-major (As[k][m], Bs[k][n], GEMM_TM / 4 or GEMM_TN / 4 vec4 per
+//   k row) whatever the operand's layout: an operand whose k is the unit stride is loaded as
+//   blocks of 4 rows × 4 k per invocation and transposed in registers, one whose m (or n) is
+//   the unit stride as vec4 along it; both store whole vec4 to consecutive addresses across
+//   invocations (no bank conflicts). An invocation reads rows ty·4 .. +4 and GEMM_TM/2 +
+//   ty·4 .. +4 (columns likewise), so a 128-bit load phase reads consecutive vec4 (or one
 //   broadcast). Two tile buffers: the next k step's tile is loaded into registers before this
 //   step's FMAs and stored to the other buffer after them, one barrier per k step.
 //   `gemm_vec4` loads and stores through vec4 bindings (16-byte global accesses, vec4
 //   epilogue) where the shape allows (unit-stride dimension and the other stride multiples of
 //   4, N % 4 = 0); `gemm` is the same kernel with scalar accesses for the rest.
-// - min(M, N) ≤ 32 (thin outputs) or K ≤ 8 (2-wide inputs): `gemm_small`, a 4 × 4
+// - min(M, N) ≤ 32 otherwise (thin outputs) or K ≤ 8 (2-wide inputs): `gemm_small`, a 4 × 4
 //   register block per invocation straight from global memory, no workgroup memory and no
 //   barriers.
 // - Long K into few tiles (dw = dyᵀ·x, K = rows): split K into fixed chunks, partials
 //   [split, M, N], then `gemm_reduce` adds them in split order.
 //
-// Summation order (deterministic, bit-identical repeats): every output element (or split
-// partial) is accumulated by one invocation over k in ascending order, acc = acc + a·b, from
-// zero; split-K partials are then added in split order, and accumulate (C + Σ) and bias
-// ((C + Σ) + b) come last. No atomics anywhere.
+// Summation order (deterministic, bit-identical repeats, the same for every tile shape):
+// every output element (or split partial) is accumulated by one invocation over k in
+// ascending order, acc = acc + a·b, from zero; split-K partials are then added in split
+// order, and accumulate (C + Σ) and bias ((C + Σ) + b) come last. No atomics anywhere.
 
 struct Params {
     m: u32,
@@ -76,13 +82,6 @@ struct Params {
 @group(0) @binding(9) var<storage, read> B4: array<vec4<f32>>;
 @group(0) @binding(10) var<storage, read_write> C4: array<vec4<f32>>;
 
-// The tiled kernels are written for GEMM_TM × GEMM_TN × GEMM_TK = 64 × 64 × 16 (prelude
-// constants from shader.rs) and 64 invocations. vec4s per k row of a tile:
-const KV: u32 = GEMM_TM / 4u;
-// Two k-major tile buffers per operand: 2 × 2 × 16 × 64 floats = 16 KiB in all.
-var<workgroup> As: array<vec4<f32>, 2u * GEMM_TK * KV>;
-var<workgroup> Bs: array<vec4<f32>, 2u * GEMM_TK * KV>;
-
 // One workgroup's output tile and K range.
 struct Tile {
     m0: u32,
@@ -93,31 +92,6 @@ struct Tile {
     boff: u32,
     split: u32,
     live: bool,
-}
-
-fn tile_of(wid: vec3<u32>, nwg: vec3<u32>) -> Tile {
-    var t = Tile(wid.y * GEMM_TM, P.m, wid.x * GEMM_TN, wid.z * P.kchunk, 0u, P.boff, wid.z, true);
-    t.kend = min(P.k, t.kbeg + P.kchunk);
-    if (P.flags & GEMM_ROW_TILES) != 0u {
-        // Row tile number wid.z·(grid y) + wid.y (more tiles than the grid limit use grid z),
-        // all of K.
-        let i = wid.z * nwg.y + wid.y;
-        if i >= P.splits {
-            t.live = false;
-            return t;
-        }
-        t.m0 = table[3u * i];
-        t.mend = table[3u * i + 1u];
-        t.boff = P.boff + table[3u * i + 2u];
-        t.kbeg = 0u;
-        t.kend = P.k;
-        t.split = 0u;
-    }
-    if (P.flags & GEMM_K_RANGES) != 0u {
-        t.kbeg = table[2u * wid.z];
-        t.kend = table[2u * wid.z + 1u];
-    }
-    return t;
 }
 
 // Operand rows after the optional indirection.
@@ -135,13 +109,6 @@ fn b_row(k: u32) -> u32 {
     return k;
 }
 
-// The register tile an invocation loads per k step, per operand: 4 vec4. With k the unit
-// stride, invocation t holds rows 4·(t % 16) + j (j < 4) at k = 4·(t / 16) .. + 4; otherwise
-// vec4 j holds rows 4·(e % 16) .. + 4 at k = e / 16, e = t + 64·j.
-struct Regs {
-    a: array<vec4<f32>, 4>,
-    b: array<vec4<f32>, 4>,
-}
 
 // Scalar element loads (zero outside the tile's rows/columns and K range).
 fn a_at(t: Tile, m: u32, k: u32) -> f32 {
@@ -156,35 +123,6 @@ fn b_at(t: Tile, k: u32, n: u32) -> f32 {
         return 0.0;
     }
     return B[t.boff + b_row(k) * P.rsb + n * P.csb];
-}
-
-fn fetch_scalar(t: Tile, k0: u32, lid: u32) -> Regs {
-    var r: Regs;
-    let q = lid % 16u;
-    let h = lid / 16u;
-    for (var j = 0u; j < 4u; j++) {
-        if P.csa == 1u {
-            let m = t.m0 + 4u * q + j;
-            let k = k0 + 4u * h;
-            r.a[j] = vec4<f32>(a_at(t, m, k), a_at(t, m, k + 1u), a_at(t, m, k + 2u), a_at(t, m, k + 3u));
-        } else {
-            let e = lid + 64u * j;
-            let m = t.m0 + 4u * (e % 16u);
-            let k = k0 + e / 16u;
-            r.a[j] = vec4<f32>(a_at(t, m, k), a_at(t, m + 1u, k), a_at(t, m + 2u, k), a_at(t, m + 3u, k));
-        }
-        if P.rsb == 1u && P.csb != 1u {
-            let n = t.n0 + 4u * q + j;
-            let k = k0 + 4u * h;
-            r.b[j] = vec4<f32>(b_at(t, k, n), b_at(t, k + 1u, n), b_at(t, k + 2u, n), b_at(t, k + 3u, n));
-        } else {
-            let e = lid + 64u * j;
-            let n = t.n0 + 4u * (e % 16u);
-            let k = k0 + e / 16u;
-            r.b[j] = vec4<f32>(b_at(t, k, n), b_at(t, k, n + 1u), b_at(t, k, n + 2u), b_at(t, k, n + 3u));
-        }
-    }
-    return r;
 }
 
 // vec4 loads (`gemm_vec4`): 4 consecutive elements i .. + 4 of a vec4-bound operand, the
@@ -275,75 +213,6 @@ fn b_at4(t: Tile, k: u32, n: u32) -> f32 {
     return B4[i / 4u][i % 4u];
 }
 
-fn fetch_vec4(t: Tile, k0: u32, lid: u32) -> Regs {
-    var r: Regs;
-    let q = lid % 16u;
-    let h = lid / 16u;
-    for (var j = 0u; j < 4u; j++) {
-        let e = lid + 64u * j;
-        if P.csa == 1u {
-            r.a[j] = a4_k(t, t.m0 + 4u * q + j, k0 + 4u * h);
-        } else {
-            r.a[j] = a4_m(t, t.m0 + 4u * (e % 16u), k0 + e / 16u);
-        }
-        if P.csb == 1u {
-            r.b[j] = b4_n(t, k0 + e / 16u, t.n0 + 4u * (e % 16u));
-        } else {
-            r.b[j] = b4_k(t, k0 + 4u * h, t.n0 + 4u * q + j);
-        }
-    }
-    return r;
-}
-
-// Registers → tile buffer `buf`, k-major, whole vec4 stores. For a k-unit operand the 4 × 4
-// block (4 rows × 4 k) is transposed in registers.
-fn stash(buf: u32, lid: u32, r: Regs, a_k_unit: bool, b_k_unit: bool) {
-    let base = buf * GEMM_TK * KV;
-    let q = lid % 16u;
-    let h = lid / 16u;
-    for (var j = 0u; j < 4u; j++) {
-        let e = lid + 64u * j;
-        if a_k_unit {
-            As[base + (4u * h + j) * KV + q] = vec4<f32>(r.a[0][j], r.a[1][j], r.a[2][j], r.a[3][j]);
-        } else {
-            As[base + (e / 16u) * KV + e % 16u] = r.a[j];
-        }
-        if b_k_unit {
-            Bs[base + (4u * h + j) * KV + q] = vec4<f32>(r.b[0][j], r.b[1][j], r.b[2][j], r.b[3][j]);
-        } else {
-            Bs[base + (e / 16u) * KV + e % 16u] = r.b[j];
-        }
-    }
-}
-
-// One k step on tile buffer `buf`: acc[i] is row ty·4 + i, columns tx·4 .. + 4; acc[4 + i]
-// the same rows, columns 32 + tx·4 ..; acc[8 + i] and acc[12 + i] rows 32 + ty·4 + i.
-fn mma(buf: u32, tx: u32, ty: u32, acc: ptr<function, array<vec4<f32>, 16>>) {
-    let base = buf * GEMM_TK * KV;
-    for (var kk = 0u; kk < GEMM_TK; kk++) {
-        let o = base + kk * KV;
-        let a0 = As[o + ty];
-        let a1 = As[o + 8u + ty];
-        let b0 = Bs[o + tx];
-        let b1 = Bs[o + 8u + tx];
-        for (var i = 0u; i < 4u; i++) {
-            (*acc)[i] = (*acc)[i] + a0[i] * b0;
-            (*acc)[4u + i] = (*acc)[4u + i] + a0[i] * b1;
-            (*acc)[8u + i] = (*acc)[8u + i] + a1[i] * b0;
-            (*acc)[12u + i] = (*acc)[12u + i] + a1[i] * b1;
-        }
-    }
-}
-
-// Output row and column of accumulator u (see `mma`).
-fn acc_row(t: Tile, ty: u32, u: u32) -> u32 {
-    return t.m0 + (u / 8u) * 32u + ty * 4u + u % 4u;
-}
-
-fn acc_col(t: Tile, tx: u32, u: u32) -> u32 {
-    return t.n0 + ((u / 4u) % 2u) * 32u + tx * 4u;
-}
-
 // The epilogue's last steps on output (gm, gn): the fused ReLU or the ReLU mask.
 fn act(gm: u32, gn: u32, o: f32) -> f32 {
     if (P.flags & GEMM_RELU) != 0u {
@@ -391,8 +260,203 @@ fn store4(gm: u32, gn: u32, split: u32, v: vec4<f32>) {
     C4[i] = vec4<f32>(act(gm, gn, o.x), act(gm, gn + 1u, o.y), act(gm, gn + 2u, o.z), act(gm, gn + 3u, o.w));
 }
 
+// TILED BEGIN: the tile-shaped part, written for GEMM_TM × GEMM_TN (the prelude's 64 × 64);
+// shader.rs copies it per tile shape, renaming what it declares (see the file's header).
+
+// Invocations (one per 8 × 8 outputs), along n, and vec4s per k row of each operand tile.
+const NT: u32 = (GEMM_TM / 8u) * (GEMM_TN / 8u);
+const TX: u32 = GEMM_TN / 8u;
+const KVA: u32 = GEMM_TM / 4u;
+const KVB: u32 = GEMM_TN / 4u;
+// Two k-major tile buffers per operand: 2 × 16 × (GEMM_TM + GEMM_TN) floats (16 KiB at
+// 64 × 64, 12 KiB at 64 × 32, 24 KiB at 128 × 64).
+var<workgroup> As: array<vec4<f32>, 2u * GEMM_TK * KVA>;
+var<workgroup> Bs: array<vec4<f32>, 2u * GEMM_TK * KVB>;
+// Register vec4 per operand and k step: R rows × 16 k are R blocks of 4 rows × 4 k, so
+// ceil(R / NT) blocks per invocation (4 vec4 each) with k the unit stride, 4·R / NT vec4
+// otherwise (never more).
+const RA: u32 = 4u * ((GEMM_TM + NT - 1u) / NT);
+const RB: u32 = 4u * ((GEMM_TN + NT - 1u) / NT);
+
+// The register tile an invocation loads per k step. With k the unit stride, block
+// b = t + NT·i (b < R) holds rows 4·(b % (R / 4)) + j (j < 4) at k = 4·(b / (R / 4)) .. + 4
+// in vec4 4·i + j; otherwise vec4 j holds rows 4·(e % (R / 4)) .. + 4 at k = e / (R / 4),
+// e = t + NT·j (e < 4·R).
+struct Regs {
+    a: array<vec4<f32>, RA>,
+    b: array<vec4<f32>, RB>,
+}
+
+fn tile_of(wid: vec3<u32>, nwg: vec3<u32>) -> Tile {
+    var t = Tile(wid.y * GEMM_TM, P.m, wid.x * GEMM_TN, wid.z * P.kchunk, 0u, P.boff, wid.z, true);
+    t.kend = min(P.k, t.kbeg + P.kchunk);
+    if (P.flags & GEMM_ROW_TILES) != 0u {
+        // Row tile number wid.z·(grid y) + wid.y (more tiles than the grid limit use grid z),
+        // all of K. The table's tiles are at most GEMM_TM rows (the launcher's check).
+        let i = wid.z * nwg.y + wid.y;
+        if i >= P.splits {
+            t.live = false;
+            return t;
+        }
+        t.m0 = table[3u * i];
+        t.mend = table[3u * i + 1u];
+        t.boff = P.boff + table[3u * i + 2u];
+        t.kbeg = 0u;
+        t.kend = P.k;
+        t.split = 0u;
+    }
+    if (P.flags & GEMM_K_RANGES) != 0u {
+        t.kbeg = table[2u * wid.z];
+        t.kend = table[2u * wid.z + 1u];
+    }
+    return t;
+}
+
+fn fetch_scalar(t: Tile, k0: u32, lid: u32) -> Regs {
+    var r: Regs;
+    for (var i = 0u; i < RA / 4u; i++) {
+        let b = lid + NT * i;
+        if P.csa == 1u && b < GEMM_TM {
+            let m = t.m0 + 4u * (b % KVA);
+            let k = k0 + 4u * (b / KVA);
+            for (var j = 0u; j < 4u; j++) {
+                r.a[4u * i + j] = vec4<f32>(a_at(t, m + j, k), a_at(t, m + j, k + 1u), a_at(t, m + j, k + 2u), a_at(t, m + j, k + 3u));
+            }
+        }
+    }
+    for (var j = 0u; j < RA; j++) {
+        let e = lid + NT * j;
+        if P.csa != 1u && e < 4u * GEMM_TM {
+            let m = t.m0 + 4u * (e % KVA);
+            let k = k0 + e / KVA;
+            r.a[j] = vec4<f32>(a_at(t, m, k), a_at(t, m + 1u, k), a_at(t, m + 2u, k), a_at(t, m + 3u, k));
+        }
+    }
+    let bk = P.rsb == 1u && P.csb != 1u;
+    for (var i = 0u; i < RB / 4u; i++) {
+        let b = lid + NT * i;
+        if bk && b < GEMM_TN {
+            let n = t.n0 + 4u * (b % KVB);
+            let k = k0 + 4u * (b / KVB);
+            for (var j = 0u; j < 4u; j++) {
+                r.b[4u * i + j] = vec4<f32>(b_at(t, k, n + j), b_at(t, k + 1u, n + j), b_at(t, k + 2u, n + j), b_at(t, k + 3u, n + j));
+            }
+        }
+    }
+    for (var j = 0u; j < RB; j++) {
+        let e = lid + NT * j;
+        if !bk && e < 4u * GEMM_TN {
+            let n = t.n0 + 4u * (e % KVB);
+            let k = k0 + e / KVB;
+            r.b[j] = vec4<f32>(b_at(t, k, n), b_at(t, k, n + 1u), b_at(t, k, n + 2u), b_at(t, k, n + 3u));
+        }
+    }
+    return r;
+}
+
+fn fetch_vec4(t: Tile, k0: u32, lid: u32) -> Regs {
+    var r: Regs;
+    for (var i = 0u; i < RA / 4u; i++) {
+        let b = lid + NT * i;
+        if P.csa == 1u && b < GEMM_TM {
+            for (var j = 0u; j < 4u; j++) {
+                r.a[4u * i + j] = a4_k(t, t.m0 + 4u * (b % KVA) + j, k0 + 4u * (b / KVA));
+            }
+        }
+    }
+    for (var j = 0u; j < RA; j++) {
+        let e = lid + NT * j;
+        if P.csa != 1u && e < 4u * GEMM_TM {
+            r.a[j] = a4_m(t, t.m0 + 4u * (e % KVA), k0 + e / KVA);
+        }
+    }
+    for (var i = 0u; i < RB / 4u; i++) {
+        let b = lid + NT * i;
+        if P.csb != 1u && b < GEMM_TN {
+            for (var j = 0u; j < 4u; j++) {
+                r.b[4u * i + j] = b4_k(t, k0 + 4u * (b / KVB), t.n0 + 4u * (b % KVB) + j);
+            }
+        }
+    }
+    for (var j = 0u; j < RB; j++) {
+        let e = lid + NT * j;
+        if P.csb == 1u && e < 4u * GEMM_TN {
+            r.b[j] = b4_n(t, k0 + e / KVB, t.n0 + 4u * (e % KVB));
+        }
+    }
+    return r;
+}
+
+// Registers → tile buffer `buf`, k-major, whole vec4 stores. A k-unit operand's 4 × 4
+// blocks (4 rows × 4 k) are transposed in registers.
+fn stash(buf: u32, lid: u32, r: Regs, a_k_unit: bool, b_k_unit: bool) {
+    let ba = buf * GEMM_TK * KVA;
+    let bb = buf * GEMM_TK * KVB;
+    for (var i = 0u; i < RA / 4u; i++) {
+        let b = lid + NT * i;
+        if a_k_unit && b < GEMM_TM {
+            let o = ba + 4u * (b / KVA) * KVA + b % KVA;
+            for (var j = 0u; j < 4u; j++) {
+                let q = 4u * i;
+                As[o + j * KVA] = vec4<f32>(r.a[q][j], r.a[q + 1u][j], r.a[q + 2u][j], r.a[q + 3u][j]);
+            }
+        }
+    }
+    for (var j = 0u; j < RA; j++) {
+        let e = lid + NT * j;
+        if !a_k_unit && e < 4u * GEMM_TM {
+            As[ba + (e / KVA) * KVA + e % KVA] = r.a[j];
+        }
+    }
+    for (var i = 0u; i < RB / 4u; i++) {
+        let b = lid + NT * i;
+        if b_k_unit && b < GEMM_TN {
+            let o = bb + 4u * (b / KVB) * KVB + b % KVB;
+            for (var j = 0u; j < 4u; j++) {
+                let q = 4u * i;
+                Bs[o + j * KVB] = vec4<f32>(r.b[q][j], r.b[q + 1u][j], r.b[q + 2u][j], r.b[q + 3u][j]);
+            }
+        }
+    }
+    for (var j = 0u; j < RB; j++) {
+        let e = lid + NT * j;
+        if !b_k_unit && e < 4u * GEMM_TN {
+            Bs[bb + (e / KVB) * KVB + e % KVB] = r.b[j];
+        }
+    }
+}
+
+// One k step on tile buffer `buf`: acc[i] is row ty·4 + i, columns tx·4 .. + 4; acc[4 + i]
+// the same rows, columns GEMM_TN/2 + tx·4 ..; acc[8 + i] and acc[12 + i] rows
+// GEMM_TM/2 + ty·4 + i.
+fn mma(buf: u32, tx: u32, ty: u32, acc: ptr<function, array<vec4<f32>, 16>>) {
+    let ba = buf * GEMM_TK * KVA;
+    let bb = buf * GEMM_TK * KVB;
+    for (var kk = 0u; kk < GEMM_TK; kk++) {
+        let a0 = As[ba + kk * KVA + ty];
+        let a1 = As[ba + kk * KVA + KVA / 2u + ty];
+        let b0 = Bs[bb + kk * KVB + tx];
+        let b1 = Bs[bb + kk * KVB + KVB / 2u + tx];
+        for (var i = 0u; i < 4u; i++) {
+            (*acc)[i] = (*acc)[i] + a0[i] * b0;
+            (*acc)[4u + i] = (*acc)[4u + i] + a0[i] * b1;
+            (*acc)[8u + i] = (*acc)[8u + i] + a1[i] * b0;
+            (*acc)[12u + i] = (*acc)[12u + i] + a1[i] * b1;
+        }
+    }
+}
+
+// Output row and column of accumulator u (see `mma`).
+fn acc_row(t: Tile, ty: u32, u: u32) -> u32 {
+    return t.m0 + (u / 8u) * (GEMM_TM / 2u) + ty * 4u + u % 4u;
+}
+
+fn acc_col(t: Tile, tx: u32, u: u32) -> u32 {
+    return t.n0 + ((u / 4u) % 2u) * (GEMM_TN / 2u) + tx * 4u;
+}
+
 // The tiled kernel with scalar global accesses (any strides and shapes).
-@compute @workgroup_size(64, 1, 1)
+@compute @workgroup_size(NT, 1, 1)
 fn gemm(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -402,8 +466,8 @@ fn gemm(
     if !t.live {
         return;
     }
-    let tx = lid % 8u;
-    let ty = lid / 8u;
+    let tx = lid % TX;
+    let ty = lid / TX;
     let ak = P.csa == 1u;
     let bk = P.rsb == 1u && P.csb != 1u;
     var acc: array<vec4<f32>, 16>;
@@ -439,7 +503,7 @@ fn gemm(
 }
 
 // The tiled kernel with vec4 global loads and a vec4 epilogue (see the design rule).
-@compute @workgroup_size(64, 1, 1)
+@compute @workgroup_size(NT, 1, 1)
 fn gemm_vec4(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -449,8 +513,8 @@ fn gemm_vec4(
     if !t.live {
         return;
     }
-    let tx = lid % 8u;
-    let ty = lid / 8u;
+    let tx = lid % TX;
+    let ty = lid / TX;
     let ak = P.csa == 1u;
     let bk = P.csb != 1u;
     var acc: array<vec4<f32>, 16>;
@@ -480,6 +544,8 @@ fn gemm_vec4(
         }
     }
 }
+// TILED END
+
 
 // The same product for thin shapes (min(M, N) ≤ 32: narrow models, the 2-wide inputs, their
 // weight gradients), a 4×4 register block per invocation straight from global memory: no

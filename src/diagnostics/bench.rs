@@ -63,7 +63,8 @@ pub struct BenchReport {
     pub host_other_ms_per_step: Option<f64>,
     /// Per kernel family (shader file), per step: dispatches, FLOPs (2·m·n·k per product,
     /// one per output elsewhere) and the bytes of the bound ranges, counted where the
-    /// dispatches are recorded.
+    /// dispatches are recorded; on the GPU then the tiled GEMM's share of `matmul` per entry
+    /// point and tile shape (`matmul/gemm_vec4 128x64`).
     pub families_per_step: Vec<FamilyCount>,
 }
 
@@ -326,7 +327,7 @@ impl BenchReport {
             s += "per step by kernel family: dispatches, GFLOP, MB bound\n";
             for k in &self.families_per_step {
                 s += &format!(
-                    "  {:<12} {:6} {:10.3} {:10.1}\n",
+                    "  {:<24} {:6} {:10.3} {:10.1}\n",
                     k.family,
                     k.dispatches,
                     k.flops * 1e-9,

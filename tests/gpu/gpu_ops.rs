@@ -843,3 +843,4 @@ fn upload_batch_views_hold_each_part() {
 
 // The column-block products and the fused ReLU (a submodule: this file is at its size limit).
 mod fused;
+mod tiles;

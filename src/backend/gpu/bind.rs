@@ -116,7 +116,7 @@ impl GpuBackend {
         });
         self.pending_dispatches += 1;
         let f = flops(k, &P::LAYOUT, &padded);
-        self.counters.add_dispatch(k.shader, f, bytes);
+        self.counters.add_dispatch(k, f, bytes);
         self.counters.record_ns += t0.elapsed().as_nanos() as u64;
     }
 

@@ -181,11 +181,16 @@ impl GpuContext {
     fn on_adapter(adapter: &wgpu::Adapter) -> anyhow::Result<GpuContext> {
         let info = adapter.get_info();
         let al = adapter.limits();
-        // The kernels need at most 8 storage buffers and 8 KiB of workgroup memory (within the
-        // WebGPU defaults); ask for the adapter's largest buffers so big batches fit.
+        // The kernels need at most 8 storage buffers (within the WebGPU defaults); ask for the
+        // adapter's largest buffers so big batches fit, and for its workgroup memory and
+        // invocations, which decide the GEMM tile shapes the device may run (tuning.rs: the
+        // bigger tiles need 24 KiB and 128 invocations, past the defaults' 16 KiB and 256).
         let limits = wgpu::Limits {
             max_storage_buffer_binding_size: al.max_storage_buffer_binding_size,
             max_buffer_size: al.max_buffer_size,
+            max_compute_workgroup_storage_size: al.max_compute_workgroup_storage_size,
+            max_compute_invocations_per_workgroup: al.max_compute_invocations_per_workgroup,
+            max_compute_workgroup_size_x: al.max_compute_workgroup_size_x,
             ..wgpu::Limits::default()
         };
         let timestamps = adapter.features().contains(wgpu::Features::TIMESTAMP_QUERY);

@@ -3,6 +3,7 @@
 //! submissions, blocking read-backs, uploads, and the host time spent recording, submitting
 //! and waiting. `lanegcn bench` reports the difference over the timed steps.
 
+use super::gemm_tiles::{tile_of_entry, TILED};
 use super::shader::{Kernel, ParamsLayout, Shader};
 use crate::backend::{BackendCounters, FamilyCount};
 
@@ -24,6 +25,8 @@ pub(super) struct Counters {
     pub wait_ns: u64,
     /// Per shader family, in `Shader::ALL` order: (dispatches, FLOPs, bytes).
     pub families: [(u64, f64, f64); 7],
+    /// Per tiled GEMM entry point, in `gemm_tiles::TILED` order: the same (which tile ran).
+    pub tiled: [(u64, f64, f64); 8],
 }
 
 /// A field of a `Params` struct by name (0 when it has none).
@@ -41,7 +44,9 @@ fn field(layout: &ParamsLayout, words: &[u32], name: &str) -> f64 {
 pub(super) fn flops(k: &Kernel, layout: &ParamsLayout, words: &[u32]) -> f64 {
     let f = |n: &str| field(layout, words, n);
     match (k.shader, k.entry) {
-        (Shader::Matmul, "gemm" | "gemm_vec4" | "gemm_small") => 2.0 * f("m") * f("n") * f("k"),
+        (Shader::Matmul, e) if e == "gemm_small" || tile_of_entry(e).is_some() => {
+            2.0 * f("m") * f("n") * f("k")
+        }
         (Shader::Matmul, "gemm_reduce" | "gemm_reduce_grouped") => {
             f("splits").max(1.0) * f("m") * f("n")
         }
@@ -51,12 +56,18 @@ pub(super) fn flops(k: &Kernel, layout: &ParamsLayout, words: &[u32]) -> f64 {
 }
 
 impl Counters {
-    pub fn add_dispatch(&mut self, shader: Shader, flops: f64, bytes: u64) {
+    pub fn add_dispatch(&mut self, k: &Kernel, flops: f64, bytes: u64) {
         self.dispatches += 1;
-        let e = &mut self.families[shader as usize];
-        e.0 += 1;
-        e.1 += flops;
-        e.2 += bytes as f64;
+        let add = |e: &mut (u64, f64, f64)| {
+            e.0 += 1;
+            e.1 += flops;
+            e.2 += bytes as f64;
+        };
+        add(&mut self.families[k.shader as usize]);
+        let tiled = |t: &(_, _, &Kernel)| t.2.shader == k.shader && t.2.entry == k.entry;
+        if let Some(i) = TILED.iter().position(tiled) {
+            add(&mut self.tiled[i]);
+        }
     }
 
     pub fn snapshot(&self) -> BackendCounters {
@@ -85,6 +96,21 @@ impl Counters {
                         bytes: b,
                     }
                 })
+                .chain(
+                    TILED
+                        .iter()
+                        .zip(&self.tiled)
+                        .map(|((tile, vec4, _), &(d, f, b))| {
+                            // `matmul/gemm_vec4 128x64`: which tile the tiled dispatches ran with.
+                            let entry = if *vec4 { "gemm_vec4" } else { "gemm" };
+                            FamilyCount {
+                                family: format!("matmul/{entry} {}", tile.label()),
+                                dispatches: d,
+                                flops: f,
+                                bytes: b,
+                            }
+                        }),
+                )
                 .collect(),
         }
     }

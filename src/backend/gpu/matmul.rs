@@ -8,21 +8,24 @@
 //! in split order.
 //!
 //! Design rule (tuning.rs decides, matmul.wgsl has the kernels' own rule): thin products
-//! (min(M, N) ≤ 32, or K ≤ 8) take the barrier-free `gemm_small`; the rest the 64×64×16
-//! tiled kernel, double-buffered with one barrier per k step, `gemm_vec4` (16-byte loads and stores) when
-//! both operands have a unit stride and N % 4 = 0, else its scalar twin `gemm`; a long
+//! (min(M, N) ≤ 32 except 16 < N ≤ 32 < M, or K ≤ 8) take the barrier-free `gemm_small`; the
+//! rest the tiled kernel with a tile shape per shape family (64 × 32, 64 × 64, 128 × 64, and
+//! 64 × 128 for the grouped products, each where the device grants its workgroup memory),
+//! double-buffered with one barrier per k step, `gemm_vec4…` (16-byte loads and stores) when
+//! both operands have a unit stride and N % 4 = 0, else its scalar twin `gemm…`; a long
 //! reduction into few output tiles (K ≥ 2048, < 256 tiles) is split along K into partials
 //! that `gemm_reduce` adds in split order. The grouped modes (row tiles / K ranges from a
 //! table, rows through an index) serve the compacted LaneConv (see laneconv.rs). Column sums
 //! (the bias gradient) are chunk partials, then a fixed workgroup tree over the chunks.
 
 use super::cmd::Arg;
+use super::gemm_tiles::{tiled_kernel, TILED};
 use super::runtime::{GpuBackend, GpuIdx, GpuTensor};
 use super::shader::{
     kernel, params, Kernel, GEMM_ACCUMULATE, GEMM_BIAS, GEMM_PARTIALS, GEMM_RELU, GEMM_RELU_MASK,
-    GEMM_ROW_TILES, GEMM_TM, GEMM_TN, WG_ROW,
+    GEMM_ROW_TILES, WG_ROW,
 };
-use super::tuning::{plan_gemm, tiled_fits, vec4_ok, GemmChoice, GemmKernel};
+use super::tuning::{plan_gemm, plan_grouped, tile_fits, vec4_ok, GemmChoice, GemmKernel};
 use crate::backend::prelude::*;
 use crate::backend::{DxInto, LinearGrads};
 
@@ -43,12 +46,6 @@ params!(MatmulParams for Matmul {
     ldc: u32,
 });
 
-pub(super) const GEMM: Kernel = kernel!(Matmul, gemm, [
-    A: 1 r, B: 2 r, C: 3 rw, bias: 4 r, ridx: 6 r, table: 7 r,
-]);
-const GEMM_VEC4: Kernel = kernel!(Matmul, gemm_vec4, [
-    A4: 8 r, B4: 9 r, C4: 10 rw, bias: 4 r, ridx: 6 r, table: 7 r,
-]);
 const GEMM_SMALL: Kernel = kernel!(Matmul, gemm_small, [A: 1 r, B: 2 r, C: 3 rw, bias: 4 r]);
 const GEMM_REDUCE: Kernel = kernel!(Matmul, gemm_reduce, [C: 3 rw, bias: 4 r, part: 5 r]);
 pub(super) const GEMM_REDUCE_GROUPED: Kernel =
@@ -57,8 +54,14 @@ const COL_SUMS_PARTIAL: Kernel = kernel!(Matmul, col_sums_partial, [A: 1 r, C: 3
 const COL_SUMS_REDUCE: Kernel = kernel!(Matmul, col_sums_reduce, [C: 3 rw, part: 5 r]);
 
 pub(super) const KERNELS: &[&Kernel] = &[
-    &GEMM,
-    &GEMM_VEC4,
+    TILED[0].2,
+    TILED[1].2,
+    TILED[2].2,
+    TILED[3].2,
+    TILED[4].2,
+    TILED[5].2,
+    TILED[6].2,
+    TILED[7].2,
     &GEMM_SMALL,
     &GEMM_REDUCE,
     &GEMM_REDUCE_GROUPED,
@@ -122,6 +125,11 @@ impl GpuBackend {
     /// the others force one kernel, for benchmarks and tests.
     pub fn set_gemm_kernel(&mut self, k: GemmChoice) {
         self.tuning.gemm = k;
+    }
+
+    /// The limits the device was created with (which GEMM tile shapes it can run).
+    pub fn limits(&self) -> &wgpu::Limits {
+        &self.limits
     }
 
     /// Fold the grouped GEMM's row tiles into grid z past `dim` tiles instead of past the
@@ -196,12 +204,6 @@ impl GpuBackend {
             assert_eq!(mk.len(), m * n, "GPU gemm: the ReLU mask is not [M, N]");
         }
         let (accumulate, bias) = (ep.accumulate, ep.bias.or(ep.mask));
-        let (tm, tn) = (m.div_ceil(GEMM_TM as usize), n.div_ceil(GEMM_TN as usize));
-        let lim = self.grid_limit();
-        assert!(
-            tm <= lim && tn <= lim,
-            "GPU backend: a {m}×{n} matrix product has more than {lim} row or column tiles"
-        );
         let choice = self.tuning.gemm;
         // Auto wants every load to be one 16-byte access; a forced Tiled also takes the
         // component path of unaligned strides (tested, not fast).
@@ -215,8 +217,10 @@ impl GpuBackend {
         let plan = plan_gemm(choice, (m, n, k), v4, &self.limits);
         // The partials buffer must take vec4s as well.
         let kernel = match plan.kernel {
-            GemmKernel::TiledVec4 if !vec4_ok((sa, sb), probe(plan.splits), n, aligned) || !v4 => {
-                GemmKernel::TiledScalar
+            GemmKernel::Tiled { tile, vec4: true }
+                if !vec4_ok((sa, sb), probe(plan.splits), n, aligned) || !v4 =>
+            {
+                GemmKernel::Tiled { tile, vec4: false }
             }
             kn => kn,
         };
@@ -235,22 +239,27 @@ impl GpuBackend {
             ldc: ldc as u32,
             ..MatmulParams::product((m, n, k), sa, sb)
         };
-        let grid = if kernel == GemmKernel::Small {
-            self.grid1(m.div_ceil(4) * n.div_ceil(4))
-        } else {
-            [tn as u32, tm as u32, 1]
+        let grid = match kernel {
+            GemmKernel::Small => self.grid1(m.div_ceil(4) * n.div_ceil(4)),
+            GemmKernel::Tiled { tile, .. } => {
+                let (rm, rn) = tile.dims();
+                let (tm, tn) = (m.div_ceil(rm as usize), n.div_ceil(rn as usize));
+                let lim = self.grid_limit();
+                assert!(
+                    tm <= lim && tn <= lim,
+                    "GPU backend: a {m}×{n} matrix product has more than {lim} row or column \
+                     tiles"
+                );
+                [tn as u32, tm as u32, 1]
+            }
         };
         let launch = |be: &mut Self, out: &GpuTensor, bias: Arg, p: &MatmulParams, grid| {
             let (a, b, out) = (a.into(), b.into(), out.into());
             match kernel {
                 GemmKernel::Small => be.launch(&GEMM_SMALL, p, &[a, b, out, bias], grid),
-                GemmKernel::TiledScalar => {
+                GemmKernel::Tiled { tile, vec4 } => {
                     let args = [a, b, out, bias, Arg::Unused, Arg::Unused];
-                    be.launch(&GEMM, p, &args, grid)
-                }
-                GemmKernel::TiledVec4 => {
-                    let args = [a, b, out, bias, Arg::Unused, Arg::Unused];
-                    be.launch(&GEMM_VEC4, p, &args, grid)
+                    be.launch(tiled_kernel(tile, vec4), p, &args, grid)
                 }
             }
         };
@@ -268,7 +277,8 @@ impl GpuBackend {
 
     /// One launch of the tiled `gemm` in a grouped mode (GEMM_ROW_TILES, GEMM_A_ROWS,
     /// GEMM_K_RANGES): `table` holds its row tiles or K ranges, `ridx` the compact rows'
-    /// source nodes; C[M, N] with (grid y, grid z) given by the table.
+    /// source nodes; C[M, N] with (grid y, grid z) given by the table (row tiles of at most
+    /// GEMM_TM rows). K ranges take grid y from the chosen tile's rows instead.
     #[allow(clippy::too_many_arguments)]
     pub(super) fn gemm_grouped(
         &mut self,
@@ -300,9 +310,28 @@ impl GpuBackend {
             grid_yz.0 <= lim && grid_yz.1 <= lim,
             "GPU backend: a grouped product of {m}×{n} has more than {lim} K ranges"
         );
+        // Table-driven offsets (row tiles, block offsets, K ranges) need not be 4-aligned:
+        // `gemm_vec4` reads those vectors by component.
+        let lens = (a.len(), b.len(), c.len());
+        let row_tiles = flags & GEMM_ROW_TILES != 0;
+        let v4 = vec4_ok((sa, sb), lens, n, true);
+        let (tile, v4) = plan_grouped(self.tuning.gemm, n, row_tiles, v4, &self.limits);
+        assert!(
+            tile_fits(tile, &self.limits),
+            "GPU backend: the device grants less workgroup memory or fewer invocations than \
+             the tiled GEMM needs ({} bytes, {})",
+            tile.workgroup_bytes(),
+            tile.invocations()
+        );
+        let (rm, rn) = tile.dims();
+        let grid_y = if row_tiles {
+            grid_yz.0
+        } else {
+            m.div_ceil(rm as usize)
+        };
         let grid = [
-            n.div_ceil(GEMM_TN as usize) as u32,
-            grid_yz.0 as u32,
+            n.div_ceil(rn as usize) as u32,
+            grid_y as u32,
             grid_yz.1 as u32,
         ];
         let args = [
@@ -313,16 +342,7 @@ impl GpuBackend {
             ridx.into(),
             table.into(),
         ];
-        // Table-driven offsets (row tiles, block offsets, K ranges) need not be 4-aligned:
-        // `gemm_vec4` reads those vectors by component.
-        let lens = (a.len(), b.len(), c.len());
-        let v4 = self.tuning.gemm != GemmChoice::TiledScalar && vec4_ok((sa, sb), lens, n, true);
-        assert!(
-            tiled_fits(&self.limits),
-            "GPU backend: the device grants less workgroup memory or fewer invocations than \
-             the tiled GEMM needs (16 KiB, 64)"
-        );
-        self.launch(if v4 { &GEMM_VEC4 } else { &GEMM }, &p, &args, grid);
+        self.launch(tiled_kernel(tile, v4), &p, &args, grid);
     }
 
     /// db[C] = column sums of dy[N, C]: chunk partials, then a sum over chunks in order.

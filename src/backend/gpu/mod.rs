@@ -23,6 +23,7 @@ mod counters;
 mod deferred;
 mod deferred_queue;
 mod elementwise;
+mod gemm_tiles;
 mod lane_plan;
 pub(crate) mod lane_tables;
 mod laneconv;
@@ -42,7 +43,9 @@ pub use lane_plan::{k_ranges, lane_plan, LanePlan};
 pub use laneconv::GpuRels;
 pub use pool::{size_class, PoolStats};
 pub use runtime::{memory_budget_from_env, parse_bytes, GpuBackend, GpuIdx, GpuTensor};
-pub use shader::{prelude, Kernel, Params, ParamsLayout, Shader, Slot, SHARED_CONSTS, WG};
+pub use shader::{
+    prelude, GemmTile, Kernel, Params, ParamsLayout, Shader, Slot, SHARED_CONSTS, WG,
+};
 pub use timing::{timestamps_plausible, KernelTiming};
 pub use tuning::{GemmChoice, NormChoice};
 

@@ -25,8 +25,9 @@ pub enum Shader {
 pub const WG: u32 = 256;
 /// Invocations per workgroup of the per-row / per-column kernels (GroupNorm rows, column sums).
 pub const WG_ROW: u32 = 64;
-/// The tiled GEMM's output tile (rows × columns) and K step. The kernel's 8×8 threads with an
-/// 8×8 register block each are written for exactly these sizes.
+/// The tiled GEMM's base output tile (rows × columns) and K step: the shape matmul.wgsl's tiled
+/// section is written for (entry points `gemm`, `gemm_vec4`), and the row tiles of the grouped
+/// LaneConv tables. The other tile shapes (`GemmTile`) are copies of that section.
 pub const GEMM_TM: u32 = 64;
 pub const GEMM_TN: u32 = 64;
 pub const GEMM_TK: u32 = 16;
@@ -61,6 +62,146 @@ pub const SHARED_CONSTS: &[(&str, u32)] = &[
     ("GEMM_RELU", GEMM_RELU),
     ("GEMM_RELU_MASK", GEMM_RELU_MASK),
 ];
+
+/// The tile shapes of the tiled GEMM, each a copy of matmul.wgsl's tiled section with its own
+/// GEMM_TM × GEMM_TN (8 × 8 outputs per invocation, k steps of GEMM_TK): one module holds them
+/// all, one pipeline per entry point, built when first launched.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum GemmTile {
+    /// 64 × 64, 64 invocations, 16 KiB of workgroup memory (the file as written).
+    T64x64,
+    /// 64 × 32, 32 invocations, 12 KiB: N ≤ 32 below many rows.
+    T64x32,
+    /// 128 × 64, 128 invocations, 24 KiB: large M × N.
+    T128x64,
+    /// 64 × 128, 128 invocations, 24 KiB: the grouped LaneConv products (64-row table tiles).
+    T64x128,
+}
+
+impl GemmTile {
+    pub const ALL: [GemmTile; 4] = [
+        GemmTile::T64x64,
+        GemmTile::T64x32,
+        GemmTile::T128x64,
+        GemmTile::T64x128,
+    ];
+    /// Rows × columns of the output tile.
+    pub const fn dims(self) -> (u32, u32) {
+        match self {
+            GemmTile::T64x64 => (64, 64),
+            GemmTile::T64x32 => (64, 32),
+            GemmTile::T128x64 => (128, 64),
+            GemmTile::T64x128 => (64, 128),
+        }
+    }
+    /// `64x32` and so on.
+    pub fn label(self) -> String {
+        let (m, n) = self.dims();
+        format!("{m}x{n}")
+    }
+    /// Invocations per workgroup: one per 8 × 8 outputs.
+    pub const fn invocations(self) -> u32 {
+        let (m, n) = self.dims();
+        (m / 8) * (n / 8)
+    }
+    /// Workgroup memory: two k-major GEMM_TK-deep tile buffers per operand.
+    pub const fn workgroup_bytes(self) -> u32 {
+        let (m, n) = self.dims();
+        2 * GEMM_TK * (m + n) * 4
+    }
+    /// The suffix of this tile's copy of the tiled section (`gemm_vec4_128x64`); none for
+    /// the base tile.
+    fn suffix(self) -> String {
+        if self == GemmTile::T64x64 {
+            String::new()
+        } else {
+            format!("_{}", self.label())
+        }
+    }
+}
+
+/// Names a WGSL text declares at module scope: the identifiers after `fn`, `const`, `struct`
+/// and `var<workgroup>`.
+fn declared(src: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut prev = String::new();
+    for id in idents(src) {
+        if matches!(prev.as_str(), "fn" | "const" | "struct" | "workgroup") {
+            out.push(id.clone());
+        }
+        prev = id;
+    }
+    out
+}
+
+/// The identifiers of a WGSL text, in order.
+fn idents(src: &str) -> Vec<String> {
+    let mut v = Vec::new();
+    let mut cur = String::new();
+    for c in src.chars() {
+        if c.is_ascii_alphanumeric() || c == '_' {
+            cur.push(c);
+        } else if !cur.is_empty() {
+            if !cur.as_bytes()[0].is_ascii_digit() {
+                v.push(cur.clone());
+            }
+            cur.clear();
+        }
+    }
+    v
+}
+
+/// `src` with whole identifiers renamed by `map` (name → new name).
+fn rename(src: &str, map: &[(String, String)]) -> String {
+    let mut out = String::with_capacity(src.len() + 1024);
+    let mut cur = String::new();
+    let flush = |cur: &mut String, out: &mut String| {
+        let new = map.iter().find(|(a, _)| a == cur).map(|(_, b)| b.as_str());
+        out.push_str(new.unwrap_or(cur));
+        cur.clear();
+    };
+    for c in src.chars() {
+        if c.is_ascii_alphanumeric() || c == '_' {
+            cur.push(c);
+        } else {
+            flush(&mut cur, &mut out);
+            out.push(c);
+        }
+    }
+    flush(&mut cur, &mut out);
+    out
+}
+
+/// The tiled section of matmul.wgsl (between its TILED markers), copied per tile shape other
+/// than the base: its declarations suffixed, GEMM_TM and GEMM_TN its own constants.
+fn tile_copies(body: &str) -> String {
+    let begin = body
+        .find("// TILED BEGIN")
+        .expect("matmul.wgsl: TILED BEGIN marker");
+    let end = body
+        .find("// TILED END")
+        .expect("matmul.wgsl: TILED END marker");
+    let section = &body[begin..end];
+    let names = declared(section);
+    let mut s = String::new();
+    for tile in GemmTile::ALL.into_iter().skip(1) {
+        let sfx = tile.suffix();
+        let (m, n) = tile.dims();
+        let mut map: Vec<(String, String)> = names
+            .iter()
+            .map(|d| (d.clone(), format!("{d}{sfx}")))
+            .collect();
+        map.push(("GEMM_TM".into(), format!("GEMM_TM{sfx}")));
+        map.push(("GEMM_TN".into(), format!("GEMM_TN{sfx}")));
+        s.push_str(&format!(
+            "// The tiled section for the {m} × {n} tile (generated from matmul.wgsl).\n\
+             const GEMM_TM{sfx}: u32 = {m}u;\nconst GEMM_TN{sfx}: u32 = {n}u;\n"
+        ));
+        s.push_str(&rename(section, &map));
+        s.push('\n');
+    }
+    s
+}
 
 /// The WGSL put before every shader: the shared constants and the flat-index helper.
 pub fn prelude() -> String {
@@ -116,14 +257,18 @@ impl Shader {
         }
     }
 
-    /// The source the device compiles (and the tests validate): the prelude, then the file.
+    /// The source the device compiles (and the tests validate): the prelude, then (for
+    /// matmul.wgsl) the tiled section's copies per tile shape, then the file.
     pub fn source(self) -> &'static str {
         static SRC: OnceLock<Vec<String>> = OnceLock::new();
         let all = SRC.get_or_init(|| {
             let pre = prelude();
             Shader::ALL
                 .iter()
-                .map(|s| format!("{pre}{}", s.body()))
+                .map(|s| match s {
+                    Shader::Matmul => format!("{pre}{}{}", tile_copies(s.body()), s.body()),
+                    _ => format!("{pre}{}", s.body()),
+                })
                 .collect()
         });
         &all[self as usize]

@@ -1,17 +1,36 @@
 //! Kernel choices by shape and device: which GEMM family and memory path a product takes,
 //! which GroupNorm form rows take, and the knobs that force one (benchmarks, tests).
 //!
-//! GEMM design rule (matmul.wgsl says how each kernel works):
-//! - min(M, N) ≤ 32 (thin outputs, their weight gradients) or K ≤ 8 (the 2-wide inputs):
-//!   `gemm_small`, a 4 × 4 register block per invocation, no workgroup memory or barriers; a
-//!   64 × 64 × 16 tile would mostly compute padding there.
-//! - Otherwise the 64 × 64 × 16 workgroup tile (`gemm_vec4` when both operands have a unit
-//!   stride, all three buffers hold a multiple of 4 floats and N % 4 = 0, else `gemm`), if
-//!   the device grants its 16 KiB of workgroup memory and 64 invocations (read from the
-//!   device's limits, never assumed); else `gemm_small`.
-//! - K ≥ 2048 into fewer than 256 output tiles (dw = dyᵀ·x with K = rows): split K into
-//!   chunks of a multiple of 16 so that ~1,024 workgroups share it, partials within 64 MiB,
-//!   reduced in split order.
+//! GEMM design rule (matmul.wgsl says how each kernel works). The figure that separates the
+//! families is the workgroup tile's arithmetic intensity: a TM × TN tile loads TM + TN floats
+//! per k for TM·TN FMAs, 2·TM·TN / (4·(TM + TN)) FLOP per byte it reads from global memory
+//! (64 × 32: 10.7, 64 × 64: 16, 128 × 64 and 64 × 128: 21.3), while the barrier-free
+//! `gemm_small` reuses nothing on chip (1 FLOP per byte loaded, its reuse left to the caches).
+//! A bigger tile also needs enough tiles to occupy a GPU, and more workgroup memory.
+//! - K ≤ 8 (the 2-wide inputs): `gemm_small`; a 16-deep k step would be mostly padding.
+//! - N ≤ 32 < M (ActorNet's 32-channel convs, rows = actors × 20): the 64 × 32 tile when
+//!   N > 16 (at most half its columns padding), else `gemm_small`. M ≤ 32 < N (their weight
+//!   gradients, K = rows, split along K): `gemm_small`.
+//! - M, N > 32: the 128 × 64 tile when it makes at least 256 workgroups (two per compute
+//!   unit of a large GPU: LaneConv-sized products over ~37k lane nodes, the header), else the
+//!   64 × 64 tile.
+//! - The grouped LaneConv products (row tiles from the tables, K ranges): the 64 × 128 tile
+//!   when N > 64 (the tables cut rows into 64-row tiles, so the tile grows along N), else
+//!   64 × 64.
+//! - Each tile shape runs only if the device grants its workgroup memory (16 KiB at 64 × 64,
+//!   12 KiB at 64 × 32, 24 KiB at 128 × 64 and 64 × 128) and invocations (64, 32, 128), read
+//!   from the device's limits, never assumed; else the next smaller (64 × 64, then
+//!   `gemm_small`). A forced tile the device does not grant runs as 64 × 64.
+//! - `gemm_vec4` when both operands have a unit stride, all three buffers hold a multiple of 4
+//!   floats and N % 4 = 0, else `gemm`, for every tile shape.
+//! - K ≥ 2048 into fewer than 256 output tiles of 64 × 64 (dw = dyᵀ·x with K = rows): split
+//!   K into chunks of a multiple of 16 so that ~1,024 workgroups share it, partials within
+//!   64 MiB, reduced in split order. The split is the product's, the same for every kernel.
+//!
+//! Every tile shape sums each output over k ascending in one invocation, so they all give
+//! bit-identical results (tests/gpu/gpu_ops/tiles.rs).
+
+use super::shader::GemmTile;
 
 /// The GEMM kernel choice (`GpuBackend::set_gemm_kernel`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -24,6 +43,22 @@ pub enum GemmChoice {
     TiledScalar,
     /// The barrier-free 4×4-per-invocation `gemm_small`.
     Small,
+    /// The workgroup-tiled kernel with this tile shape (64 × 64 where the device does not
+    /// grant it, or where a grouped product's 64-row table tiles rule it out), vec4 accesses
+    /// where the shape allows unless `scalar`.
+    Tile { tile: GemmTile, scalar: bool },
+}
+
+impl GemmChoice {
+    /// The tile shape and scalar-only flag a choice forces (`None`: Auto or Small).
+    pub fn forced_tile(self) -> Option<(GemmTile, bool)> {
+        match self {
+            GemmChoice::Tiled => Some((GemmTile::T64x64, false)),
+            GemmChoice::TiledScalar => Some((GemmTile::T64x64, true)),
+            GemmChoice::Tile { tile, scalar } => Some((tile, scalar)),
+            GemmChoice::Auto | GemmChoice::Small => None,
+        }
+    }
 }
 
 /// The GroupNorm kernel choice (`GpuBackend::set_norm_kernel`). `Auto`: one thread per row
@@ -60,18 +95,11 @@ impl Default for Tuning {
     }
 }
 
-/// Workgroup memory of the tiled GEMM: two k-major 16 × 64 tiles per operand.
-pub(super) const TILED_WG_BYTES: u32 = 2 * 2 * 16 * 64 * 4;
-/// Invocations per workgroup of the tiled GEMM.
-pub(super) const TILED_INVOCATIONS: u32 = 64;
-
 /// The kernel a product runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(super) enum GemmKernel {
-    /// `gemm_vec4`.
-    TiledVec4,
-    /// `gemm`.
-    TiledScalar,
+    /// The tiled kernel with this tile: `gemm_vec4…` if `vec4`, else `gemm…`.
+    Tiled { tile: GemmTile, vec4: bool },
     /// `gemm_small`.
     Small,
 }
@@ -85,11 +113,61 @@ pub(super) struct GemmPlan {
     pub splits: usize,
 }
 
-/// Whether the tiled kernel fits the device (its workgroup memory and invocations).
-pub(super) fn tiled_fits(limits: &wgpu::Limits) -> bool {
-    limits.max_compute_workgroup_storage_size >= TILED_WG_BYTES
-        && limits.max_compute_invocations_per_workgroup >= TILED_INVOCATIONS
-        && limits.max_compute_workgroup_size_x >= TILED_INVOCATIONS
+/// Whether a tile shape fits the device (its workgroup memory and invocations).
+pub(super) fn tile_fits(tile: GemmTile, limits: &wgpu::Limits) -> bool {
+    let inv = tile.invocations();
+    limits.max_compute_workgroup_storage_size >= tile.workgroup_bytes()
+        && limits.max_compute_invocations_per_workgroup >= inv
+        && limits.max_compute_workgroup_size_x >= inv
+}
+
+/// The tile shape of an ordinary product under Auto (`None`: `gemm_small`).
+fn auto_tile((m, n, k): (usize, usize, usize), limits: &wgpu::Limits) -> Option<GemmTile> {
+    let fits = |t| tile_fits(t, limits);
+    if k <= 8 {
+        return None;
+    }
+    if n <= 32 {
+        return (n > 16 && m > 32 && fits(GemmTile::T64x32)).then_some(GemmTile::T64x32);
+    }
+    if m <= 32 || !fits(GemmTile::T64x64) {
+        return None;
+    }
+    if fits(GemmTile::T128x64) && m.div_ceil(128) * n.div_ceil(64) >= 256 {
+        return Some(GemmTile::T128x64);
+    }
+    Some(GemmTile::T64x64)
+}
+
+/// A forced tile, or 64 × 64 where the device does not grant it.
+fn granted(tile: GemmTile, limits: &wgpu::Limits) -> GemmTile {
+    if tile_fits(tile, limits) {
+        tile
+    } else {
+        GemmTile::T64x64
+    }
+}
+
+/// The tile and vec4 flag of a grouped product (row tiles from the table, whose tiles are
+/// 64 rows, or K ranges) of N columns under `choice`; `vec4`: the shape allows `gemm_vec4`.
+pub(super) fn plan_grouped(
+    choice: GemmChoice,
+    n: usize,
+    row_tiles: bool,
+    vec4: bool,
+    limits: &wgpu::Limits,
+) -> (GemmTile, bool) {
+    let (tile, scalar) = match choice.forced_tile() {
+        Some((t, s)) => (granted(t, limits), s),
+        None if n > 64 => (granted(GemmTile::T64x128, limits), false),
+        None => (GemmTile::T64x64, false),
+    };
+    let tile = if row_tiles && tile.dims().0 != super::shader::GEMM_TM {
+        GemmTile::T64x64
+    } else {
+        tile
+    };
+    (tile, vec4 && !scalar)
 }
 
 /// Whether `gemm_vec4` can serve a product: each operand has a unit stride (the vec4 runs
@@ -127,14 +205,22 @@ pub(super) fn plan_gemm(
     vec4: bool,
     limits: &wgpu::Limits,
 ) -> GemmPlan {
-    let fits = tiled_fits(limits);
-    let kernel = match choice {
-        GemmChoice::Auto if m.min(n) <= 32 || k <= 8 || !fits => GemmKernel::Small,
-        GemmChoice::Small => GemmKernel::Small,
-        GemmChoice::TiledScalar => GemmKernel::TiledScalar,
-        GemmChoice::Auto | GemmChoice::Tiled if vec4 => GemmKernel::TiledVec4,
-        GemmChoice::Auto | GemmChoice::Tiled => GemmKernel::TiledScalar,
+    let tiled = |tile, scalar: bool| GemmKernel::Tiled {
+        tile,
+        vec4: vec4 && !scalar,
     };
+    let kernel = match choice {
+        GemmChoice::Auto => {
+            auto_tile((m, n, k), limits).map_or(GemmKernel::Small, |t| tiled(t, false))
+        }
+        GemmChoice::Small => GemmKernel::Small,
+        forced => {
+            let (t, scalar) = forced.forced_tile().expect("a tiled choice");
+            tiled(granted(t, limits), scalar)
+        }
+    };
+    // The split depends on the product only, counted in 64 × 64 tiles whatever the kernel:
+    // every kernel then sums the same K chunks, so all give the same bits.
     let (tm, tn) = (m.div_ceil(64), n.div_ceil(64));
     let mut splits = 1;
     if k >= 2048 && tm * tn < 256 {
@@ -159,14 +245,62 @@ mod tests {
     #[test]
     fn families_and_splits() {
         let l = wgpu::Limits::default();
+        let t = |tile, vec4| GemmKernel::Tiled { tile, vec4 };
         let p = plan_gemm(GemmChoice::Auto, (4000, 128, 128), true, &l);
-        assert_eq!((p.kernel, p.splits), (GemmKernel::TiledVec4, 1));
+        assert_eq!((p.kernel, p.splits), (t(GemmTile::T64x64, true), 1));
         let p = plan_gemm(GemmChoice::Auto, (4000, 2, 128), true, &l);
         assert_eq!(p.kernel, GemmKernel::Small);
         let p = plan_gemm(GemmChoice::Auto, (4000, 128, 2), false, &l);
         assert_eq!(p.kernel, GemmKernel::Small);
         let p = plan_gemm(GemmChoice::Auto, (4000, 61, 130), false, &l);
-        assert_eq!(p.kernel, GemmKernel::TiledScalar);
+        assert_eq!(p.kernel, t(GemmTile::T64x64, false));
+        // N ≤ 32 below many rows: 64 × 32 (12 KiB fits the WebGPU defaults).
+        let p = plan_gemm(GemmChoice::Auto, (11_000, 32, 96), true, &l);
+        assert_eq!(p.kernel, t(GemmTile::T64x32, true));
+        let p = plan_gemm(GemmChoice::Auto, (11_000, 16, 96), true, &l);
+        assert_eq!(p.kernel, GemmKernel::Small);
+        // Large M × N: 128 × 64 only where the device grants 24 KiB and 128 invocations.
+        let big = wgpu::Limits {
+            max_compute_workgroup_storage_size: 32 << 10,
+            max_compute_invocations_per_workgroup: 256,
+            max_compute_workgroup_size_x: 256,
+            ..l.clone()
+        };
+        let p = plan_gemm(GemmChoice::Auto, (37_000, 128, 128), true, &big);
+        assert_eq!(p.kernel, t(GemmTile::T128x64, true));
+        let p = plan_gemm(GemmChoice::Auto, (37_000, 128, 128), true, &l);
+        assert_eq!(p.kernel, t(GemmTile::T64x64, true));
+        let p = plan_gemm(GemmChoice::Auto, (4000, 128, 128), true, &big);
+        assert_eq!(p.kernel, t(GemmTile::T64x64, true));
+        let forced = GemmChoice::Tile {
+            tile: GemmTile::T128x64,
+            scalar: true,
+        };
+        let p = plan_gemm(forced, (100, 100, 100), true, &big);
+        assert_eq!(p.kernel, t(GemmTile::T128x64, false));
+        let p = plan_gemm(forced, (100, 100, 100), true, &l);
+        assert_eq!(p.kernel, t(GemmTile::T64x64, false));
+        // Grouped products: 64 × 128 along N; row tiles keep 64 rows.
+        assert_eq!(
+            plan_grouped(GemmChoice::Auto, 128, true, true, &big),
+            (GemmTile::T64x128, true)
+        );
+        assert_eq!(
+            plan_grouped(GemmChoice::Auto, 128, true, true, &l),
+            (GemmTile::T64x64, true)
+        );
+        let forced = GemmChoice::Tile {
+            tile: GemmTile::T128x64,
+            scalar: false,
+        };
+        assert_eq!(
+            plan_grouped(forced, 128, true, true, &big),
+            (GemmTile::T64x64, true)
+        );
+        assert_eq!(
+            plan_grouped(forced, 128, false, true, &big),
+            (GemmTile::T128x64, true)
+        );
         let p = plan_gemm(GemmChoice::Auto, (128, 128, 48_000), true, &l);
         assert!(p.splits > 1 && p.kchunk.is_multiple_of(16) && p.kchunk * p.splits >= 48_000);
         assert!(p.kchunk * (p.splits - 1) < 48_000);
@@ -175,6 +309,8 @@ mod tests {
             ..l
         };
         let p = plan_gemm(GemmChoice::Auto, (4000, 128, 128), true, &tiny);
+        assert_eq!(p.kernel, GemmKernel::Small);
+        let p = plan_gemm(GemmChoice::Auto, (4000, 32, 128), true, &tiny);
         assert_eq!(p.kernel, GemmKernel::Small);
     }
 
