@@ -10,7 +10,7 @@
 //! print a GFLOP/s table (wall time over synced repeats, so it includes submission).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use lanegcn::backend::gpu::NormChoice;
+use lanegcn::backend::gpu::{GemmChoice, GemmTile, GpuBackend, NormChoice};
 use lanegcn::backend::prelude::*;
 use lanegcn::backend::{AdamParams, Csr, DxInto, LossInputs, LossParams};
 use rand::{Rng, SeedableRng};
@@ -346,33 +346,94 @@ fn bench(c: &mut Criterion) {
 
 /// One GEMM shape family: a linear layer x[rows, i] · w[o, i]ᵀ, whose forward is the NT
 /// product (rows × o × i) and whose backward is dx = dy·w (NN, rows × i × o) plus
-/// dw = dyᵀ·x (TN, o × i × rows: the long-K weight gradient, split along K).
+/// dw = dyᵀ·x (TN, o × i × rows: the long-K weight gradient, split along K). `vs`: the
+/// kernels forced side by side with Auto's choice, where two compete for the family.
 struct Family {
     name: &'static str,
     rows: usize,
     i: usize,
     o: usize,
+    vs: Vec<GemmChoice>,
+}
+
+/// A forced tile shape with vec4 accesses where the shape allows.
+fn tile(t: GemmTile) -> GemmChoice {
+    GemmChoice::Tile {
+        tile: t,
+        scalar: false,
+    }
+}
+
+/// `auto`, `64x64`, `128x64 scalar`, `small`: a choice as the table names it.
+fn choice_name(c: GemmChoice) -> String {
+    match c {
+        GemmChoice::Auto => "auto".into(),
+        GemmChoice::Small => "small".into(),
+        GemmChoice::Tiled => "64x64".into(),
+        GemmChoice::TiledScalar => "64x64 scalar".into(),
+        GemmChoice::Tile { tile, scalar } => {
+            format!("{}{}", tile.label(), if scalar { " scalar" } else { "" })
+        }
+    }
+}
+
+/// The tiled kernels (`gemm_vec4 64x32`, …) a run of `f` dispatched, from the backend's
+/// per-kernel counters; `gemm_small` if none (a forward is one product).
+fn kernels_ran(g: &mut GpuBackend, f: &mut dyn FnMut(&mut GpuBackend)) -> String {
+    let before = g.counters();
+    f(g);
+    let d = g.counters().delta(&before);
+    let ran: Vec<&str> = d
+        .families
+        .iter()
+        .filter(|c| c.family.starts_with("matmul/") && c.dispatches > 0)
+        .map(|c| c.family.trim_start_matches("matmul/"))
+        .collect();
+    if ran.is_empty() {
+        return "gemm_small".into();
+    }
+    ran.join(" + ")
 }
 
 /// The model's GEMM shape families (docs/gpu.md, "GEMM design"), rows scaled to the adapter.
 fn families(sw: bool) -> Vec<Family> {
     let (nodes, actors) = if sw { (4000, 96) } else { (48_000, 1000) };
-    let f = |name, rows, i, o| Family { name, rows, i, o };
+    let f = |name, rows, i, o, vs| Family {
+        name,
+        rows,
+        i,
+        o,
+        vs,
+    };
+    use GemmTile::{T128x64, T64x128, T64x32, T64x64};
+    let big = vec![tile(T64x64), tile(T128x64), tile(T64x128)];
     vec![
         // Linear layers and the compact LaneConv products: C = 128 square.
-        f("square_128", nodes, 128, 128),
+        f("square_128", nodes, 128, 128, big.clone()),
         // The dense stacked LaneConv Z = x·[W…]ᵀ (15 weights of 128 × 128), and its backward.
-        f("wide_1920", nodes / 4, 128, 1920),
+        f("wide_1920", nodes / 4, 128, 1920, big.clone()),
         // ActorNet's conv1d as GEMM: im2col rows (actors × 20 steps) × 3·C.
-        f("conv_im2col_384", actors * 20, 384, 128),
+        f("conv_im2col_384", actors * 20, 384, 128, big),
         // ActorNet's first group: 32-channel conv im2col, rows = actors × 20, K = 96, N = 32.
-        f("conv_im2col_n32", actors * 20, 96, 32),
+        f(
+            "conv_im2col_n32",
+            actors * 20,
+            96,
+            32,
+            vec![GemmChoice::Small, tile(T64x32)],
+        ),
         // The prediction header's output layer (30 steps × 2 per mode): N = 60.
-        f("header_60", actors * 6, 128, 60),
+        f("header_60", actors * 6, 128, 60, vec![tile(T64x64)]),
         // The 2-wide inputs (lane node centres/feats, Att distances): K = 2, thin.
-        f("input_k2", nodes, 2, 128),
+        f("input_k2", nodes, 2, 128, vec![]),
         // A shape off every tile and off 4 (the scalar fallback): 130 → 61.
-        f("odd_130x61", nodes / 2 + 3, 130, 61),
+        f(
+            "odd_130x61",
+            nodes / 2 + 3,
+            130,
+            61,
+            vec![GemmChoice::TiledScalar, tile(T128x64)],
+        ),
     ]
 }
 
@@ -393,58 +454,71 @@ fn gemm_families(c: &mut Criterion) {
         let dy = g.upload(&rnd(s + 2, n * o), &[n, o]);
         let flop = (2 * n * i * o) as u64;
         let shape = format!("{n}x{i}x{o}");
-        grp.throughput(Throughput::Elements(flop));
-        grp.bench_function(
-            BenchmarkId::new(format!("{}_fwd", fam.name), &shape),
-            |bn| {
+        for &choice in std::iter::once(&GemmChoice::Auto).chain(&fam.vs) {
+            g.set_gemm_kernel(choice);
+            let cname = choice_name(choice);
+            let id = |dir: &str| {
+                BenchmarkId::new(
+                    format!("{}_{dir}/{}", fam.name, cname.replace(' ', "_")),
+                    &shape,
+                )
+            };
+            grp.throughput(Throughput::Elements(flop));
+            grp.bench_function(id("fwd"), |bn| {
                 bn.iter(|| {
                     let _y = g.linear_forward(&x, &w, None);
                     g.sync();
                 })
-            },
-        );
-        grp.throughput(Throughput::Elements(2 * flop));
-        grp.bench_function(
-            BenchmarkId::new(format!("{}_bwd", fam.name), &shape),
-            |bn| {
+            });
+            grp.throughput(Throughput::Elements(2 * flop));
+            grp.bench_function(id("bwd"), |bn| {
                 bn.iter(|| {
                     let _d = g.linear_backward(&x, &w, &dy, DxInto::New, false);
                     g.sync();
                 })
-            },
-        );
-        // The table: the median of 7 synced repeats of each direction.
-        let mut time = |f: &mut dyn FnMut(&mut lanegcn::backend::gpu::GpuBackend)| {
-            f(&mut g);
-            g.sync();
-            let mut t: Vec<f64> = (0..7)
-                .map(|_| {
-                    let t0 = std::time::Instant::now();
-                    f(&mut g);
-                    g.sync();
-                    t0.elapsed().as_secs_f64()
-                })
-                .collect();
-            t.sort_by(f64::total_cmp);
-            t[3]
-        };
-        let tf = time(&mut |g| {
-            let _ = g.linear_forward(&x, &w, None);
-        });
-        let tb = time(&mut |g| {
-            let _ = g.linear_backward(&x, &w, &dy, DxInto::New, false);
-        });
-        table.push((
-            fam.name,
-            shape,
-            flop as f64 / tf * 1e-9,
-            2.0 * flop as f64 / tb * 1e-9,
-        ));
+            });
+            // The table: the median of 7 synced repeats of each direction.
+            let mut time = |f: &mut dyn FnMut(&mut GpuBackend)| {
+                f(&mut g);
+                g.sync();
+                let mut t: Vec<f64> = (0..7)
+                    .map(|_| {
+                        let t0 = std::time::Instant::now();
+                        f(&mut g);
+                        g.sync();
+                        t0.elapsed().as_secs_f64()
+                    })
+                    .collect();
+                t.sort_by(f64::total_cmp);
+                t[3]
+            };
+            let tf = time(&mut |g| {
+                let _ = g.linear_forward(&x, &w, None);
+            });
+            let tb = time(&mut |g| {
+                let _ = g.linear_backward(&x, &w, &dy, DxInto::New, false);
+            });
+            let ran = kernels_ran(&mut g, &mut |g| {
+                let _ = g.linear_forward(&x, &w, None);
+            });
+            table.push((
+                fam.name,
+                shape.clone(),
+                cname,
+                ran,
+                flop as f64 / tf * 1e-9,
+                2.0 * flop as f64 / tb * 1e-9,
+            ));
+        }
     }
+    g.set_gemm_kernel(GemmChoice::Auto);
     grp.finish();
-    eprintln!("\nGEMM families (GFLOP/s, median of 7 synced runs, forward | dx + dw):");
-    for (name, shape, f, b) in table {
-        eprintln!("  {name:<16} {shape:>16}  {f:9.2} | {b:9.2}");
+    eprintln!(
+        "\nGEMM families (GFLOP/s, median of 7 synced runs, forward | dx + dw; the kernel the \
+         forward ran):"
+    );
+    for (name, shape, choice, ran, f, b) in table {
+        eprintln!("  {name:<16} {shape:>16}  {choice:<14} {f:9.2} | {b:9.2}  {ran}");
     }
 }
 

@@ -1,10 +1,11 @@
 //! The GPU GEMM kernels side by side on LaneGCN's product shapes, timed with timestamp
 //! queries: `cargo run --release --example gemm_kernels [-- ROWS]` (default 4000 rows, the
-//! lavapipe size of `benches/gpu_kernels.rs`). For each shape: the GFLOP/s of the 64×64-tiled
-//! kernel with vec4 accesses (`gemm_vec4`) and with scalar ones (`gemm`), of the barrier-free
-//! `gemm_small`, and of what `Auto` picks. The adapter:
+//! lavapipe size of `benches/gpu_kernels.rs`). For each shape: the GFLOP/s of the tiled kernel
+//! per tile shape (64×64 with vec4 accesses and with scalar ones, 128×64, 64×128, 64×32, vec4
+//! where the shape allows), of the barrier-free `gemm_small`, and of what `Auto` picks, with
+//! the kernels each ran (timestamp labels). The adapter:
 //! `WGPU_ADAPTER_NAME`, else the best one, software ones allowed (`lanegcn::device`).
-use lanegcn::backend::gpu::GemmChoice;
+use lanegcn::backend::gpu::{GemmChoice, GemmTile};
 use lanegcn::backend::prelude::*;
 use lanegcn::backend::DxInto;
 use rand::{Rng, SeedableRng};
@@ -36,10 +37,14 @@ fn main() {
         let x = g.upload(&rnd(1, n * c), &[n, c]);
         let w = g.upload(&rnd(2, o * c), &[o, c]);
         let dy = g.upload(&rnd(3, n * o), &[n, o]);
+        let tile = |tile, scalar| GemmChoice::Tile { tile, scalar };
         for (kind, choice) in [
             ("auto", GemmChoice::Auto),
-            ("tiled", GemmChoice::Tiled),
-            ("scalar", GemmChoice::TiledScalar),
+            ("64x64", GemmChoice::Tiled),
+            ("64x64 scalar", GemmChoice::TiledScalar),
+            ("128x64", tile(GemmTile::T128x64, false)),
+            ("64x128", tile(GemmTile::T64x128, false)),
+            ("64x32", tile(GemmTile::T64x32, false)),
             ("small", GemmChoice::Small),
         ] {
             g.set_gemm_kernel(choice);
@@ -57,8 +62,14 @@ fn main() {
                 let _ = g.linear_forward(&x, &w, None);
                 let _ = g.linear_backward(&x, &w, &dy, DxInto::New, false);
             }
-            let ms: f64 = g
-                .kernel_timings()
+            let timings = g.kernel_timings();
+            let mut ran: Vec<String> = timings
+                .iter()
+                .filter(|k| k.kernel.starts_with("gemm"))
+                .map(|k| k.kernel.to_string())
+                .collect();
+            ran.dedup();
+            let ms: f64 = timings
                 .iter()
                 .filter(|k| k.kernel.starts_with("gemm"))
                 .map(|k| k.total_ms)
@@ -67,8 +78,9 @@ fn main() {
             g.set_timing(false);
             let flop = 3.0 * 2.0 * (n * o * c) as f64;
             println!(
-                "{label:46} {kind:6}: forward + dx + dw {ms:9.2} ms  {:7.2} GFLOP/s",
-                flop / ms * 1e-6
+                "{label:46} {kind:12}: forward + dx + dw {ms:9.2} ms  {:7.2} GFLOP/s  ({})",
+                flop / ms * 1e-6,
+                ran.join(", ")
             );
         }
     }

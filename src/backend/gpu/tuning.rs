@@ -128,7 +128,10 @@ fn auto_tile((m, n, k): (usize, usize, usize), limits: &wgpu::Limits) -> Option<
         return None;
     }
     if n <= 32 {
-        return (n > 16 && m > 32 && fits(GemmTile::T64x32)).then_some(GemmTile::T64x32);
+        // Past the grid's rows (over 4M rows) `gemm_small`'s 2-D grid takes it.
+        let rows_ok = m.div_ceil(64) <= limits.max_compute_workgroups_per_dimension as usize;
+        let thin = n > 16 && m > 32 && rows_ok && fits(GemmTile::T64x32);
+        return thin.then_some(GemmTile::T64x32);
     }
     if m <= 32 || !fits(GemmTile::T64x64) {
         return None;
