@@ -639,6 +639,7 @@ fn upload_batch_views_hold_each_part() {
 }
 
 // Groups of tests in submodules (this file stays under the size limit), one line each:
-// the column-block products and the fused ReLU; the loss and Adam.
+// the column-block products and the fused ReLU; the loss and Adam; the GEMM's tile shapes.
 mod fused;
 mod loss_adam;
+mod tiles;
