@@ -226,7 +226,8 @@ pub struct BenchArgs {
     /// Scenarios per timed step (with --data: per prepared batch).
     #[arg(long, value_name = "N", default_value_t = 4, value_parser = super::data::parse_batch_size)]
     batch_size: usize,
-    /// Timed steps after two warm-up steps (the figures are medians), at least 1.
+    /// Timed steps after the warm-up (3 to 8 steps, until a step creates no GPU bind group;
+    /// the figures are medians), at least 1.
     #[arg(long, value_name = "N", default_value_t = 5, value_parser = super::data::parse_positive)]
     steps: usize,
     /// Time the official fixture's 4-scenario batch with its weights instead of synthetic

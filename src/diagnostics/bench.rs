@@ -138,8 +138,15 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
     };
     // Warm-up: pipelines, pools, caches (bind groups for both buffers of the optimizer's
     // ping-pong pair), each step uploading its batch and dropping it as `train` does, so
-    // the timed steps find the pool and the caches as a long run does.
-    for _ in 0..3 {
+    // the timed steps find the pool and the caches as a long run does. At least 3 steps,
+    // and on until two steps in a row (both buffers of the ping-pong pair) create no bind
+    // group, at most 8: the deferred sums' arena settles at its size in the first steps.
+    let created = |be: &B| be.counters().map_or(0, |c| c.bind_groups_created);
+    let mut groups = vec![created(be)];
+    for i in 0..8 {
+        if i >= 3 && groups[i] == groups[i - 2] {
+            break;
+        }
         step += 1;
         let bt = DevBatch::upload_tables(be, &b, &tables, &cfg.model);
         crate::model::train_step(
@@ -152,6 +159,7 @@ pub fn bench<B: Backend>(be: &mut B, opt: &BenchOptions) -> Result<BenchReport> 
             &adam(step),
             &crate::dist::Single,
         );
+        groups.push(created(be));
     }
     // `train`'s step exactly: the batch's upload, loss, gradients, the guard of `--on-nan
     // skip` and Adam, one transaction (`model::train_step`); it ends with the step's own
