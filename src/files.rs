@@ -4,6 +4,34 @@
 use anyhow::{Context, Result};
 use std::io::Write;
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{RwLock, RwLockWriteGuard};
+use std::time::{Duration, Instant};
+
+/// Every atomic write holds a read lock from before its temp file exists until it is renamed
+/// or removed; [`close_writes`] takes the write lock, so an exit that cleans up temp files
+/// never races a write that is creating one.
+static WRITES: RwLock<()> = RwLock::new(());
+/// Set by [`close_writes`]: later writes are refused.
+static CLOSED: AtomicBool = AtomicBool::new(false);
+
+/// Refuse every later [`write_atomic`] and wait up to `wait` for those in flight to finish
+/// (renamed or removed). The guard, while held, keeps any write from starting; `None` when
+/// the wait ran out (a write is still going: its temp file may remain).
+pub fn close_writes(wait: Duration) -> Option<RwLockWriteGuard<'static, ()>> {
+    CLOSED.store(true, Ordering::SeqCst);
+    let end = Instant::now() + wait;
+    loop {
+        match WRITES.try_write() {
+            Ok(g) => return Some(g),
+            Err(std::sync::TryLockError::Poisoned(e)) => return Some(e.into_inner()),
+            Err(std::sync::TryLockError::WouldBlock) if Instant::now() < end => {
+                std::thread::sleep(Duration::from_millis(2))
+            }
+            Err(std::sync::TryLockError::WouldBlock) => return None,
+        }
+    }
+}
 
 /// The pid in a temp file name of [`write_atomic`] (`.NAME.tmpPID`), if `name` is one.
 pub fn temp_file_pid(name: &str) -> Option<u32> {
@@ -38,6 +66,12 @@ pub fn write_atomic_with(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -
         .filter(|d| !d.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let _writing = WRITES.read().unwrap_or_else(|e| e.into_inner());
+    anyhow::ensure!(
+        !CLOSED.load(Ordering::SeqCst),
+        "{} was not written: the process is exiting",
+        path.display()
+    );
     let tmp = dir.join(format!(
         ".{}.tmp{}",
         path.file_name().and_then(|n| n.to_str()).unwrap_or("out"),

@@ -7,9 +7,10 @@
 //! asks the same before each of its batches and stops there; the checkpoint is then at the end
 //! of that epoch's training, so that the resumed run validates it. A second signal, or a first
 //! one outside the loop (data still loading, the final evaluation), exits at once:
-//! this process's temp files (`.NAME.tmpPID`, see [`crate::files::write_atomic`]) in the run
-//! directory are removed first, and since every file is written by rename, no file under its
-//! final name is ever half-written.
+//! a file write in flight is let finish (up to 10 s) and no new one starts, this process's
+//! temp files (`.NAME.tmpPID`, see [`crate::files::write_atomic`]) in the run directory are
+//! removed, and since every file is written by rename, no file under its final name is ever
+//! half-written.
 //!
 //! The signals are received by a thread (`signal-hook`'s iterator), not in a signal handler,
 //! so the cleanup runs as ordinary code.
@@ -71,6 +72,9 @@ pub fn install() -> Result<()> {
 
 /// Remove this process's temp files in the registered folders and exit with 128 + `sig`.
 fn exit_now(sig: i32) -> ! {
+    // A write in flight finishes first (renamed, or removed on failure) and no new one
+    // starts, so the scan below cannot miss a temp file being created.
+    let _closed = crate::files::close_writes(std::time::Duration::from_secs(10));
     let pid = std::process::id();
     let dirs = DIRS.lock().map(|d| d.clone()).unwrap_or_default();
     for d in dirs {
