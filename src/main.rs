@@ -48,6 +48,10 @@ fn main() {
     // fault: perf put `clear_page_erms` at 16% of a CPU training step on the fixture batch.
     // A trainer allocates the same sizes every step, so the freed memory is kept for reuse
     // (a few % faster per step, ~3% more peak memory). MIMALLOC_PURGE_DELAY=N overrides it.
+    // A bounded delay was measured for the data pipeline's sake and not taken: at 1,000 ms a
+    // CPU training step cost ~7% more CPU time (most of it in the kernel), while 1,000
+    // batches of a large cache peaked 3 MiB lower, inside the runs' spread; at 10,000 ms
+    // the peak did not move (docs/results.md, "Recycled batch pools sized by the pipeline").
     if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
         // SAFETY: sets a plain integer option of the allocator; no memory is involved.
         unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };

@@ -70,12 +70,23 @@ fn fill_pairs(
     sc: &mut Scratch,
 ) {
     let (tgt, ctx, dist) = (&mut p.tgt, &mut p.ctx, &mut p.dist);
-    tgt.clear();
-    ctx.clear();
-    dist.clear();
     let (mut ht, mut hc) = (0u32, 0u32);
     let (mut total_t, mut total_c) = (0usize, 0usize);
     let r2 = sqrt_le_bound(radius);
+    // Counted first, so that the lists are sized to the batch: grown by doubling, a recycled
+    // list would keep up to twice the most pairs it ever held.
+    let mut count = 0usize;
+    for (tc, cc) in tgt_ctrs.iter().zip(ctx_ctrs) {
+        for t in tc.chunks_exact(2) {
+            for c in cc.chunks_exact(2) {
+                let (dx, dy) = (t[0] - c[0], t[1] - c[1]);
+                count += (dx * dx + dy * dy <= r2) as usize;
+            }
+        }
+    }
+    fit(tgt, count);
+    fit(ctx, count);
+    dist.clear();
     for (tc, cc) in tgt_ctrs.iter().zip(ctx_ctrs) {
         let (nt, nc) = (tc.len() / 2, cc.len() / 2);
         let before = tgt.len();

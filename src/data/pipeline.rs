@@ -11,7 +11,7 @@
 use super::augment::{rotate_in_place, rotation_angle};
 use super::batch::Batch;
 use super::cache::CacheSet;
-use super::recycle::{Pool, Recycle};
+use super::recycle::{Held, Pool, Recycle};
 use super::Scenario;
 use crate::backend::tables::TableLayout;
 use crate::config::ModelConfig;
@@ -90,6 +90,20 @@ pub struct PipelineOptions {
     pub depth: usize,
 }
 
+impl PipelineOptions {
+    /// The most prepared batches alive at once in [`run_ordered`] (the one being consumed
+    /// and those being built or waiting included): one inline, `depth + 1` with workers
+    /// (a worker starts batch `bi` only once `bi - depth - 1` is consumed, and the consumer
+    /// drops a batch before it lets the next one in).
+    pub fn alive(&self) -> usize {
+        if self.workers == 0 {
+            1
+        } else {
+            self.depth.max(1) + 1
+        }
+    }
+}
+
 impl Default for PipelineOptions {
     /// Two workers, two batches ahead in all (one each): enough to hide preparation behind a
     /// step, few enough that the prepared batches stay a small part of memory.
@@ -122,28 +136,41 @@ pub struct Prepared<'a> {
     pub tables: BatchTables,
 }
 
-/// The buffers of prepared batches and their tables, kept for the next batches: at most
-/// this many of each (the default pipeline has 3 batches alive at once; a deeper one frees
-/// what it returns beyond the cap).
-const POOL_CAP: usize = 8;
-
 /// The process's pools of prepared-batch buffers (`prepare` takes from them; dropping a
-/// prepared batch or its tables gives back).
+/// prepared batch or its tables gives back). Each keeps `base` shells plus, while a
+/// [`run_ordered`] runs, as many as that pipeline can have batches alive
+/// ([`PipelineOptions::alive`]): a shell beyond those would only keep the largest batch it
+/// once held.
 pub struct BatchPool {
     pub batches: Pool<Batch>,
     pub tables: Pool<BatchTables>,
 }
 
 impl BatchPool {
-    pub const fn new(cap: usize) -> Self {
+    pub const fn new(base: usize) -> Self {
         BatchPool {
-            batches: Pool::new(cap),
-            tables: Pool::new(cap),
+            batches: Pool::new(base),
+            tables: Pool::new(base),
+        }
+    }
+
+    /// Raises both pools' caps by what a pipeline of `opts` can have alive, until dropped.
+    pub fn hold(&self, opts: &PipelineOptions) -> PoolHold<'_> {
+        let n = opts.alive();
+        PoolHold {
+            _batches: self.batches.hold(n),
+            _tables: self.tables.hold(n),
         }
     }
 }
 
-static POOL: BatchPool = BatchPool::new(POOL_CAP);
+/// A pipeline's raise of both pools' caps ([`BatchPool::hold`]).
+pub struct PoolHold<'a> {
+    _batches: Held<'a, Batch>,
+    _tables: Held<'a, BatchTables>,
+}
+
+static POOL: BatchPool = BatchPool::new(0);
 
 /// The batch of scenarios `idx` of `set`, rotated by `rot` when given, with its tables for a
 /// backend of table layout `layout` (`LaneConvOps::table_layout`). The batch and the tables
@@ -202,6 +229,23 @@ pub fn prepare_in<'a, S: ScenarioSet + ?Sized>(
 /// scheduling. `consume` returns false to stop early; the workers then stop too. With 0
 /// workers everything runs inline, in the same order.
 pub fn run_ordered<T, P, C>(
+    range: Range<usize>,
+    opts: &PipelineOptions,
+    produce: P,
+    consume: C,
+) -> Result<()>
+where
+    T: Send,
+    P: Fn(usize) -> T + Sync,
+    C: FnMut(usize, T) -> Result<bool>,
+{
+    // The process's pools keep as many shells as this pipeline has batches alive.
+    let _held = POOL.hold(opts);
+    run_in_order(range, opts, produce, consume)
+}
+
+/// `run_ordered` without sizing the pools.
+fn run_in_order<T, P, C>(
     range: Range<usize>,
     opts: &PipelineOptions,
     produce: P,
@@ -343,7 +387,7 @@ mod tests {
     }
 
     fn pool() -> &'static BatchPool {
-        Box::leak(Box::new(BatchPool::new(POOL_CAP)))
+        Box::leak(Box::new(BatchPool::new(8)))
     }
 
     /// Every f32 of a batch as bits, every other field as `Debug` text (exact for integers).
@@ -436,6 +480,45 @@ mod tests {
                 }
                 assert!(!pool.batches.is_empty() && !pool.tables.is_empty());
             }
+        }
+    }
+
+    /// A pipeline's pools keep as many shells as it can have batches alive: past the first
+    /// `alive` builds every build reuses a shell, the pools never keep more, and the shells
+    /// are freed once the pipeline is over.
+    #[test]
+    fn the_pools_follow_the_pipelines_depth_and_workers() {
+        let mc = ModelConfig::default();
+        let set = scenarios(&mc);
+        let layout = crate::diagnostics::memory::gpu_table_layout(Default::default());
+        for (workers, depth) in [(0, 2), (1, 1), (2, 2), (2, 4), (3, 1)] {
+            let opts = PipelineOptions { workers, depth };
+            let alive = opts.alive();
+            assert_eq!(alive, if workers == 0 { 1 } else { depth + 1 });
+            let pool: &'static BatchPool = Box::leak(Box::new(BatchPool::new(0)));
+            let held = pool.hold(&opts);
+            assert_eq!((pool.batches.cap(), pool.tables.cap()), (alive, alive));
+            let set = &set;
+            let (mc, layout) = (&mc, &layout);
+            let produce = |bi: usize| {
+                let idx = [bi % 12, (5 * bi + 1) % 12];
+                prepare_in(pool, set, &idx, mc, None, layout).unwrap()
+            };
+            let mut n = 0;
+            run_in_order(0..40, &opts, produce, |_, p| {
+                n += p.batch.num_scenarios;
+                Ok(true)
+            })
+            .unwrap();
+            assert_eq!(n, 80);
+            let (bm, tm) = (pool.batches.misses(), pool.tables.misses());
+            assert!(
+                bm <= alive && tm <= alive,
+                "{opts:?}: {bm} and {tm} fresh shells"
+            );
+            assert!(!pool.batches.is_empty() && pool.batches.len() <= alive);
+            drop(held);
+            assert_eq!((pool.batches.len(), pool.tables.len()), (0, 0), "{opts:?}");
         }
     }
 
