@@ -73,19 +73,11 @@ fn fill_pairs(
     let (mut ht, mut hc) = (0u32, 0u32);
     let (mut total_t, mut total_c) = (0usize, 0usize);
     let r2 = sqrt_le_bound(radius);
-    // Counted first, so that the lists are sized to the batch: grown by doubling, a recycled
-    // list would keep up to twice the most pairs it ever held.
-    let mut count = 0usize;
-    for (tc, cc) in tgt_ctrs.iter().zip(ctx_ctrs) {
-        for t in tc.chunks_exact(2) {
-            for c in cc.chunks_exact(2) {
-                let (dx, dy) = (t[0] - c[0], t[1] - c[1]);
-                count += (dx * dx + dy * dy <= r2) as usize;
-            }
-        }
-    }
-    fit(tgt, count);
-    fit(ctx, count);
+    // Grown by doubling: a count pass first (to size them by `recycle::fit`) was measured
+    // and not kept: it cost ~9% of the pipeline's CPU time, and the whole-epoch peak did
+    // not fall (docs/results.md, "Recycled batch pools sized by the pipeline").
+    tgt.clear();
+    ctx.clear();
     dist.clear();
     for (tc, cc) in tgt_ctrs.iter().zip(ctx_ctrs) {
         let (nt, nc) = (tc.len() / 2, cc.len() / 2);
