@@ -68,11 +68,19 @@ fn main() {
         // A run stopped by SIGINT/SIGTERM: where it stopped and how to resume, 130 or 143.
         if let Some(s) = e.downcast_ref::<lanegcn::run::stop::Stopped>() {
             if !s.message.is_empty() {
-                eprintln!("{s}");
+                print_whole(&format!("{s}\n"));
             }
             std::process::exit(s.exit_code());
         }
-        eprintln!("error: {e:#}");
+        print_whole(&format!("error: {e:#}\n"));
         std::process::exit(1);
     }
+}
+
+/// One write of the whole message to stderr (`eprintln!` writes each formatted piece
+/// separately, so under `mpirun`, whose output merges every rank's, another process's lines
+/// could land inside it).
+fn print_whole(msg: &str) {
+    use std::io::Write;
+    let _ = std::io::stderr().lock().write_all(msg.as_bytes());
 }
