@@ -348,6 +348,27 @@ impl GpuBackend {
     /// db[C] = column sums of dy[N, C]: chunk partials, then a sum over chunks in order.
     pub(super) fn col_sums(&mut self, dy: &GpuTensor, n: usize, c: usize) -> GpuTensor {
         let db = self.alloc(&[c], "bias gradient");
+        let (part, chunks, p) = self.col_sum_partials(dy, n, c);
+        if self.tuning.defer_reductions {
+            // Stage 2 only feeds a parameter gradient: queued with the step's others.
+            self.defer_reduce(&part, chunks, c, &db, None);
+        } else {
+            let args = [(&db).into(), (&part).into()];
+            let rg = c.div_ceil(RED_COLS) as u32;
+            self.launch(&COL_SUMS_REDUCE, &p, &args, [rg, 1, 1]);
+        }
+        db
+    }
+
+    /// Stage 1 of the column sums of dy[N, C]: partials [chunks, C] over fixed row chunks
+    /// (the chunking every column sum shares, so sums of column blocks are bit-identical to
+    /// one sum of all columns), with the chunk count and the parameters stage 2 takes.
+    fn col_sum_partials(
+        &mut self,
+        dy: &GpuTensor,
+        n: usize,
+        c: usize,
+    ) -> (GpuTensor, usize, MatmulParams) {
         let rpc = n.div_ceil(1024).max(64);
         let chunks = n.div_ceil(rpc);
         let part = self.partials(chunks.max(1), c, "column-sum partials");
@@ -358,18 +379,9 @@ impl GpuBackend {
             splits: chunks as u32,
             ..Default::default()
         };
-        let cg = c.div_ceil(WG_ROW as usize) as u32;
-        let grid = [cg, chunks as u32, 1];
+        let grid = [c.div_ceil(WG_ROW as usize) as u32, chunks as u32, 1];
         self.launch(&COL_SUMS_PARTIAL, &p, &[dy.into(), (&part).into()], grid);
-        if self.tuning.defer_reductions {
-            // Stage 2 only feeds a parameter gradient: queued with the step's others.
-            self.defer_reduce(&part, chunks, c, &db, None);
-        } else {
-            let args = [(&db).into(), (&part).into()];
-            let rg = c.div_ceil(RED_COLS) as u32;
-            self.launch(&COL_SUMS_REDUCE, &p, &args, [rg, 1, 1]);
-        }
-        db
+        (part, chunks, p)
     }
 
     /// The linear backward: dx (if `need_dx`, or added into `acc` when given), dw and db.
@@ -610,19 +622,7 @@ impl GpuBackend {
         // copy out of one summed row would read a pending sum and force the queue out early);
         // the same partials in the same order, so bit-identical to one sum of all columns.
         let sums = if self.tuning.defer_reductions {
-            // The chunking of `col_sums`.
-            let rpc = n.div_ceil(1024).max(64);
-            let chunks = n.div_ceil(rpc);
-            let part = self.partials(chunks.max(1), total, "column-sum partials");
-            let p = MatmulParams {
-                m: n as u32,
-                n: total as u32,
-                kchunk: rpc as u32,
-                splits: chunks as u32,
-                ..Default::default()
-            };
-            let grid = [total.div_ceil(WG_ROW as usize) as u32, chunks as u32, 1];
-            self.launch(&COL_SUMS_PARTIAL, &p, &[dy.into(), (&part).into()], grid);
+            let (part, chunks, _) = self.col_sum_partials(dy, n, total);
             Err((part, chunks))
         } else {
             Ok(self.col_sums(dy, n, total))
